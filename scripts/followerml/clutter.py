@@ -1,0 +1,130 @@
+"""Moving clutter of the kinds the paper names: other robots, a passing hand, short-lived blobs.
+
+Robots and hands persist across the two frames of a pair and move between them (the hinge loss
+has to learn to reject them); short-lived blobs exist in one frame only, which is exactly the
+clutter that the temporal Siamese loss is meant to suppress. Each item draws itself onto a float
+gray image in [0, 1] (320 x 240) at a frame offset ``k``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+W, H = 320, 240
+
+
+def _blend(img: np.ndarray, layer: np.ndarray, gray: float, blur: float) -> None:
+    a = layer.astype(np.float32)
+    if blur > 0:
+        a = cv2.GaussianBlur(a, (0, 0), blur)
+    img *= 1.0 - a
+    img += a * gray
+
+
+@dataclass
+class Robot:
+    """A ground robot seen from the side: chassis, wheels, a mast with a sensor head."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    size: float  # chassis width in px
+    gray: float
+    wheel_gray: float
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        x, y, s = self.x + self.vx * k, self.y + self.vy * k, self.size
+        body = np.zeros(img.shape, np.float32)
+        p0 = (int(x - s / 2), int(y - s * 0.3))
+        p1 = (int(x + s / 2), int(y + s * 0.1))
+        cv2.rectangle(body, p0, p1, 1.0, -1)
+        cv2.rectangle(body, (int(x - s * 0.05), int(y - s * 0.7)), (int(x + s * 0.05), p0[1]), 1.0, -1)
+        cv2.circle(body, (int(x), int(y - s * 0.75)), max(1, int(s * 0.12)), 1.0, -1)
+        _blend(img, body, self.gray, 0.7)
+        wheels = np.zeros(img.shape, np.float32)
+        for fx in (-0.35, 0.35):
+            cv2.circle(wheels, (int(x + fx * s), int(y + s * 0.15)), max(1, int(s * 0.16)), 1.0, -1)
+        _blend(img, wheels, self.wheel_gray, 0.7)
+
+
+@dataclass
+class Hand:
+    """A hand passing in front of the camera: palm and fingers, blurred by motion."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+    size: float
+    angle: float
+    gray: float
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        x, y, s = self.x + self.vx * k, self.y + self.vy * k, self.size
+        layer = np.zeros(img.shape, np.float32)
+        deg = math.degrees(self.angle)
+        cv2.ellipse(layer, (int(x), int(y)), (int(s * 0.5), int(s * 0.4)), deg, 0, 360, 1.0, -1)
+        for j, off in enumerate((-0.3, -0.1, 0.1, 0.3)):
+            ln = s * (0.75 if j in (1, 2) else 0.6)
+            ca, sa = math.cos(self.angle), math.sin(self.angle)
+            bx, by = x + ca * s * 0.4 - sa * off * s, y + sa * s * 0.4 + ca * off * s
+            ex, ey = bx + ca * ln, by + sa * ln
+            cv2.line(layer, (int(bx), int(by)), (int(ex), int(ey)), 1.0, max(1, int(s * 0.14)))
+        # Forearm towards the edge.
+        cv2.line(layer, (int(x), int(y)), (int(x - math.cos(self.angle) * s * 3),
+                                            int(y - math.sin(self.angle) * s * 3)), 1.0,
+                 max(1, int(s * 0.7)))
+        _blend(img, layer, self.gray, 1.5 + abs(self.vx) * 0.1)
+
+
+@dataclass
+class Blob:
+    """A bright or dark blob that exists only at frame offset ``only_k`` (short-lived clutter)."""
+
+    x: float
+    y: float
+    rx: float
+    ry: float
+    angle: float
+    gray: float
+    only_k: int
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        if k != self.only_k:
+            return
+        layer = np.zeros(img.shape, np.float32)
+        cv2.ellipse(layer, (int(self.x), int(self.y)), (max(1, int(self.rx)), max(1, int(self.ry))),
+                    math.degrees(self.angle), 0, 360, 1.0, -1)
+        _blend(img, layer, self.gray, max(0.5, 0.2 * min(self.rx, self.ry)))
+
+
+Item = Robot | Hand | Blob
+
+
+def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
+    """A random set of clutter items for a pair whose partner is at offset ``d`` (+-1)."""
+    items: list[Item] = []
+    if rng.random() < 0.35:
+        for _ in range(int(rng.integers(1, 3))):
+            items.append(Robot(float(rng.uniform(0, W)), float(rng.uniform(H * 0.3, H)),
+                               float(rng.normal(0, 4)), float(rng.normal(0, 1)),
+                               float(rng.uniform(15, 90)), float(rng.uniform(0.05, 0.95)),
+                               float(rng.uniform(0.0, 0.3))))
+    if rng.random() < 0.2:
+        items.append(Hand(float(rng.uniform(0, W)), float(rng.uniform(0, H)),
+                          float(rng.normal(0, 15)), float(rng.normal(0, 8)),
+                          float(rng.uniform(40, 120)), float(rng.uniform(0, 2 * math.pi)),
+                          float(rng.uniform(0.45, 0.9))))
+    if rng.random() < 0.6:
+        for _ in range(int(rng.integers(1, 4))):
+            r = float(rng.uniform(3, 35))
+            items.append(Blob(float(rng.uniform(0, W)), float(rng.uniform(0, H)), r,
+                              r * float(rng.uniform(0.3, 1.0)), float(rng.uniform(0, math.pi)),
+                              float(rng.choice([rng.uniform(0.0, 0.15), rng.uniform(0.85, 1.0)])),
+                              int(rng.choice([0, d]))))
+    return items

@@ -1,0 +1,253 @@
+"""Procedural quadcopter renderer: the project's own airframe, with an exact mask.
+
+A 50 x 50 x 15 cm X-frame (body, four arms, motors, propeller discs, landing gear) built from
+convex parts (boxes and 16-sided prisms). The silhouette of a convex solid in front of a pinhole
+camera is the convex hull of its projected vertices, so each part is drawn as one filled convex
+polygon, far parts first (painter's order). Drawing happens on a supersampled grid and is
+area-averaged down, which gives both an antialiased image and a coverage mask that converges to
+the exact projected silhouette. Nothing here comes from the authors' footage: all committed
+fixtures use this renderer.
+
+Body frame: x forward, y right, z down (FRD), origin at the centre of the airframe's bounding box.
+Level pose seen from behind (roll = pitch = yaw = 0): body x -> camera z, body y -> camera x,
+body z -> camera y.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from .camera import HEIGHT_M, WIDTH_M, Camera
+
+
+# Body-to-camera rotation at level pose seen from behind.
+R_LEVEL = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Airframe:
+    """Geometry and appearance. Defaults: a 450-class X-frame, 0.50 m wide, 0.15 m tall."""
+
+    arm_length: float = 0.225  # centre to motor axis, metres
+    prop_radius: float = 0.091
+    body_size: tuple[float, float, float] = (0.14, 0.10, 0.04)  # x, y, z extents
+    arm_width: float = 0.025
+    motor_radius: float = 0.016
+    motor_height: float = 0.03
+    gear_height: float = 0.065  # from body bottom to skid bottom
+    height: float = HEIGHT_M  # total (prop top to skid bottom)
+    # Gray levels in [0, 1] (the network sees monochrome frames).
+    body_gray: float = 0.18
+    arm_gray: float = 0.75
+    motor_gray: float = 0.10
+    prop_gray: float = 0.08
+    gear_gray: float = 0.35
+    # Propeller disc opacity: 1 = sharp still blades seen as a solid disc, ~0.3 = spinning blur.
+    prop_opacity: float = 0.45
+    # Discs at or above this opacity count as part of the mask.
+    prop_mask_min_opacity: float = 0.3
+
+    @property
+    def width(self) -> float:
+        return 2 * (self.arm_length / math.sqrt(2) + self.prop_radius)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Leader pose in the camera frame: bbox-centre position (m) and roll/pitch/yaw (rad)."""
+
+    position: tuple[float, float, float] = (0.0, 0.0, 2.0)
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
+@dataclass
+class Part:
+    verts: np.ndarray  # [K, 3] body-frame vertices of a convex solid
+    gray: float
+    opacity: float = 1.0
+    in_mask: bool = True
+    name: str = ""
+
+
+def _box(c: tuple[float, float, float], size: tuple[float, float, float],
+         yaw: float = 0.0) -> np.ndarray:
+    sx, sy, sz = (s / 2 for s in size)
+    v = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
+    cy, sy_ = math.cos(yaw), math.sin(yaw)
+    rz = np.array([[cy, -sy_, 0], [sy_, cy, 0], [0, 0, 1]])
+    return v @ rz.T + np.asarray(c)
+
+
+def _prism(c: tuple[float, float, float], radius: float, height: float, n: int = 16) -> np.ndarray:
+    a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros(n)], axis=1)
+    top = ring + np.array([0, 0, -height / 2])
+    bot = ring + np.array([0, 0, height / 2])
+    return np.concatenate([top, bot]) + np.asarray(c)
+
+
+def build_parts(af: Airframe) -> list[Part]:
+    """The airframe as convex parts in the body frame (z down, bbox centred on the origin)."""
+    top = -af.height / 2  # prop top
+    bottom = af.height / 2  # skid bottom
+    prop_t = 0.006
+    z_prop = top + prop_t / 2
+    z_motor_top = top + prop_t
+    z_motor = z_motor_top + af.motor_height / 2
+    z_arm = z_motor_top + af.motor_height - 0.01
+    bx, by, bz = af.body_size
+    body_bottom = bottom - af.gear_height
+    z_body = body_bottom - bz / 2
+    parts: list[Part] = [Part(_box((0, 0, z_body), (bx, by, bz)), af.body_gray, name="body")]
+    d = af.arm_length / math.sqrt(2)
+    for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, -1), (-1, 1))):
+        ang = math.atan2(sy, sx)
+        mid = (sx * d / 2, sy * d / 2, z_arm)
+        parts.append(Part(_box(mid, (af.arm_length, af.arm_width, 0.02), yaw=ang),
+                          af.arm_gray, name=f"arm{k}"))
+        parts.append(Part(_prism((sx * d, sy * d, z_motor), af.motor_radius, af.motor_height),
+                          af.motor_gray, name=f"motor{k}"))
+        parts.append(Part(_prism((sx * d, sy * d, z_prop), af.prop_radius, prop_t, n=24),
+                          af.prop_gray, opacity=af.prop_opacity,
+                          in_mask=af.prop_opacity >= af.prop_mask_min_opacity, name=f"prop{k}"))
+    skid_y = by / 2 + 0.03
+    skid_len = bx + 0.08
+    skid_t = 0.012
+    leg_len = af.gear_height - skid_t
+    for sy in (1, -1):
+        parts.append(Part(_box((0, sy * skid_y, bottom - skid_t / 2), (skid_len, skid_t, skid_t)),
+                          af.gear_gray, name="skid"))
+        for sx in (1, -1):
+            parts.append(Part(
+                _box((sx * bx * 0.35, sy * (by / 2 + 0.015), body_bottom + leg_len / 2),
+                     (0.01, 0.035, leg_len)), af.gear_gray, name="leg"))
+    return parts
+
+
+def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Body-to-level rotation, ZYX (yaw, then pitch, then roll) convention."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return rz @ ry @ rx
+
+
+def to_camera(verts: np.ndarray, pose: Pose) -> np.ndarray:
+    r = R_LEVEL @ rotation(pose.roll, pose.pitch, pose.yaw)
+    return verts @ r.T + np.asarray(pose.position)
+
+
+@dataclass
+class Rendered:
+    gray: np.ndarray  # float32 [H, W] premultiplied colour (gray level times coverage)
+    alpha: np.ndarray  # float32 [H, W] total opacity coverage in [0, 1]
+    mask: np.ndarray  # float32 [H, W] coverage of mask parts in [0, 1]
+
+    def over(self, background: np.ndarray) -> np.ndarray:
+        """Composite over a float background in [0, 1] of the same size."""
+        return background * (1.0 - self.alpha) + self.gray
+
+
+NEAR_Z = 0.05
+
+
+def render(pose: Pose, cam: Camera, af: Airframe | None = None, supersample: int = 4,
+           parts: list[Part] | None = None) -> Rendered:
+    """Render the airframe at ``pose`` into an image of ``cam``'s size.
+
+    Parts that reach behind the near plane are skipped (the leader is never that close).
+    """
+    af = af or Airframe()
+    parts = parts if parts is not None else build_parts(af)
+    ss = supersample
+    W, H = cam.width * ss, cam.height * ss
+    hi = cam.scaled(W, H)
+    col = np.zeros((H, W), np.float32)
+    alp = np.zeros((H, W), np.float32)
+    msk = np.zeros((H, W), np.float32)
+    cams = [to_camera(p.verts, pose) for p in parts]
+    order = sorted(range(len(parts)), key=lambda i: -float(cams[i][:, 2].mean()))
+    tmp = np.zeros((H, W), np.uint8)
+    SHIFT = 4  # fixed-point subpixel vertices for cv2
+    for i in order:
+        pc = cams[i]
+        if pc[:, 2].min() < NEAR_Z:
+            continue
+        uv = hi.project(pc)
+        hull = cv2.convexHull(uv.astype(np.float32))
+        x0, y0 = np.floor(hull.reshape(-1, 2).min(0)).astype(int)
+        x1, y1 = np.ceil(hull.reshape(-1, 2).max(0)).astype(int) + 1
+        x0, y0 = max(x0, 0), max(y0, 0)
+        x1, y1 = min(x1, W), min(y1, H)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        roi = tmp[y0:y1, x0:x1]
+        roi[:] = 0
+        # cv2 fills pixel (i, j) when its centre (i + 0.5, j + 0.5) is inside: shift by -0.5.
+        pts = np.round((hull.reshape(-1, 2) - np.array([x0 + 0.5, y0 + 0.5])) * (1 << SHIFT))
+        cv2.fillConvexPoly(roi, pts.astype(np.int32), 1, lineType=cv2.LINE_8, shift=SHIFT)
+        m = roi.astype(np.float32) * parts[i].opacity
+        a = alp[y0:y1, x0:x1]
+        c = col[y0:y1, x0:x1]
+        c *= 1.0 - m
+        c += m * parts[i].gray
+        a *= 1.0 - m
+        a += m
+        if parts[i].in_mask:
+            mk = msk[y0:y1, x0:x1]
+            np.maximum(mk, roi, out=mk)
+    if ss > 1:
+        size = (cam.width, cam.height)
+        col = cv2.resize(col, size, interpolation=cv2.INTER_AREA)
+        alp = cv2.resize(alp, size, interpolation=cv2.INTER_AREA)
+        msk = cv2.resize(msk, size, interpolation=cv2.INTER_AREA)
+    return Rendered(col, alp, msk)
+
+
+def projected_vertices(pose: Pose, cam: Camera, af: Airframe | None = None,
+                       mask_only: bool = True) -> np.ndarray:
+    """All projected vertices of the (mask) parts, pixel coordinates [K, 2]."""
+    af = af or Airframe()
+    parts = [p for p in build_parts(af) if p.in_mask or not mask_only]
+    return np.concatenate([cam.project(to_camera(p.verts, pose)) for p in parts])
+
+
+def silhouette_fill(af: Airframe | None = None, yaw_deg: float = 10.0, n: int = 9,
+                    z: float = 3.0) -> float:
+    """Mean silhouette area of the level airframe seen from behind, over yaw in +-yaw_deg,
+    divided by the 0.50 x 0.15 m box (contract's silhouette_fill). The mask parts count."""
+    af = af or Airframe()
+    cam = Camera(960, 720)
+    parts = build_parts(af)
+    areas = []
+    for yaw in np.linspace(-yaw_deg, yaw_deg, n):
+        r = render(Pose((0.0, 0.0, z), yaw=math.radians(yaw)), cam, af, supersample=2,
+                   parts=parts)
+        px = float(r.mask.sum())
+        areas.append(px * (z / cam.fx) * (z / cam.fy))
+    return float(np.mean(areas) / (WIDTH_M * HEIGHT_M))
+
+
+def random_airframe(rng: np.random.Generator) -> Airframe:
+    """A varied airframe for training (the default geometry with jittered size and shades)."""
+    base = Airframe()
+    return replace(
+        base,
+        arm_length=float(rng.uniform(0.20, 0.25)),
+        prop_radius=float(rng.uniform(0.08, 0.10)),
+        body_gray=float(rng.uniform(0.05, 0.6)),
+        arm_gray=float(rng.uniform(0.05, 0.95)),
+        motor_gray=float(rng.uniform(0.02, 0.4)),
+        prop_gray=float(rng.uniform(0.02, 0.9)),
+        gear_gray=float(rng.uniform(0.05, 0.95)),
+        prop_opacity=float(rng.uniform(0.3, 0.9)),
+    )

@@ -1,0 +1,41 @@
+//! follower: vision-based quadcopter formation control.
+//!
+//! One quadcopter follows another with a webcam (Dunn & Tron, "Temporal Siamese Networks for
+//! Clutter Mitigation Applied to Vision-Based Quadcopter Formation Control"). This crate is the
+//! product: a library that the `follower` binary, the tests and the benches all call.
+//!
+//! The per-frame chain is a pure core, with time taken from the frame, never from the clock:
+//!
+//! ```text
+//! FrameRef (8-bit luma, any size, t in s)
+//!   -> frame::AreaResizer      area-averaged to the model input, full field of view, /255
+//!   -> segment::Segmenter      heatmap (ONNX Runtime through `ort`, or a test double)
+//!   -> measure                 eqs. 6-9: threshold, mass-normalised centroid, area fraction
+//!   -> localise::CameraModel   pinhole + leader size -> camera frame -> body frame (FRD)
+//!   -> track::Tracker          constant-velocity Kalman filter, gate, coast, lost
+//!   -> control::Controller     formation setpoint, attractive potential, dead zone, saturation
+//! ```
+//!
+//! [`pipeline::Pipeline`] owns all of it and fills one preallocated [`pipeline::StepRecord`] per
+//! frame. Edges sit behind small traits: [`source::FrameSource`] (recorded video here, a V4L2
+//! camera in `camera`), [`segment::Segmenter`] (the inference runtime).
+//!
+//! Module map: the flight core (`config` .. `pipeline`), recorded-video sources (`source`),
+//! the replay tool (`telemetry`, `overlay`, `replay`, `cli`). The live edges (camera, MAVLink
+//! link, failsafe, flight recorder, `fly`) are declared below the core.
+
+pub mod cli;
+pub mod config;
+pub mod control;
+pub mod frame;
+pub mod localise;
+pub mod measure;
+pub mod overlay;
+pub mod pipeline;
+pub mod replay;
+pub mod segment;
+pub mod source;
+pub mod telemetry;
+pub mod track;
+
+// Live flight edges (issue 4) are declared below this line.
