@@ -39,3 +39,7 @@ pub mod telemetry;
 pub mod track;
 
 // Live flight edges (issue 4) are declared below this line.
+pub mod camera;
+pub mod failsafe;
+pub mod link;
+pub mod recorder;

@@ -30,6 +30,7 @@ SKIN_HUE_WRAP = 165
 SKIN_DILATE_PX = 2  # skin edges are blurred by motion; eat a thin rim around them
 MIN_COMPONENT_FRAC = 0.05  # components smaller than this fraction of the largest are specks
 MIN_MASK_PX = 40  # below this the frame counts as "no quadcopter" (at 320x240)
+KEY_VERSION = 2  # bump when the keying code changes (part of the cache key)
 
 
 def green_mask(bgr: np.ndarray) -> np.ndarray:
@@ -56,7 +57,8 @@ def quad_mask(bgr: np.ndarray) -> np.ndarray:
     skin = skin_mask(bgr)
     k = 2 * SKIN_DILATE_PX + 1
     skin_d = cv2.dilate(skin.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-    q = (~green & ~skin_d).astype(np.uint8)
+    base = ~green & ~skin_d
+    q = base.astype(np.uint8)
     # Opening removes isolated noise pixels of the compressed video.
     q = cv2.morphologyEx(q, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
     # Decide which parts belong together on a closed copy (thin props and arms join the body),
@@ -68,7 +70,7 @@ def quad_mask(bgr: np.ndarray) -> np.ndarray:
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep = np.zeros(n, bool)
     keep[1:] = areas >= MIN_COMPONENT_FRAC * areas.max()
-    out = keep[lab] & (q > 0)
+    out = keep[lab] & (q > 0) & base  # an even-kernel opening can shift pixels by one
     if out.sum() < MIN_MASK_PX:
         return np.zeros(q.shape, bool)
     return out
@@ -100,7 +102,7 @@ def keyed_greenscreen() -> KeyedVideo:
 
     src = paths.require_data(paths.GREENSCREEN_NAME)
     tag = hashlib.sha1(
-        repr((GREEN_H, GREEN_S_MIN, GREEN_V_MIN, SKIN_CR, SKIN_CB, SKIN_HUE_MAX, SKIN_HUE_WRAP,
+        repr((KEY_VERSION, GREEN_H, GREEN_S_MIN, GREEN_V_MIN, SKIN_CR, SKIN_CB, SKIN_HUE_MAX, SKIN_HUE_WRAP,
               SKIN_DILATE_PX, MIN_COMPONENT_FRAC, MIN_MASK_PX, src.stat().st_size)).encode()
     ).hexdigest()[:12]
     cache = paths.ensure_dir(paths.CACHE_DIR) / f"keyed_{tag}.npz"

@@ -1,0 +1,90 @@
+"""Command line of the training side: ``python -m followerml <command> ...``.
+
+Run from the repository root with ``PYTHONPATH=scripts .venv/bin/python -m followerml ...``
+or through the wrapper ``scripts/followerml.sh ...`` (which does exactly that).
+
+Commands:
+  train     train a model (see train.py; works under torchrun for DDP)
+  evaluate  pixel P/R of run folders on held-out test banks (JSON + plot)
+  webcam    strip of real webcam frames with each model's heatmap
+  export    final.pt -> self-contained ONNX (opset 17) + onnxruntime parity + model card
+  inspect   PNG grid of injected pairs with mask outlines, in out/inspect/
+  fixtures  replay clip (procedural quadcopter only) and golden frames for the Rust side
+  fill      print the procedural airframe's silhouette_fill
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="followerml", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    from . import train
+
+    train.add_args(sub.add_parser("train", help="train a model"))
+
+    from . import evaluate
+
+    evaluate.add_args(sub.add_parser("evaluate", help="P/R on held-out test banks"))
+    pw = sub.add_parser("webcam", help="webcam strip with heatmaps")
+    pw.add_argument("models", nargs="+", help="ONNX files")
+    pw.add_argument("--out", default=None)
+
+    pe = sub.add_parser("export", help="export final.pt to ONNX with a model card")
+    pe.add_argument("checkpoint")
+    pe.add_argument("onnx")
+    pe.add_argument("--dynamic", action="store_true", help="dynamic H and W (multiples of 8)")
+    pe.add_argument("--eval", default=None, help="evaluation JSON to quote in the model card")
+    pe.add_argument("--name", default=None, help="model name for the card")
+
+    pi = sub.add_parser("inspect", help="grid of injected pairs with mask outlines")
+    pi.add_argument("--n", type=int, default=24)
+    pi.add_argument("--seed", type=int, default=0)
+    pi.add_argument("--out", default=None)
+
+    pf = sub.add_parser("fixtures", help="replay clip and golden frames for the Rust side")
+    pf.add_argument("--golden-model", default=None, help="ONNX model for the golden frames")
+    pf.add_argument("--no-clip", action="store_true")
+
+    sub.add_parser("fill", help="print silhouette_fill of the procedural airframe")
+
+    args = p.parse_args(argv)
+    if args.cmd == "train":
+        return train.run(args)
+    if args.cmd == "evaluate":
+        return evaluate.run(args)
+    if args.cmd == "webcam":
+        from pathlib import Path
+
+        from . import paths
+
+        out = Path(args.out) if args.out else paths.OUT_DIR / "eval" / "webcam_strip.png"
+        print(f"wrote {evaluate.webcam_strip([Path(m) for m in args.models], out)}")
+        return 0
+    if args.cmd == "export":
+        from . import export
+
+        return export.run(args)
+    if args.cmd == "inspect":
+        from . import inspection as insp
+
+        return insp.run(args)
+    if args.cmd == "fixtures":
+        from . import fixtures
+
+        return fixtures.run(args)
+    if args.cmd == "fill":
+        from . import render
+
+        print(f"silhouette_fill = {render.silhouette_fill():.4f}")
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,213 @@
+"""Evaluation: pixel precision/recall on held-out test banks, and the webcam strip.
+
+Entry points (all small so the phase-2 sweep can be scripted around them):
+- :func:`heatmaps` runs a torch model or an ONNX file over frames;
+- :func:`pixel_histograms` accumulates P = min(H, 1) histograms of target, background and
+  "far" background pixels (more than ``FAR_PX`` px from the target mask: the detections that
+  break the flight), plus per-frame far-false-positive counts at h_m;
+- :func:`pr_curve` turns summed histograms into precision/recall over thresholds;
+- :func:`evaluate_runs` evaluates run folders (each on the test bank of the fold it held out),
+  sums the histograms of runs with the same w_s, and writes JSON and a Fig. 6-like plot;
+- :func:`webcam_strip` writes frames of the real webcam clip with each model's heatmap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from . import inject, paths
+
+N_BINS = 1000
+H_M = 0.85
+FAR_PX = 10.0
+RECALL_LEVELS = (0.3, 0.5, 0.7, 0.8, 0.9)
+
+
+def heatmaps(model: torch.nn.Module | str | Path, frames: np.ndarray, batch: int = 256) -> np.ndarray:
+    """P = min(H, 1) for uint8 frames [N, H, W] -> float32 [N, H, W]."""
+    out = []
+    if isinstance(model, (str, Path)):
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+        for f in frames:
+            x = (f.astype(np.float32) / 255.0)[None, None]
+            out.append(sess.run(["heatmap"], {"frame": x})[0][0, 0])
+        return np.minimum(np.stack(out), 1.0)
+    model.eval()
+    with torch.no_grad():
+        for i in range(0, len(frames), batch):
+            x = torch.from_numpy(frames[i:i + batch]).float().div_(255.0)[:, None]
+            out.append(torch.clamp(model(x), max=1.0)[:, 0].numpy())
+    return np.concatenate(out)
+
+
+def far_masks(masks: np.ndarray, far_px: float = FAR_PX) -> np.ndarray:
+    """Background pixels more than far_px from any target pixel (all background if no target)."""
+    out = np.empty_like(masks)
+    for i, m in enumerate(masks):
+        if not m.any():
+            out[i] = True
+            continue
+        d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
+        out[i] = d > far_px
+    return out
+
+
+def pixel_histograms(p: np.ndarray, masks: np.ndarray) -> dict:
+    """Histograms (N_BINS over [0, 1]) of P over target / background / far background pixels."""
+    edges = np.linspace(0.0, 1.0, N_BINS + 1)
+    far = far_masks(masks)
+    k = int(round(H_M * N_BINS))
+    q = np.minimum((p * N_BINS).astype(np.int64), N_BINS - 1)  # bin k holds [k, k+1)/N_BINS
+    far_fp_per_frame = ((q >= k) & far).reshape(len(p), -1).sum(1)
+    return {
+        "target": np.bincount(q[masks], minlength=N_BINS),
+        "background": np.bincount(q[~masks], minlength=N_BINS),
+        "far": np.bincount(q[far], minlength=N_BINS),
+        "frames": int(len(p)),
+        "frames_with_far_fp_at_hm": int((far_fp_per_frame > 0).sum()),
+        "edges": edges,
+    }
+
+
+def pr_curve(h: dict) -> dict:
+    """Precision, recall and FP counts at every threshold edges[k], k = 0..N_BINS-1."""
+    tp = np.cumsum(h["target"][::-1])[::-1].astype(np.float64)
+    fp = np.cumsum(h["background"][::-1])[::-1].astype(np.float64)
+    far = np.cumsum(h["far"][::-1])[::-1].astype(np.float64)
+    n_t = max(1.0, float(h["target"].sum()))
+    recall = tp / n_t
+    precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
+    return {"threshold": h["edges"][:-1], "recall": recall, "precision": precision, "fp": fp,
+            "far_fp": far}
+
+
+def summarise(h: dict) -> dict:
+    c = pr_curve(h)
+    k = int(round(H_M * N_BINS))
+    at_recall = {}
+    for r in RECALL_LEVELS:
+        ok = np.nonzero(c["recall"] >= r)[0]
+        if len(ok) == 0:
+            at_recall[str(r)] = None
+            continue
+        j = int(ok.max())  # highest threshold that still reaches recall r
+        at_recall[str(r)] = {"threshold": float(c["threshold"][j]), "precision": float(c["precision"][j]),
+                             "fp_pixels": int(c["fp"][j]), "far_fp_pixels": int(c["far_fp"][j])}
+    step = max(1, N_BINS // 100)
+    return {
+        "pixels": {"target": int(h["target"].sum()), "background": int(h["background"].sum()),
+                   "far_background": int(h["far"].sum())},
+        "frames": h["frames"],
+        "at_h_m": {"threshold": H_M, "precision": float(c["precision"][k]), "recall": float(c["recall"][k]),
+                   "fp_pixels": int(c["fp"][k]), "far_fp_pixels": int(c["far_fp"][k]),
+                   "frames_with_far_fp": h["frames_with_far_fp_at_hm"]},
+        "at_recall": at_recall,
+        "curve": {"threshold": c["threshold"][::step].round(4).tolist(),
+                  "precision": c["precision"][::step].round(6).tolist(),
+                  "recall": c["recall"][::step].round(6).tolist()},
+    }
+
+
+def add_hist(a: dict | None, b: dict) -> dict:
+    if a is None:
+        return dict(b)
+    out = dict(a)
+    for key in ("target", "background", "far"):
+        out[key] = a[key] + b[key]
+    out["frames"] = a["frames"] + b["frames"]
+    out["frames_with_far_fp_at_hm"] = a["frames_with_far_fp_at_hm"] + b["frames_with_far_fp_at_hm"]
+    return out
+
+
+def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
+                  test_pairs: int = 2000) -> dict:
+    """Evaluate run folders (final.pt) on the test bank of their held-out fold; group by w_s."""
+    from .train import load_final
+
+    groups: dict[str, dict | None] = defaultdict(lambda: None)
+    per_run = {}
+    for run in runs:
+        model, meta = load_final(Path(run) / "final.pt")
+        fold = int(meta.get("fold", -1))
+        blocks = [fold] if fold >= 0 else list(range(inject.N_FOLDS))
+        h = None
+        for b in blocks:
+            bank = inject.load_or_build(inject.test_spec(b, test_pairs), progress=False)
+            frames = bank.frames.reshape(-1, *bank.frames.shape[2:])
+            masks = bank.masks.reshape(-1, *bank.masks.shape[2:])
+            h = add_hist(h, pixel_histograms(heatmaps(model, frames), masks))
+        key = f"ws={meta.get('ws')}"
+        groups[key] = add_hist(groups[key], h)
+        per_run[str(run)] = {"ws": meta.get("ws"), "fold": fold, "held_out": fold >= 0,
+                             "passes": meta.get("passes"), "seed": meta.get("seed"),
+                             **{k: v for k, v in summarise(h).items() if k != "curve"}}
+    result = {"h_m": H_M, "far_px": FAR_PX, "test_pairs_per_fold": test_pairs,
+              "groups": {k: summarise(v) for k, v in groups.items()}, "runs": per_run}
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(result, indent=1) + "\n")
+    if plot is not None:
+        plot_pr(result, plot)
+    return result
+
+
+def plot_pr(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for name, g in sorted(result["groups"].items()):
+        c = g["curve"]
+        ax.plot(c["recall"], c["precision"], label=name)
+        ax.plot([g["at_h_m"]["recall"]], [g["at_h_m"]["precision"]], "o", color=ax.lines[-1].get_color())
+    ax.set_xlabel("pixel recall")
+    ax.set_ylabel("pixel precision")
+    ax.set_title(f"held-out pixels, dots: h_m = {result['h_m']}")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def webcam_strip(models: list[Path], out: Path, frames_idx: list[int] | None = None) -> Path:
+    """Real webcam frames (64x48, resized to 96x72) next to each model's heatmap."""
+    from . import video
+
+    cam = video.read_webcam_zip()
+    idx = frames_idx or list(np.linspace(0, len(cam) - 1, 8).astype(int))
+    frames = np.stack([cv2.resize(cam[i], (96, 72), interpolation=cv2.INTER_LINEAR) for i in idx])
+    cols = [frames]
+    for m in models:
+        cols.append(np.clip(heatmaps(m, frames) * 255, 0, 255).astype(np.uint8))
+    rows = [np.hstack([c[r] for c in cols]) for r in range(len(idx))]
+    img = cv2.resize(np.vstack(rows), None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), img)
+    return out
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("runs", nargs="+", type=Path, help="run folders with final.pt")
+    p.add_argument("--json", type=Path, default=paths.OUT_DIR / "eval" / "eval.json")
+    p.add_argument("--plot", type=Path, default=None)
+    p.add_argument("--test-pairs", type=int, default=2000)
+
+
+def run(args: argparse.Namespace) -> int:
+    res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs)
+    for k, g in res["groups"].items():
+        print(k, json.dumps(g["at_h_m"]))
+    print(f"wrote {args.json}")
+    return 0

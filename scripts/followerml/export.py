@@ -1,0 +1,203 @@
+"""Export a trained model to one self-contained ONNX file (opset 17) and write its model card.
+
+The file has input ``frame`` float32 [1, 1, 72, 96] (luma/255) and output ``heatmap`` float32
+[1, 1, 72, 96]; with ``--dynamic`` H and W are dynamic (multiples of 8). The export is checked
+against onnxruntime on random and structured inputs (max abs difference <= 1e-5, else it fails
+and removes the file). Weights are kept inside the .onnx (no external .onnx.data).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import render
+from .train import load_final
+
+PARITY_TOL = 1e-5
+THRESHOLD = 0.85
+OPSET = 17
+
+
+class ParityError(RuntimeError):
+    pass
+
+
+def sha256(path: Path | str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def export_onnx(model: torch.nn.Module, onnx_path: Path, dynamic: bool = False,
+                height: int = 72, width: int = 96) -> None:
+    """torch -> ONNX, opset 17, weights inside the file.
+
+    Uses torch 2.15's default (dynamo, torch.export-based) exporter with external_data=False;
+    falls back to the TorchScript exporter only if the dynamo export itself fails.
+    """
+    model = model.eval()
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(1, 1, height, width)
+    names = dict(input_names=["frame"], output_names=["heatmap"], opset_version=OPSET)
+    try:
+        kw: dict = {}
+        if dynamic:
+            kw["dynamic_shapes"] = {"x": {2: torch.export.Dim("height", min=8, max=4096),
+                                          3: torch.export.Dim("width", min=8, max=4096)}}
+        torch.onnx.export(model, (dummy,), str(onnx_path), dynamo=True, external_data=False,
+                          verbose=False, **names, **kw)
+    except Exception as e:  # pragma: no cover - only when the dynamo exporter breaks
+        print(f"dynamo export failed ({e!r}); using the TorchScript exporter", file=sys.stderr)
+        kw = {}
+        if dynamic:
+            kw["dynamic_axes"] = {"frame": {2: "height", 3: "width"},
+                                  "heatmap": {2: "height", 3: "width"}}
+        torch.onnx.export(model, (dummy,), str(onnx_path), dynamo=False,
+                          do_constant_folding=True, **names, **kw)
+    data = onnx_path.with_name(onnx_path.name + ".data")
+    if data.exists():
+        raise RuntimeError(f"exporter wrote external data {data}; expected a self-contained file")
+    import onnx
+
+    m = onnx.load(str(onnx_path), load_external_data=False)
+    for init in m.graph.initializer:
+        if init.data_location == onnx.TensorProto.EXTERNAL:
+            raise RuntimeError(f"initializer {init.name} is stored externally")
+    onnx.checker.check_model(m)
+    if m.opset_import[0].version != OPSET and not any(
+            o.domain in ("", "ai.onnx") and o.version == OPSET for o in m.opset_import):
+        raise RuntimeError(f"exported opset {[(o.domain, o.version) for o in m.opset_import]}")
+
+
+def parity(model: torch.nn.Module, onnx_path: Path, shapes: list[tuple[int, int]],
+           seed: int = 0) -> dict:
+    """Compare torch with onnxruntime over a few inputs; raises ParityError.
+
+    The limit is 1e-5 absolute for heatmap values up to 1 (everything the flight binary uses:
+    P = min(H, 1)) and 1e-5 relative above 1: the raw ReLU output of a trained model reaches
+    tens, where one float32 ulp is already ~4e-6 and torch itself differs from a float64
+    evaluation by ~2e-5. Returns the max abs difference of H, of P, and the worst ratio.
+    """
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(seed)
+    worst = worst_p = ratio = 0.0
+    for h, w in shapes:
+        inputs = [rng.random((1, 1, h, w), dtype=np.float32),
+                  np.zeros((1, 1, h, w), np.float32), np.ones((1, 1, h, w), np.float32)]
+        # A rendered quadcopter, so the comparison covers a non-trivial heatmap too.
+        from .camera import Camera
+
+        r = render.render(render.Pose((0.0, 0.0, 2.0), yaw=0.3), Camera(w, h), supersample=2)
+        inputs.append(r.over(np.full((h, w), 0.55, np.float32))[None, None].astype(np.float32))
+        for x in inputs:
+            with torch.no_grad():
+                ref = model(torch.from_numpy(x)).numpy()
+            got = sess.run(["heatmap"], {"frame": x})[0]
+            if got.shape != ref.shape:
+                raise ParityError(f"shape mismatch {got.shape} vs {ref.shape}")
+            diff = np.abs(got - ref)
+            worst = max(worst, float(diff.max()))
+            worst_p = max(worst_p, float(np.abs(np.minimum(got, 1) - np.minimum(ref, 1)).max()))
+            ratio = max(ratio, float((diff / (PARITY_TOL * np.maximum(1.0, np.abs(ref)))).max()))
+    if ratio > 1.0 or worst_p > PARITY_TOL:
+        raise ParityError(f"onnxruntime differs from torch: max |dH| {worst:.3g}, max |dP| "
+                          f"{worst_p:.3g} (limit {PARITY_TOL:g} absolute up to 1, relative above)")
+    return {"max_abs_H": worst, "max_abs_P": worst_p, "tolerance_ratio": ratio}
+
+
+def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic: bool,
+               eval_json: dict | None) -> str:
+    bank = meta.get("bank", {})
+    spec = bank.get("spec", {})
+    lines = [
+        f"# {name}",
+        "",
+        "Segmentation network of Dunn & Tron, \"Temporal Siamese Networks for Clutter Mitigation",
+        "Applied to Vision-Based Quadcopter Formation Control\" (Table I), trained by",
+        "`scripts/followerml` in this repository.",
+        "",
+        "## Interface",
+        f"- file: `{onnx_path.name}`, ONNX opset {OPSET}, one self-contained file",
+        f"- sha256: `{sha256(onnx_path)}`",
+        "- input `frame`: float32 [1, 1, 72, 96] (N, C, H, W)"
+        + (", H and W dynamic (multiples of 8)" if dynamic else "")
+        + "; monochrome luma, pixel = luma / 255 in [0, 1], full frame",
+        "- output `heatmap`: float32, same shape; ReLU output H >= 0. P = min(H, 1) is the",
+        "  per-pixel confidence that the pixel belongs to the leader quadcopter.",
+        f"- operating threshold h_m = {THRESHOLD}: target pixels are those with P >= {THRESHOLD}",
+        f"- onnxruntime vs torch: max abs difference of P = min(H, 1) {parity_err['max_abs_P']:.2e}, "
+        f"of raw H {parity_err['max_abs_H']:.2e} (limit {PARITY_TOL:g} absolute for values up to 1, "
+        "relative above 1)",
+        "",
+        "## Training",
+        f"- losses: eqs. 1-5, w = {meta.get('w')} (ramped from 0 over {meta.get('ramp_steps')} "
+        f"steps), w_s = {meta.get('ws')}",
+        f"- Adam, lr {meta.get('lr')}, batch {meta.get('batch')} pairs x accum {meta.get('accum')} "
+        f"x world {meta.get('world')}",
+        f"- image passes (both Siamese branches): {meta.get('passes')} "
+        f"({meta.get('steps')} optimizer steps)",
+        f"- seed: {meta.get('seed')}; held-out fold block: {meta.get('fold')}",
+        f"- data: {bank.get('n_pairs')} consecutive pairs (seed {spec.get('seed')}): "
+        f"{bank.get('n_greenscreen')} greenscreen injections of the authors' real quadcopter "
+        "(green key + skin removal) over the laboratory video and pan/zoom paths over "
+        f"scikit-image photographs, {bank.get('n_procedural')} from the procedural renderer; "
+        "moving clutter (ground robots, passing hands, one-frame bright/dark blobs)",
+        f"- trained on {meta.get('train_pairs')} pairs; device {meta.get('device')}, "
+        f"torch {meta.get('torch')}",
+        "",
+        "## Evaluation",
+    ]
+    if eval_json:
+        lines.append(f"Pixel figures on the fold test banks, held out for runs trained with --fold "
+                     f"(h_m = {eval_json.get('h_m')}, far = more than {eval_json.get('far_px')} px "
+                     "from the target mask):")
+        lines.append("")
+        lines.append("| model | precision @h_m | recall @h_m | FP px @h_m | far FP px @h_m "
+                     "| frames with far FP | far FP px @recall 0.5 |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+        for gname, g in sorted(eval_json.get("groups", {}).items()):
+            a = g["at_h_m"]
+            r5 = (g.get("at_recall") or {}).get("0.5") or {}
+            lines.append(f"| {gname} | {a['precision']:.4f} | {a['recall']:.4f} | {a['fp_pixels']} | "
+                         f"{a['far_fp_pixels']} | {a['frames_with_far_fp']} / {g['frames']} | "
+                         f"{r5.get('far_fp_pixels', 'n/a')} |")
+        runs = eval_json.get("runs", {})
+        if runs:
+            lines.append("")
+            lines.append("Runs: " + ", ".join(f"{k} (w_s {v.get('ws')}, fold {v.get('fold')}, "
+                                             f"{v.get('passes')} passes)" for k, v in runs.items()))
+    else:
+        lines.append("No evaluation JSON was given to the export (see `python -m followerml evaluate`).")
+    lines += ["", f"Exported {datetime.date.today().isoformat()}.", ""]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    model, meta = load_final(args.checkpoint)
+    onnx_path = Path(args.onnx)
+    export_onnx(model, onnx_path, dynamic=args.dynamic)
+    shapes = [(72, 96)] + ([(48, 64), (144, 192)] if args.dynamic else [])
+    try:
+        err = parity(model, onnx_path, shapes)
+    except ParityError as e:
+        onnx_path.unlink(missing_ok=True)
+        print(f"ERROR: {e}; removed {onnx_path}", file=sys.stderr)
+        return 4
+    ev = json.loads(Path(args.eval).read_text()) if args.eval else None
+    name = args.name or onnx_path.stem
+    card = onnx_path.with_suffix(".md")
+    card.write_text(model_card(name, onnx_path, meta, err, args.dynamic, ev))
+    print(f"wrote {onnx_path} (parity {err}) and {card}")
+    return 0

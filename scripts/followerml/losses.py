@@ -1,0 +1,50 @@
+"""The paper's losses, eqs. 1-5.
+
+P = min(H, 1) (eq. 1); M = 1 on target pixels and -w on background (eq. 2);
+L_H = -mean(P * M) (eq. 3); L_S = mean((P_t - P_t+-1)^2) (eq. 4); L = L_H + w_s * L_S (eq. 5).
+Means are over every pixel of the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+W_DEFAULT = 0.01
+WS_DEFAULT = 0.1
+
+
+def clip_heatmap(h: torch.Tensor) -> torch.Tensor:
+    """Eq. 1: P = min(H, 1)."""
+    return torch.clamp(h, max=1.0)
+
+
+def weight_map(target: torch.Tensor, w: float) -> torch.Tensor:
+    """Eq. 2: M = 1 where target, -w elsewhere."""
+    t = target.to(torch.float32)
+    return t - w * (1.0 - t)
+
+
+def hinge_loss(h: torch.Tensor, target: torch.Tensor, w: float) -> torch.Tensor:
+    """Eq. 3: L_H = -mean(P * M)."""
+    return -(clip_heatmap(h) * weight_map(target, w)).mean()
+
+
+def siamese_loss(h_t: torch.Tensor, h_n: torch.Tensor) -> torch.Tensor:
+    """Eq. 4: L_S = mean((P_t - P_t+-1)^2)."""
+    return ((clip_heatmap(h_t) - clip_heatmap(h_n)) ** 2).mean()
+
+
+def total_loss(h_t: torch.Tensor, h_n: torch.Tensor, m_t: torch.Tensor, m_n: torch.Tensor,
+               w: float, ws: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. 5 over both Siamese branches: (L, L_H, L_S), L_H averaged over the two frames."""
+    lh = 0.5 * (hinge_loss(h_t, m_t, w) + hinge_loss(h_n, m_n, w))
+    ls = siamese_loss(h_t, h_n)
+    return lh + ws * ls, lh, ls
+
+
+def ramped_w(step: int, ramp_steps: int, w_final: float = W_DEFAULT) -> float:
+    """w ramps linearly from 0 to w_final over the first ramp_steps optimizer steps (the final
+    ReLU dies within ~50 steps when w starts at its final value)."""
+    if ramp_steps <= 0:
+        return w_final
+    return w_final * min(1.0, step / ramp_steps)

@@ -1,0 +1,344 @@
+"""Temporal Siamese training (eqs. 1-5 on Table I), seeded, resumable, optionally distributed.
+
+One optimizer step sees ``batch * accum`` pairs per process; both frames of every pair go
+through the same network (the two Siamese branches share weights), so one step counts
+``2 * batch * accum * world`` image passes. Training stops at ``--passes``.
+
+- w (background weight of eq. 2) ramps 0 -> 0.01 over the first ``--ramp`` steps: with the
+  final w from step 0 the last ReLU dies and the output stays all zero.
+- Dead-output detection after the ramp, at every checkpoint and before the final save: a dead
+  model raises :class:`DeadOutput` (exit status 3) and no final.pt is written.
+- Data order is a pure function of (seed, epoch, rank), and the checkpoint stores the position
+  (epoch, pair offset) plus model, optimizer and RNG state: ``--resume`` continues exactly.
+- Under ``torchrun`` (WORLD_SIZE > 1): DistributedDataParallel (gloo on CPU, nccl on CUDA), each
+  rank a disjoint shard of the bank, rank 0 alone writes checkpoints and logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import json
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from . import inject, losses, paths
+from .model import FollowerNet
+
+EXIT_DEAD = 3
+DEAD_RECALL = 0.005  # recall at P >= 0.5 below this after the ramp counts as dead
+
+
+class DeadOutput(RuntimeError):
+    """The network's output died (all zero, or no target pixel reaches 0.5)."""
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ws", type=float, default=losses.WS_DEFAULT, help="Siamese weight w_s")
+    p.add_argument("--w", type=float, default=losses.W_DEFAULT, help="final background weight w")
+    p.add_argument("--passes", type=int, required=True, help="image passes (both branches)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="run folder, e.g. out/runs/NAME")
+    p.add_argument("--fold", type=int, default=-1, help="hold out greenscreen block K (0-3)")
+    p.add_argument("--batch", type=int, default=32, help="pairs per micro-batch per process")
+    p.add_argument("--accum", type=int, default=1, help="micro-batches per optimizer step")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--ramp", type=int, default=300, help="optimizer steps to ramp w from 0")
+    p.add_argument("--bank-pairs", type=int, default=20000)
+    p.add_argument("--bank-seed", type=int, default=None, help="bank seed (default: --seed)")
+    p.add_argument("--procedural-only", action="store_true",
+                   help="bank from the procedural renderer only (no authors' data needed)")
+    p.add_argument("--checkpoint-every", type=float, default=60.0, help="seconds")
+    p.add_argument("--log-every", type=int, default=10, help="optimizer steps")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _dist_env() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return world, rank, local
+
+
+def bank_spec(args: argparse.Namespace) -> inject.BankSpec:
+    seed = args.seed if args.bank_seed is None else args.bank_seed
+    if args.procedural_only:
+        return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0)
+    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed)
+
+
+def _to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(frames).to(device=device, dtype=torch.float32).div_(255.0)
+
+
+def _val_indices(bank: inject.Bank, fold: int, seed: int, n: int = 128) -> np.ndarray:
+    has_target = bank.masks[:, 0].reshape(len(bank), -1).any(1)
+    pool = np.nonzero(has_target & (bank.block == fold))[0] if fold >= 0 else np.array([], int)
+    if len(pool) < 16:
+        pool = np.nonzero(has_target)[0]
+    if len(pool) == 0:
+        pool = np.arange(len(bank))
+    rng = np.random.default_rng([seed, 777])
+    return np.sort(rng.choice(pool, size=min(n, len(pool)), replace=False))
+
+
+@torch.no_grad()
+def check_alive(model: torch.nn.Module, frames: np.ndarray, masks: np.ndarray,
+                device: torch.device, after_ramp: bool) -> dict:
+    """Output statistics on the validation batch; raises DeadOutput when dead."""
+    was = model.training
+    model.eval()
+    x = _to_tensor(frames.reshape(-1, 1, *frames.shape[-2:]), device)
+    h = model(x)
+    model.train(was)
+    p = losses.clip_heatmap(h).cpu().numpy().reshape(-1)
+    m = masks.reshape(-1)
+    stats = {
+        "max": float(p.max()),
+        "nonzero_frac": float((p > 0).mean()),
+        "recall_05": float((p[m] >= 0.5).mean()) if m.any() else float("nan"),
+        "fp_frac_05": float((p[~m] >= 0.5).mean()),
+    }
+    if stats["max"] <= 0.0:
+        raise DeadOutput(f"dead output: heatmap is all zero on the validation batch ({stats})")
+    if after_ramp and m.any() and stats["recall_05"] < DEAD_RECALL:
+        raise DeadOutput(f"dead output: target recall at 0.5 is {stats['recall_05']:.4f} "
+                         f"after the w ramp ({stats})")
+    return stats
+
+
+def run(args: argparse.Namespace) -> int:
+    world, rank, local = _dist_env()
+    if args.device:
+        device = torch.device(args.device)
+    else:
+        device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    torch.set_num_threads(max(1, args.threads))
+    distributed = world > 1
+    if distributed:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        dist.init_process_group(backend, timeout=datetime.timedelta(minutes=60))
+    is_main = rank == 0
+    out: Path = args.out
+    if is_main:
+        paths.ensure_dir(out)
+
+    try:
+        return _train(args, device, world, rank, is_main, out)
+    finally:
+        if distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int,
+           is_main: bool, out: Path) -> int:
+    distributed = world > 1
+    spec = bank_spec(args)
+    need_gs = not args.procedural_only
+    # Rank 0 builds (or loads) the cached bank first; the others then load the cache.
+    if is_main:
+        bank = inject.load_or_build(spec, progress=not args.no_progress, need_greenscreen=need_gs)
+    if distributed:
+        dist.barrier()
+    if not is_main:
+        bank = inject.load_or_build(spec, progress=False, need_greenscreen=need_gs)
+
+    train_idx = bank.train_indices(args.fold)
+    shard = train_idx[rank::world]
+    if len(shard) < args.batch:
+        raise SystemExit(f"shard of {len(shard)} pairs is smaller than --batch {args.batch}")
+    val = _val_indices(bank, args.fold, args.seed)
+    val_frames, val_masks = bank.frames[val], bank.masks[val]
+
+    torch.manual_seed(args.seed)
+    random.seed(args.seed)
+    model = FollowerNet().to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    pairs_per_step = args.batch * args.accum * world
+    passes_per_step = 2 * pairs_per_step
+    total_steps = max(1, math.ceil(args.passes / passes_per_step))
+
+    step, epoch, pos = 0, 0, 0
+    ckpt_path = out / "checkpoint.pt"
+    if args.resume and ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ck["world"] != world:  # the shards, hence the data positions, depend on the world
+            raise SystemExit(f"checkpoint was written with world size {ck['world']}, now {world}")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, epoch, pos = ck["step"], ck["epoch"], ck["pos"][rank]
+        torch.set_rng_state(ck["torch_rng"])
+        random.setstate(ck["py_rng"])
+        if is_main:
+            print(f"resumed from {ckpt_path} at step {step}", flush=True)
+    elif args.resume and is_main:
+        print(f"--resume: no checkpoint at {ckpt_path}, starting fresh", flush=True)
+
+    net: torch.nn.Module = model
+    if distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    def order(ep: int) -> np.ndarray:
+        return shard[np.random.default_rng([args.seed, ep, rank]).permutation(len(shard))]
+
+    perm = order(epoch)
+
+    def next_batch() -> np.ndarray:
+        nonlocal epoch, pos, perm
+        if pos + args.batch > len(perm):
+            epoch, pos = epoch + 1, 0
+            perm = order(epoch)
+        idx = np.sort(perm[pos:pos + args.batch])
+        pos += args.batch
+        return idx
+
+    meta = {
+        "ws": args.ws, "w": args.w, "seed": args.seed, "fold": args.fold, "lr": args.lr,
+        "batch": args.batch, "accum": args.accum, "world": world, "ramp_steps": args.ramp,
+        "passes_target": args.passes, "bank": bank.describe(), "train_pairs": int(len(train_idx)),
+        "device": str(device), "torch": torch.__version__,
+    }
+
+    def gather_pos() -> list[int]:
+        if not distributed:
+            return [pos]
+        t = torch.tensor([pos], dtype=torch.int64, device=device)
+        allp = [torch.zeros_like(t) for _ in range(world)]
+        dist.all_gather(allp, t)
+        return [int(x.item()) for x in allp]
+
+    def save_checkpoint() -> None:
+        positions = gather_pos()
+        if not is_main:
+            return
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                    "epoch": epoch, "pos": positions, "world": world,
+                    "torch_rng": torch.get_rng_state(), "py_rng": random.getstate(),
+                    "meta": meta}, tmp)
+        tmp.replace(ckpt_path)
+
+    log_f = open(out / "log.jsonl", "a") if is_main else None
+    bar = None
+    if is_main and not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_steps * passes_per_step, initial=step * passes_per_step,
+                   unit="img", unit_scale=True, desc=out.name, mininterval=1.0)
+    t_last_ckpt = time.time()
+    t_rate, passes_rate = time.time(), 0
+    images_per_s = 0.0
+    lh_v = ls_v = float("nan")
+    stats: dict = {}
+    checked_ramp = step >= args.ramp
+    net.train()
+    try:
+        while step < total_steps:
+            w = losses.ramped_w(step, args.ramp, args.w)
+            opt.zero_grad(set_to_none=True)
+            lh_acc = ls_acc = 0.0
+            for a in range(args.accum):
+                idx = next_batch()
+                fr = _to_tensor(bank.frames[idx], device)  # [B, 2, H, W]
+                mk = torch.from_numpy(bank.masks[idx]).to(device)
+                x = fr.reshape(-1, 1, fr.shape[-2], fr.shape[-1])
+                sync = contextlib.nullcontext()
+                if distributed and a < args.accum - 1:
+                    sync = net.no_sync()
+                with sync:
+                    h = net(x).reshape(fr.shape)
+                    loss, lh, ls = losses.total_loss(h[:, 0], h[:, 1], mk[:, 0], mk[:, 1], w, args.ws)
+                    (loss / args.accum).backward()
+                lh_acc += float(lh.detach()) / args.accum
+                ls_acc += float(ls.detach()) / args.accum
+            opt.step()
+            step += 1
+            lh_v, ls_v = lh_acc, ls_acc
+            passes_rate += passes_per_step
+            if bar is not None:
+                bar.update(passes_per_step)
+            now = time.time()
+            if now - t_rate >= 2.0:
+                images_per_s = passes_rate / (now - t_rate)
+                t_rate, passes_rate = now, 0
+                if bar is not None:
+                    bar.set_postfix(img_s=f"{images_per_s:.0f}", L_H=f"{lh_v:.4f}", L_S=f"{ls_v:.4f}",
+                                    w=f"{w:.4f}")
+            if is_main and (step % args.log_every == 0 or step == total_steps):
+                if images_per_s == 0.0 and now > t_rate:  # first window not complete yet
+                    images_per_s = passes_rate / (now - t_rate)
+                log_f.write(json.dumps({"step": step, "passes": step * passes_per_step, "L_H": lh_v,
+                                        "L_S": ls_v, "w": w, "images_per_s": images_per_s,
+                                        "time": now}) + "\n")
+                log_f.flush()
+            if not checked_ramp and step >= args.ramp:
+                checked_ramp = True
+                stats = check_alive(model, val_frames, val_masks, device, after_ramp=True)
+            want_ckpt = now - t_last_ckpt >= args.checkpoint_every
+            if distributed:  # every rank must take part in the position gather
+                flag = torch.tensor([int(want_ckpt)], device=device)
+                dist.broadcast(flag, 0)
+                want_ckpt = bool(flag.item())
+            if want_ckpt:
+                stats = check_alive(model, val_frames, val_masks, device, after_ramp=step >= args.ramp)
+                if is_main:  # validation statistics let a person watch a long run
+                    log_f.write(json.dumps({"step": step, "passes": step * passes_per_step,
+                                            "val": stats}) + "\n")
+                    log_f.flush()
+                save_checkpoint()
+                t_last_ckpt = now
+        save_checkpoint()
+        stats = check_alive(model, val_frames, val_masks, device, after_ramp=step >= args.ramp)
+    except DeadOutput as e:
+        if is_main:
+            print(f"\nERROR: {e}\nNo final model was written. Lower --lr, lengthen --ramp or "
+                  "change --seed.", file=sys.stderr, flush=True)
+            if log_f:
+                log_f.write(json.dumps({"step": step, "dead": str(e)}) + "\n")
+        return EXIT_DEAD
+    finally:
+        if bar is not None:
+            bar.close()
+        if log_f:
+            log_f.close()
+
+    if is_main and stats.get("fp_frac_05", 0.0) > 0.5:
+        print(f"WARNING: more than half of the background pixels are at P >= 0.5 on the "
+              f"validation batch ({stats}); the model is not yet separating target from "
+              "background (train longer).", file=sys.stderr, flush=True)
+    if is_main:
+        meta.update({"passes": step * passes_per_step, "steps": step, "val": stats,
+                     "final_L_H": lh_v, "final_L_S": ls_v})
+        final = out / "final.pt"
+        tmp = final.with_suffix(".tmp")
+        torch.save({"state_dict": model.state_dict(), "meta": meta}, tmp)
+        tmp.replace(final)
+        (out / "final.json").write_text(json.dumps(meta, indent=2) + "\n")
+        print(f"wrote {final} ({step * passes_per_step} image passes, val {stats})", flush=True)
+    return 0
+
+
+def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
+    """A trained model and its metadata from a final.pt (or a checkpoint.pt)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    model = FollowerNet()
+    model.load_state_dict(ck["state_dict"] if "state_dict" in ck else ck["model"])
+    model.eval()
+    return model, ck.get("meta", {})
+
+

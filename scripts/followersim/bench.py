@@ -1,0 +1,180 @@
+"""``scripts/bench_sim``: every scenario with the Siamese model and the w_s = 0 baseline.
+
+    scripts/bench_sim [--out DIR] [--scenarios PATH ...] [--models NAME_OR_PATH ...]
+                      [--no-floor] [--quick] [--no-plots]
+
+For each scenario (default: every ``scripts/scenarios/*.toml``) it runs the real binary with
+each model (default ``siamese`` and ``baseline``), and also the ground-truth stand-in controller
+("floor": what the airframe dynamics and the control law alone cost, with perfect perception),
+then prints the table side by side and writes ``DIR/bench.json`` and ``DIR/bench.md`` (the
+table for the README), with each run's results and plots under ``DIR/<scenario>/<model>/``.
+``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting).
+
+This is the closed-loop version of the paper's claim that the temporal Siamese loss removes
+clutter detections; the paper's figures (30 cm track, 18 cm localisation) and the project's
+goal (15 cm, 9 cm) are printed with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from . import binary as binmod
+from . import scenario as scmod
+from .__main__ import write_outputs
+from .metrics import GOAL, PAPER
+from .runner import SimError, run
+
+SCEN_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+
+COLUMNS = [  # key, header, scale, format
+    ("track_error_mean_m", "track mean cm", 100, "{:.1f}"),
+    ("track_error_p95_m", "track p95 cm", 100, "{:.1f}"),
+    ("localization_error_mean_m", "loc mean cm", 100, "{:.1f}"),
+    ("detection_rate", "det %", 100, "{:.0f}"),
+    ("false_lock_frac", "false lock %", 100, "{:.1f}"),
+    ("max_cmd_mps", "max cmd m/s", 1, "{:.3f}"),
+    ("chatter_mps", "chatter mm/s", 1000, "{:.1f}"),
+    ("reacquire_mean_s", "reacq s", 1, "{:.2f}"),
+]
+
+
+# Figures that need the binary's estimate: the ground-truth controller has none.
+PERCEPTION = ("localization_error_mean_m", "detection_rate", "false_lock_frac", "reacquire_mean_s")
+
+
+def _fmt(v: Any, scale: float, fmt: str) -> str:
+    if v is None:
+        return "-"
+    return fmt.format(v * scale)
+
+
+def scenario_files(paths: list[str]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths or [str(SCEN_DIR)]:
+        q = Path(p)
+        out += sorted(q.glob("*.toml")) if q.is_dir() else [q]
+    return out
+
+
+def table(rows: list[dict[str, Any]], models: list[str], floor: bool) -> str:
+    """Markdown table: one line per scenario, each figure as model1 / model2 (/ floor)."""
+    labels = models + (["floor"] if floor else [])
+
+    def col_labels(key: str) -> list[str]:
+        return models if key in PERCEPTION else labels
+
+    head = ["scenario", "range m"] + [f"{h} ({' / '.join(col_labels(k))})" for k, h, _, _ in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by = {}
+    for r in rows:
+        by.setdefault(r["scenario"], {})[r["model"]] = r
+    for name, runs in by.items():
+        any_run = next(iter(runs.values()))
+        rng = any_run.get("range_m") or [None, None]
+        cells = [name, "-" if rng[0] is None else f"{rng[0]:.1f}-{rng[1]:.1f}"]
+        for key, _, scale, fmt in COLUMNS:
+            vals = []
+            for lab in col_labels(key):
+                r = runs.get(lab)
+                if r is None or "error" in r:
+                    vals.append("err" if r is not None else "-")
+                else:
+                    vals.append(_fmt(r.get(key), scale, fmt))
+            cells.append(" / ".join(vals))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/bench_sim", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(binmod.REPO / "out" / "bench_sim"))
+    ap.add_argument("--scenarios", nargs="*", default=[], help="scenario files or folders (default: all)")
+    ap.add_argument("--models", nargs="*", default=["siamese", "baseline"])
+    ap.add_argument("--no-floor", action="store_true", help="skip the ground-truth controller runs")
+    ap.add_argument("--quick", action="store_true", help="cap each scenario at 20 s (smoke run)")
+    ap.add_argument("--no-plots", action="store_true")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    exe = binmod.find_binary()
+    if exe is None:
+        print("bench_sim: no follower binary (run scripts/setup.sh first)", file=sys.stderr)
+        return 2
+    models = []
+    for m in a.models:
+        p = binmod.resolve_model(m)
+        if not p.is_file():
+            print(f"bench_sim: model {m} ({p}) not found", file=sys.stderr)
+            return 2
+        models.append((m if m in binmod.MODELS else p.stem, p))
+    files = scenario_files(a.scenarios)
+    rows: list[dict[str, Any]] = []
+    t0 = time.monotonic()
+    for f in files:
+        try:
+            sc = scmod.load(f)
+        except scmod.ScenarioError as e:
+            print(f"bench_sim: {e}", file=sys.stderr)
+            return 2
+        if a.quick and sc.duration_s > 20:
+            sc = dataclasses.replace(sc, duration_s=20.0)
+        runs = [(label, "binary", path) for label, path in models]
+        if not a.no_floor:
+            runs.append(("floor", "oracle", None))
+        for label, ctl, path in runs:
+            d = out / sc.name / label
+            try:
+                res = run(sc, d, model=path, controller=ctl, progress=sys.stderr.isatty())
+                doc = write_outputs(res, d, plots=not a.no_plots)
+            except SimError as e:
+                print(f"bench_sim: {sc.name} / {label}: {e}", file=sys.stderr)
+                rows.append({"scenario": sc.name, "model": label, "error": str(e)})
+                continue
+            row = {"scenario": sc.name, "model": label, **{k: doc.get(k) for k, *_ in COLUMNS},
+                   "range_m": doc.get("range_m"), "cmd_limit_ok": doc.get("cmd_limit_ok"),
+                   "airframe": doc["info"].get("airframe"), "background": doc["info"].get("background"),
+                   "missed_frames": doc.get("missed_frames"), "reacquire_failures": doc.get("reacquire_failures"),
+                   "wall_s": doc["info"].get("wall_s")}
+            rows.append(row)
+            print(f"{sc.name:20s} {label:9s} track {_fmt(row['track_error_mean_m'], 100, '{:5.1f}')} cm  "
+                  f"loc {_fmt(row['localization_error_mean_m'], 100, '{:5.1f}')} cm  "
+                  f"det {_fmt(row['detection_rate'], 100, '{:3.0f}')}%  "
+                  f"false-lock {_fmt(row['false_lock_frac'], 100, '{:4.1f}')}%  "
+                  f"max cmd {row['max_cmd_mps']:.3f}  ({row['wall_s']:.0f} s)", flush=True)
+    labels = [m for m, _ in models]
+    md = table(rows, labels, not a.no_floor)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=binmod.REPO, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        commit = ""
+    meta = {"binary": str(exe), "models": {m: str(p) for m, p in models}, "commit": commit,
+            "host": platform.node(), "quick": a.quick, "wall_s": round(time.monotonic() - t0, 1),
+            "paper": PAPER, "goal": GOAL}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    note = (f"Each cell: {' / '.join(labels + ([] if a.no_floor else ['floor']))}; floor = ground-truth "
+            "controller (perfect perception: what the airframe and the control law alone cost). "
+            f"Paper: track {PAPER['track_error_mean_m'] * 100:.0f} cm, localisation "
+            f"{PAPER['localization_error_mean_m'] * 100:.0f} cm; goal: {GOAL['track_error_mean_m'] * 100:.0f} cm, "
+            f"{GOAL['localization_error_mean_m'] * 100:.0f} cm.")
+    (out / "bench.md").write_text(md + "\n\n" + note + "\n")
+    print()
+    print(md)
+    print()
+    print(note)
+    print(f"wrote {out / 'bench.json'} and {out / 'bench.md'}")
+    bad = [r for r in rows if "error" in r or r.get("cmd_limit_ok") is False]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

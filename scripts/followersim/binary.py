@@ -1,0 +1,236 @@
+"""Finding, configuring and launching the real ``follower fly`` binary, unchanged.
+
+- The binary: ``$FOLLOWER_BIN``, else ``target/release/follower``, else ``target/debug/follower``
+  (release preferred). The simulator never builds it: ``scripts/setup.sh`` (the README's setup)
+  does.
+- The models: ``models/follower_siamese_96x72.onnx`` (w_s = 0.1) and
+  ``models/follower_baseline_96x72.onnx`` (w_s = 0); ``--model`` takes any path.
+- The configuration: the project's ``config/follower.toml`` (when present) with the scenario's
+  settings layered on top — camera field of view and mount, formation offset, model, the link
+  address and the recorder folder — written to ``OUT/follower.toml`` with absolute paths, so
+  what the binary ran with is kept next to the results.
+- The process: ``follower fly --config OUT/follower.toml --source y4m:- --link
+  udpout:127.0.0.1:PORT``; Y4M frames go to its stdin, its log to ``OUT/follower.log``, and its
+  per-frame telemetry (the replay schema: ``detected``, ``leader_body_m``, ``track``, ...)
+  comes from the flight recorder folder ``OUT/recorder/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import tomllib
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from followerml import paths as fml_paths
+
+from .scenario import Scenario
+
+REPO = fml_paths.REPO_ROOT
+MODELS = {
+    "siamese": REPO / "models" / "follower_siamese_96x72.onnx",
+    "baseline": REPO / "models" / "follower_baseline_96x72.onnx",
+}
+
+
+def find_binary() -> Path | None:
+    env = os.environ.get("FOLLOWER_BIN")
+    if env:
+        p = Path(env)
+        return p if p.is_file() and os.access(p, os.X_OK) else None
+    for sub in ("release", "debug"):
+        p = REPO / "target" / sub / "follower"
+        if p.is_file() and os.access(p, os.X_OK):
+            return p
+    return None
+
+
+def resolve_model(model: str | None) -> Path:
+    """A model path from ``--model``: a path, or the names ``siamese`` / ``baseline``."""
+    if model is None:
+        return MODELS["siamese"]
+    if model in MODELS:
+        return MODELS[model]
+    return Path(model).resolve()
+
+
+# -- a tiny TOML writer (tomllib reads; the standard library has no writer) -------------------
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot write non-finite {v} to TOML")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    lines: list[str] = []
+    scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    for k, v in scalars.items():
+        lines.append(f"{k} = {_toml_value(v)}")
+
+    def table(prefix: str, d: dict[str, Any]) -> None:
+        sc = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if sc or not d:
+            lines.append("")
+            lines.append(f"[{prefix}]")
+            for k, v in sc.items():
+                lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}", v)
+
+    for k, v in data.items():
+        if isinstance(v, dict):
+            table(k, v)
+    return "\n".join(lines) + "\n"
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _absolutise(cfg: dict[str, Any], base_dir: Path) -> None:
+    """Relative paths in the project config resolve against its folder's parent (the repo)."""
+    for sec, key in (("inference", "model"), ("inference", "onnxruntime_library"),
+                     ("link", "signing_key_file"), ("recorder", "dir")):
+        v = cfg.get(sec, {}).get(key)
+        if isinstance(v, str) and v and not Path(v).is_absolute():
+            cfg[sec][key] = str((base_dir / v).resolve())
+
+
+def write_config(sc: Scenario, out_dir: Path, model: Path, link: str,
+                 base_config: Path | None = None, extra: dict[str, Any] | None = None) -> Path:
+    """The binary's config for this run: the project config plus the scenario's settings."""
+    base_config = base_config or (REPO / "config" / "follower.toml")
+    cfg: dict[str, Any] = {}
+    if base_config.is_file():
+        with open(base_config, "rb") as fh:
+            cfg = tomllib.load(fh)
+        _absolutise(cfg, base_config.resolve().parent.parent)
+    over: dict[str, Any] = {
+        "camera": {"hfov_deg": sc.camera.hfov_deg, "vfov_deg": sc.camera.vfov_deg,
+                   "mount_roll_deg": 0.0, "mount_pitch_deg": sc.camera.mount_pitch_deg,
+                   "mount_yaw_deg": 0.0, "offset_body_m": [0.0, 0.0, 0.0]},
+        "inference": {"model": str(model), "input_width": sc.camera.width,
+                      "input_height": sc.camera.height},
+        "control": {"formation_offset_m": list(sc.formation.offset_m)},
+    }
+    if "link" in cfg or _binary_knows("link"):
+        over["link"] = {"address": link}
+    if "recorder" in cfg or _binary_knows("recorder"):
+        over["recorder"] = {"dir": str((out_dir / "recorder").resolve())}
+    cfg = _merge(cfg, over)
+    if extra:
+        cfg = _merge(cfg, extra)
+    p = out_dir / "follower.toml"
+    p.write_text("# Written by the simulator for one run (scripts/followersim/binary.py).\n" + dump_toml(cfg))
+    return p
+
+
+def _binary_knows(section: str) -> bool:
+    """Whether the binary's config has this section (read from the sources, not guessed)."""
+    cfg_rs = REPO / "src" / "config.rs"
+    try:
+        text = cfg_rs.read_text()
+    except OSError:
+        return False
+    return f"pub {section}:" in text
+
+
+class FlyProcess:
+    """``follower fly`` with Y4M on stdin and MAVLink over UDP to the emulated autopilot."""
+
+    def __init__(self, binary: Path, config: Path, link: str, out_dir: Path,
+                 extra_args: list[str] | None = None) -> None:
+        self.log_path = out_dir / "follower.log"
+        self.log = open(self.log_path, "wb")
+        self.args = [str(binary), "fly", "--config", str(config), "--source", "y4m:-", "--link", link]
+        self.args += extra_args or []
+        env = dict(os.environ)
+        env.setdefault("RUST_LOG", "info")
+        env["NO_COLOR"] = "1"
+        self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=self.log,
+                                     stderr=subprocess.STDOUT, cwd=str(out_dir), env=env)
+        assert self.proc.stdin is not None
+        self.stdin: BinaryIO = self.proc.stdin
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close_input(self) -> None:
+        try:
+            self.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self) -> int:
+        self.close_input()
+        rc = self.wait(10.0)
+        if rc is None:
+            self.proc.terminate()
+            rc = self.wait(5.0)
+        if rc is None:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self.log.close()
+        return int(rc)
+
+    def log_tail(self, n: int = 30) -> str:
+        try:
+            self.log.flush()
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+
+def find_telemetry(out_dir: Path) -> Path | None:
+    """The per-frame telemetry the binary wrote (flight recorder folder or --telemetry file)."""
+    direct = out_dir / "telemetry.jsonl"
+    if direct.is_file():
+        return direct
+    rec = out_dir / "recorder"
+    if rec.is_dir():
+        found = sorted(rec.rglob("telemetry*.jsonl"), key=lambda p: p.stat().st_mtime)
+        if found:
+            return found[-1]
+    return None
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    out = []
+    with open(path) as fh:
+        for line in fh:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a torn last line after a crash: keep what is whole
+    return out

@@ -1,0 +1,111 @@
+"""Pair augmentation: one transform for both frames, an unbiased t-1/t+1 coin, fold filtering."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from followerml import clutter, inject, keying
+
+
+def test_coin_is_unbiased() -> None:
+    rng = np.random.default_rng(2024)
+    draws = np.array([inject.coin(rng) for _ in range(40_000)])
+    assert set(np.unique(draws)) == {-1, 1}
+    # sd of the mean of 40k fair draws is 0.0025: 0.01 is four sd.
+    assert abs((draws == 1).mean() - 0.5) < 0.01
+
+
+def test_bank_offsets_are_balanced() -> None:
+    bank = inject.build_bank(inject.BankSpec(n_pairs=400, seed=5, frac_procedural=1.0),
+                             progress=False, need_greenscreen=False)
+    assert set(np.unique(bank.offset)) <= {-1, 1}
+    assert 0.40 < (bank.offset == 1).mean() < 0.60  # 5 sd of 400 fair draws = 0.125
+    assert (bank.gs_index == -1).all() and (bank.block == -1).all()
+
+
+def _static_maker() -> inject.PairMaker:
+    """A maker whose greenscreen 'video' is one frame repeated and whose scene is static."""
+    spec = inject.BankSpec(n_pairs=10, seed=1, frac_procedural=0.0, noise_sigma=0.0, frac_empty=0.0)
+    mk = inject.PairMaker(spec, need_greenscreen=False)
+    gray = np.full((240, 320), 120, np.uint8)
+    mask = np.zeros((240, 320), bool)
+    mask[100:140, 120:200] = True
+    gray[mask] = 30
+    gray[110:120, 130:150] = 250  # asymmetric detail, so a flip or rotation would show
+    n = 12
+    mk.keyed = keying.KeyedVideo(gray=np.repeat(gray[None], n, 0), mask=np.repeat(mask[None], n, 0))
+    mk.blocks = np.zeros(n, int)
+    mk.full = np.arange(1, n - 1)
+    mk.empty = np.array([], int)
+    bg = np.random.default_rng(0).random((240, 320)).astype(np.float32)
+    mk._scene = lambda rng, d: [bg.copy(), bg.copy()]  # type: ignore[method-assign]
+    return mk
+
+
+def test_same_transform_on_both_frames() -> None:
+    mk = _static_maker()
+    for i in range(10):
+        rng = np.random.default_rng([1, i])
+        rng.random()  # the procedural/greenscreen draw of make()
+        frames, masks, t, d = mk.greenscreen_pair(rng)
+        assert d in (-1, 1) and 1 <= t <= 10
+        # Identical source frames + identical background: the outputs must be identical.
+        assert np.array_equal(frames[0], frames[1])
+        assert np.array_equal(masks[0], masks[1])
+    f, m, t, d = mk.make(3)
+    assert np.array_equal(f[0], f[1]) and np.array_equal(m[0], m[1])
+    assert m[0].any()
+
+
+def test_different_samples_get_different_transforms() -> None:
+    mk = _static_maker()
+    a = mk.make(0)[1][0]
+    b = mk.make(1)[1][0]
+    assert not np.array_equal(a, b)
+
+
+def test_samples_are_reproducible() -> None:
+    spec = inject.BankSpec(n_pairs=4, seed=9, frac_procedural=1.0)
+    a = inject.PairMaker(spec, need_greenscreen=False).make(2)
+    b = inject.PairMaker(spec, need_greenscreen=False).make(2)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_short_lived_blob_exists_in_one_frame_only() -> None:
+    blob = clutter.Blob(50, 50, 10, 8, 0.0, 1.0, only_k=-1)
+    img0 = np.zeros((240, 320), np.float32)
+    img1 = img0.copy()
+    blob.draw(img0, 0)
+    blob.draw(img1, -1)
+    assert img0.max() == 0 and img1.max() > 0.9
+
+
+def test_fold_filter() -> None:
+    blk = np.array([-1, 0, 1, 2, 3, 0, -1], np.int8)
+    n = len(blk)
+    bank = inject.Bank(np.zeros((n, 2, 72, 96), np.uint8), np.zeros((n, 2, 72, 96), bool),
+                       np.array([-1, 5, 300, 500, 700, 6, -1], np.int32), np.ones(n, np.int8), blk)
+    assert bank.train_indices(0).tolist() == [0, 2, 3, 4, 6]
+    assert bank.train_indices(3).tolist() == [0, 1, 2, 3, 5, 6]
+    assert bank.train_indices(-1).tolist() == list(range(n))
+
+
+def test_block_bounds_balance_nonempty_frames() -> None:
+    area = np.zeros(100, int)
+    area[40:80] = 5  # only frames 40..79 show the quadcopter
+    b = inject.block_bounds(area)
+    assert b.tolist() == [0, 50, 60, 70, 100]
+    blocks = inject.frame_blocks(area)
+    assert np.bincount(blocks[area > 0]).tolist() == [10, 10, 10, 10]
+
+
+@pytest.mark.skipif(not __import__("followerml.paths", fromlist=["x"]).have_data(
+    "defaultGreenscreenVideo.avi", "defaultBackgroundVideo.avi"), reason="authors' data missing")
+def test_real_injection_masks_follow_the_quadcopter() -> None:
+    spec = inject.BankSpec(n_pairs=30, seed=11, frac_procedural=0.0, frac_empty=0.0, block=2)
+    bank = inject.build_bank(spec, progress=False)
+    assert (bank.block == 2).all()
+    frac = bank.masks.reshape(len(bank), -1).mean(1)
+    assert (frac > 0).mean() > 0.8  # some quads leave the frame after a shift
+    assert frac.max() < 0.5

@@ -1,0 +1,37 @@
+"""The network is Table I of the paper, with a 72x96 output for a 72x96 input."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from followerml.model import TABLE_I, FollowerNet, layer_list
+
+
+def test_output_shape_72x96() -> None:
+    net = FollowerNet()
+    y = net(torch.rand(3, 1, 72, 96))
+    assert y.shape == (3, 1, 72, 96)
+    assert (y >= 0).all()  # final ReLU
+
+
+@pytest.mark.parametrize("hw", [(48, 64), (144, 192), (8, 8)])
+def test_multiples_of_8_keep_their_size(hw: tuple[int, int]) -> None:
+    assert FollowerNet()(torch.rand(1, 1, *hw)).shape == (1, 1, *hw)
+
+
+def test_layer_list_is_table_i() -> None:
+    assert layer_list(FollowerNet()) == list(TABLE_I)
+    assert TABLE_I[0] == ("conv", 1, 32, 5, 1)
+    assert TABLE_I[-1] == ("deconv", 64, 1, 5, 4)
+
+
+def test_parameter_count() -> None:
+    # conv1 1*32*25+32, conv2 32*64*25+64, deconv1 64*32*9+32, deconv2 64*1*25+1
+    expected = 832 + 51264 + 18464 + 1601
+    assert sum(p.numel() for p in FollowerNet().parameters()) == expected
+
+
+def test_skip_connection_uses_layer1() -> None:
+    net = FollowerNet()
+    assert net.deconv2.in_channels == net.deconv1.out_channels + net.conv1.out_channels

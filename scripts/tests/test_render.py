@@ -1,0 +1,97 @@
+"""The procedural renderer: its mask against the projected geometry, and silhouette_fill."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from followerml import render
+from followerml.camera import Camera
+
+POSES = [
+    render.Pose((0.0, 0.0, 2.0)),
+    render.Pose((0.3, -0.1, 2.5), roll=0.3, pitch=-0.2, yaw=0.8),
+    render.Pose((-0.2, 0.15, 1.5), roll=-0.2, pitch=0.5, yaw=2.5),
+]
+
+
+def test_airframe_is_50_by_50_by_15_cm() -> None:
+    af = render.Airframe()
+    v = np.concatenate([p.verts for p in render.build_parts(af)])
+    ext = v.max(0) - v.min(0)
+    # Prism polygons inscribe the prop circles, so the x/y extent is at most 0.50 m.
+    assert ext[0] == pytest.approx(0.50, abs=0.005) and ext[1] == pytest.approx(0.50, abs=0.005)
+    assert ext[2] == pytest.approx(0.15, abs=1e-9)
+    assert np.allclose((v.max(0) + v.min(0)) / 2, 0, atol=0.005)  # origin = bbox centre
+
+
+@pytest.mark.parametrize("pose", POSES)
+def test_mask_bbox_matches_projected_vertices(pose: render.Pose) -> None:
+    cam = Camera(320, 240)
+    r = render.render(pose, cam, supersample=8)
+    uv = render.projected_vertices(pose, cam)
+    ys, xs = np.nonzero(r.mask > 0.5)
+    # Pixel i covers [i, i+1): the mask's extent equals the projected extent within a pixel.
+    assert xs.min() == pytest.approx(uv[:, 0].min(), abs=1.0)
+    assert xs.max() + 1 == pytest.approx(uv[:, 0].max(), abs=1.0)
+    assert ys.min() == pytest.approx(uv[:, 1].min(), abs=1.0)
+    assert ys.max() + 1 == pytest.approx(uv[:, 1].max(), abs=1.0)
+
+
+def test_single_part_coverage_equals_polygon_area() -> None:
+    cam = Camera(320, 240)
+    pose = render.Pose((0.05, 0.02, 1.0), roll=0.2, pitch=0.3, yaw=0.5)
+    part = render.Part(render._box((0, 0, 0), (0.2, 0.1, 0.05)), gray=1.0)
+    r = render.render(pose, cam, supersample=8, parts=[part])
+    hull = cv2.convexHull(cam.project(render.to_camera(part.verts, pose)).astype(np.float32))
+    area = cv2.contourArea(hull)
+    assert r.mask.sum() == pytest.approx(area, rel=0.01)
+    # Centroid of the coverage equals the polygon centroid.
+    mom = cv2.moments(hull)
+    ys, xs = np.mgrid[0:240, 0:320]
+    cx = ((xs + 0.5) * r.mask).sum() / r.mask.sum()
+    cy = ((ys + 0.5) * r.mask).sum() / r.mask.sum()
+    assert cx == pytest.approx(mom["m10"] / mom["m00"], abs=0.05)
+    assert cy == pytest.approx(mom["m01"] / mom["m00"], abs=0.05)
+
+
+def test_level_pose_from_behind_is_centred_and_symmetric() -> None:
+    cam = Camera(96, 72)
+    r = render.render(render.Pose((0.0, 0.0, 2.0)), cam, supersample=8)
+    ys, xs = np.nonzero(r.mask > 0.5)
+    assert (xs.min() + xs.max() + 1) / 2 == pytest.approx(48, abs=0.6)
+    # Left-right symmetric, up to the rasteriser's 1/16-pixel vertex rounding at the edges.
+    assert np.abs(r.mask - r.mask[:, ::-1]).max() < 0.2
+    assert abs(r.mask[:, :48].sum() - r.mask[:, 48:].sum()) < 0.01 * r.mask.sum()
+    # Width of the silhouette: about 0.50 m at 2 m (props nearer/farther change it slightly).
+    assert xs.max() + 1 - xs.min() == pytest.approx(cam.fx * 0.5 / 2.0, rel=0.1)
+
+
+def test_silhouette_fill_is_plausible() -> None:
+    fill = render.silhouette_fill()
+    assert 0.25 < fill < 0.6
+
+
+def test_range_from_area_recovers_distance() -> None:
+    from followerml.camera import range_from_area
+
+    cam = Camera(96, 72)
+    fill = render.silhouette_fill()
+    # The contract's area formula holds from about 2 m; nearer, the 0.5 m depth of the airframe
+    # makes perspective enlarge the near props (at 1 m the estimate is ~10 % short).
+    for z in (2.0, 3.0, 4.0):
+        r = render.render(render.Pose((0.0, 0.0, z)), cam, supersample=8)
+        est = range_from_area(float(r.mask.sum()) / (96 * 72), cam, fill)
+        assert est == pytest.approx(z, rel=0.05)
+
+
+def test_transparent_props_leave_the_mask() -> None:
+    cam = Camera(96, 72)
+    pose = render.Pose((0.0, 0.0, 1.5), pitch=-math.radians(60))
+    solid = render.render(pose, cam, render.Airframe(prop_opacity=1.0))
+    faint = render.render(pose, cam, render.Airframe(prop_opacity=0.1))
+    assert faint.mask.sum() < 0.8 * solid.mask.sum()
+    assert solid.alpha.max() == pytest.approx(1.0)

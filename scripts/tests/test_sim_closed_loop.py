@@ -1,0 +1,82 @@
+"""Closed-loop CI test (issue 5): the real ``follower fly`` binary and the shipped Siamese model
+fly the short CI scenario (``scripts/scenarios/ci_short.toml``, 25 simulated seconds) in the
+simulator, and the run fails CI if
+
+- the mean track error exceeds 0.30 m, or the mean localisation error 0.18 m (the paper's
+  figures), or
+- any velocity command the autopilot received exceeded 0.2 m/s.
+
+It also checks the lockstep itself: every frame got its setpoint stamped with the frame time,
+and the same run twice gives the same numbers.
+
+It skips, printing the reason (as a warning, which pytest's summary shows), when neither
+target/release/follower nor target/debug/follower exists (``scripts/test.sh`` runs ``cargo test``
+first, which builds the debug binary; release is preferred when present) or when the shipped
+model is missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import pytest
+
+from followersim import binary as binmod
+from followersim import metrics
+from followersim import scenario as scmod
+from followersim.__main__ import summary_line, write_outputs
+from followersim.runner import run
+
+SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "ci_short.toml"
+
+
+def _need_binary_and_model() -> tuple[Path, Path]:
+    exe = binmod.find_binary()
+    model = binmod.MODELS["siamese"]
+    reason = None
+    if exe is None:
+        reason = ("closed-loop simulator test skipped: no target/release/follower or target/debug/follower "
+                  "(run cargo build, or scripts/setup.sh)")
+    elif not model.is_file():
+        reason = f"closed-loop simulator test skipped: shipped model {model} is missing"
+    if reason:
+        warnings.warn(reason)
+        print(reason)
+        pytest.skip(reason)
+    return exe, model  # type: ignore[return-value]
+
+
+def test_ci_scenario_meets_the_papers_figures(tmp_path: Path) -> None:
+    exe, model = _need_binary_and_model()
+    sc = scmod.load(SCEN)
+    assert 20.0 <= sc.duration_s <= 30.0
+    res = run(sc, tmp_path, model=model, controller="binary", progress=False)
+    doc = write_outputs(res, tmp_path, plots=False)
+    print(f"{exe.name} ({exe.parent.name}), {model.name}: {summary_line(doc)}")
+    assert res.info["exit_code"] == 0, (tmp_path / "follower.log").read_text()[-3000:]
+    assert not res.info["companion_bad_heartbeat"]
+    # Lockstep: one setpoint stamped with each frame's time, and all of them obeyed PX4's rules.
+    assert res.missed_frames == 0, f"{res.missed_frames} frames got no frame-stamped setpoint"
+    assert doc["refused_setpoints"] == 0, res.info["refused_setpoints"]
+    assert doc["offboard_frac"] == 1.0 and doc["offboard_losses"] == 0
+    assert res.info["telemetry_frames"] >= sc.n_frames - 1, "the binary's telemetry is missing frames"
+    # The paper's figures and the speed limit.
+    assert doc["max_cmd_mps"] <= metrics.CMD_LIMIT_MPS + 1e-6 and doc["cmd_limit_ok"]
+    assert doc["track_error_mean_m"] is not None and doc["track_error_mean_m"] <= 0.30
+    assert doc["localization_error_mean_m"] is not None and doc["localization_error_mean_m"] <= 0.18
+    assert doc["detection_rate"] is not None and doc["detection_rate"] > 0.5
+
+
+def test_lockstep_run_is_repeatable(tmp_path: Path) -> None:
+    _, model = _need_binary_and_model()
+    sc = dataclasses.replace(scmod.load(SCEN), duration_s=6.0)
+    docs, recs = [], []
+    for name in ("a", "b"):
+        res = run(sc, tmp_path / name, model=model, controller="binary", progress=False)
+        docs.append(metrics.compute(res))
+        recs.append([(r.k, r.mode, r.follower_world, r.cmd_body) for r in res.records])
+    assert recs[0] == recs[1], "two runs of the same scenario differ: lockstep is broken"
+    for k in ("track_error_mean_m", "localization_error_mean_m", "detection_rate", "max_cmd_mps"):
+        assert docs[0][k] == docs[1][k], k

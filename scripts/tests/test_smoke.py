@@ -1,0 +1,109 @@
+"""End to end: a few optimizer steps on a tiny bank, export to ONNX, onnxruntime parity;
+exact resume; dead-output detection."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from followerml import cli, export, train
+from followerml.model import FollowerNet
+
+# The w ramp is longer than these runs, so only the all-zero check of the dead-output detector
+# applies (a 6-step model has not learnt the target yet; the recall check would rightly fire).
+TINY = ["--bank-pairs", "48", "--procedural-only", "--batch", "8", "--threads", "1",
+        "--ramp", "50", "--no-progress", "--seed", "7"]
+
+
+def test_train_export_parity(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    # 96 passes / (2 * 8 pairs) = 6 optimizer steps
+    assert cli.main(["train", "--ws", "0.1", "--passes", "96", "--out", str(run), *TINY]) == 0
+    final = run / "final.pt"
+    assert final.is_file() and (run / "checkpoint.pt").is_file()
+    meta = torch.load(final, weights_only=False)["meta"]
+    assert meta["passes"] == 96 and meta["steps"] == 6 and meta["ws"] == 0.1
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["step"] == 6 and {"L_H", "L_S", "w", "images_per_s"} <= set(log[-1])
+
+    onnx_path = tmp_path / "m.onnx"
+    assert cli.main(["export", str(final), str(onnx_path)]) == 0
+    assert not (tmp_path / "m.onnx.data").exists()
+    m = onnx.load(str(onnx_path))
+    assert m.opset_import[0].version == export.OPSET
+    assert [i.name for i in m.graph.input] == ["frame"]
+    assert [o.name for o in m.graph.output] == ["heatmap"]
+    dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == [1, 1, 72, 96]
+    card = (tmp_path / "m.md").read_text()
+    assert export.sha256(onnx_path) in card and "0.85" in card
+
+    # Independent parity check with onnxruntime.
+    import onnxruntime as ort
+
+    model, _ = train.load_final(final)
+    x = np.random.default_rng(1).random((1, 1, 72, 96), dtype=np.float32)
+    got = ort.InferenceSession(str(onnx_path)).run(["heatmap"], {"frame": x})[0]
+    with torch.no_grad():
+        ref = model(torch.from_numpy(x)).numpy()
+    assert np.abs(np.minimum(got, 1) - np.minimum(ref, 1)).max() <= 1e-5
+
+
+def test_dynamic_export(tmp_path: Path) -> None:
+    model = FollowerNet().eval()
+    p = tmp_path / "d.onnx"
+    export.export_onnx(model, p, dynamic=True)
+    err = export.parity(model, p, [(72, 96), (144, 192), (48, 64)])
+    assert err["max_abs_P"] <= 1e-5
+
+
+def test_parity_detects_a_wrong_model(tmp_path: Path) -> None:
+    a, b = FollowerNet().eval(), FollowerNet().eval()
+    with torch.no_grad():
+        b.deconv2.bias += 0.5  # guarantees a visible output difference
+    p = tmp_path / "a.onnx"
+    export.export_onnx(a, p)
+    with pytest.raises(export.ParityError):
+        export.parity(b, p, [(72, 96)])
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert cli.main(["train", "--passes", "128", "--out", str(a), *TINY]) == 0
+    assert cli.main(["train", "--passes", "64", "--out", str(b), *TINY]) == 0
+    assert cli.main(["train", "--passes", "128", "--out", str(b), "--resume", *TINY]) == 0
+    sa = torch.load(a / "final.pt", weights_only=False)["state_dict"]
+    sb = torch.load(b / "final.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_dead_output_aborts_without_final(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    orig = FollowerNet.__init__
+
+    def dead_init(self: FollowerNet) -> None:
+        orig(self)
+        with torch.no_grad():
+            self.deconv2.bias.fill_(-1e3)  # final ReLU never fires: no gradient can revive it
+
+    monkeypatch.setattr(FollowerNet, "__init__", dead_init)
+    run = tmp_path / "dead"
+    rc = cli.main(["train", "--passes", "96", "--out", str(run), *TINY])
+    assert rc == train.EXIT_DEAD
+    assert not (run / "final.pt").exists()
+    assert "dead" in (run / "log.jsonl").read_text().splitlines()[-1]
+
+
+def test_check_alive_accepts_a_live_output() -> None:
+    net = FollowerNet()
+    with torch.no_grad():
+        net.deconv2.bias.fill_(1.0)
+    frames = np.full((2, 2, 72, 96), 100, np.uint8)
+    masks = np.zeros((2, 2, 72, 96), bool)
+    masks[..., 30:40, 40:50] = True
+    stats = train.check_alive(net, frames, masks, torch.device("cpu"), after_ramp=True)
+    assert stats["recall_05"] == 1.0

@@ -1,0 +1,619 @@
+//! Configuration: `config/follower.toml`, parsed in two layers.
+//!
+//! 1. A raw layer ([`RawConfig`] and one `Raw*` struct per TOML section) mirrors the file with
+//!    serde. Every struct has `#[serde(deny_unknown_fields)]`, so a misspelt key is an error
+//!    rather than a silently ignored setting, and `#[serde(default)]`, so a section or key left
+//!    out takes its documented default.
+//! 2. [`RawConfig::validate`] turns it once into typed values ([`Config`]), checking every
+//!    number (finite, positive where a size, limits not inverted). Errors name the key
+//!    (`camera.hfov_deg`). Nothing downstream looks a setting up by string.
+//!
+//! Relative paths in the file (`inference.model`, `inference.onnxruntime_library`) resolve
+//! against the parent of the folder holding the config file: for `config/follower.toml` that is
+//! the repository root, so the same file works from any current directory.
+//!
+//! Other sections (the live edges: `[source]`, `[link]`, `[failsafe]`, `[recorder]`) are added
+//! to [`RawConfig`] and [`Config`] at the places marked below; each owns its raw struct and its
+//! `validate()` in its own module.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use serde::Deserialize;
+
+/// A configuration error; the message names the offending key where there is one.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config file {path} is not valid: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config key `{key}`: {message}")]
+    Invalid { key: String, message: String },
+}
+
+impl ConfigError {
+    /// An invalid value for `key`.
+    pub fn invalid(key: impl Into<String>, message: impl fmt::Display) -> Self {
+        ConfigError::Invalid { key: key.into(), message: message.to_string() }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Validation helpers, shared with the other sections' modules.
+// ---------------------------------------------------------------------------------------------
+
+/// `v` must be finite.
+pub fn finite(key: &str, v: f64) -> Result<f64, ConfigError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(ConfigError::invalid(key, format!("must be a finite number, got {v}")))
+    }
+}
+
+/// `v` must be finite and > 0.
+pub fn positive(key: &str, v: f64) -> Result<f64, ConfigError> {
+    let v = finite(key, v)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(ConfigError::invalid(key, format!("must be > 0, got {v}")))
+    }
+}
+
+/// `v` must be finite and >= 0.
+pub fn non_negative(key: &str, v: f64) -> Result<f64, ConfigError> {
+    let v = finite(key, v)?;
+    if v >= 0.0 {
+        Ok(v)
+    } else {
+        Err(ConfigError::invalid(key, format!("must be >= 0, got {v}")))
+    }
+}
+
+/// `v` must be finite and in `[lo, hi]`.
+pub fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+    let v = finite(key, v)?;
+    if (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(ConfigError::invalid(key, format!("must be in [{lo}, {hi}], got {v}")))
+    }
+}
+
+/// A 3-vector of finite numbers.
+pub fn finite3(key: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
+    for (i, x) in v.iter().enumerate() {
+        finite(&format!("{key}[{i}]"), *x)?;
+    }
+    Ok(Vector3::from(v))
+}
+
+/// `lo` (named `lo_key`) must be strictly below `hi` (named `hi_key`).
+pub fn ordered(lo_key: &str, lo: f64, hi_key: &str, hi: f64) -> Result<(), ConfigError> {
+    if lo < hi {
+        Ok(())
+    } else {
+        Err(ConfigError::invalid(lo_key, format!("must be below `{hi_key}` ({hi}), got {lo} (inverted limits)")))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Raw layer: mirrors the TOML file. Defaults here are the documented defaults.
+// ---------------------------------------------------------------------------------------------
+
+/// The whole file. Sections are optional; keys inside are optional (defaults apply).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawConfig {
+    pub camera: RawCamera,
+    pub leader: RawLeader,
+    pub inference: RawInference,
+    pub measure: RawMeasure,
+    pub track: RawTrack,
+    pub control: RawControl,
+    // -- Live-flight sections (issue 4) go here: source, link, failsafe, recorder. --
+}
+
+/// `[camera]`: intrinsics (as seen in the model-input image) and mounting on the airframe.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawCamera {
+    /// Horizontal field of view, degrees (default 37).
+    pub hfov_deg: f64,
+    /// Vertical field of view, degrees (default 28).
+    pub vfov_deg: f64,
+    /// Camera mount roll about body x (forward), degrees (default 0).
+    pub mount_roll_deg: f64,
+    /// Camera mount pitch about body y (right), degrees, positive tilts the camera up (default 0).
+    pub mount_pitch_deg: f64,
+    /// Camera mount yaw about body z (down), degrees, positive turns it right (default 0).
+    pub mount_yaw_deg: f64,
+    /// Camera optical centre in the body frame (FRD), metres (default [0, 0, 0]).
+    pub offset_body_m: [f64; 3],
+}
+
+impl Default for RawCamera {
+    fn default() -> Self {
+        Self { hfov_deg: 37.0, vfov_deg: 28.0, mount_roll_deg: 0.0, mount_pitch_deg: 0.0, mount_yaw_deg: 0.0, offset_body_m: [0.0; 3] }
+    }
+}
+
+/// `[leader]`: the assumed size of the leader, which sets range from apparent area.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawLeader {
+    /// Leader width seen from behind, metres (default 0.50).
+    pub width_m: f64,
+    /// Leader height seen from behind, metres (default 0.15).
+    pub height_m: f64,
+    /// Fraction of the width x height box the level leader's silhouette covers from behind
+    /// (default 0.357, what `python -m followerml fill` reports for the procedural airframe; (0, 1]).
+    pub silhouette_fill: f64,
+}
+
+impl Default for RawLeader {
+    fn default() -> Self {
+        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.357 }
+    }
+}
+
+/// `[inference]`: the segmentation model and the ONNX Runtime library.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawInference {
+    /// ONNX model file (default "models/follower_siamese_96x72.onnx").
+    pub model: String,
+    /// ONNX Runtime shared library; empty = discover (ORT_DYLIB_PATH, the project's .venv,
+    /// then the system's libonnxruntime.so.1). Default "".
+    pub onnxruntime_library: String,
+    /// Model input tensor name (default "frame").
+    pub input_name: String,
+    /// Model output tensor name (default "heatmap").
+    pub output_name: String,
+    /// Model input width, pixels (default 96).
+    pub input_width: u32,
+    /// Model input height, pixels (default 72).
+    pub input_height: u32,
+    /// ONNX Runtime intra-op threads; 1 runs all compute on the calling thread (default 1).
+    pub intra_threads: u32,
+}
+
+impl Default for RawInference {
+    fn default() -> Self {
+        Self {
+            model: "models/follower_siamese_96x72.onnx".into(),
+            onnxruntime_library: String::new(),
+            input_name: "frame".into(),
+            output_name: "heatmap".into(),
+            input_width: 96,
+            input_height: 72,
+            intra_threads: 1,
+        }
+    }
+}
+
+/// `[measure]`: from heatmap to blob (eqs. 6-9).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawMeasure {
+    /// Threshold h_m on P = min(H, 1) (default 0.85, in (0, 1]).
+    pub threshold: f64,
+    /// Fewer pixels above threshold than this is "no detection", pixels (default 6).
+    pub min_area_px: u32,
+    /// A larger area fraction than this is "no detection" (something covers the lens),
+    /// fraction of the image (default 0.5, in (0, 1]).
+    pub max_area_frac: f64,
+}
+
+impl Default for RawMeasure {
+    fn default() -> Self {
+        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5 }
+    }
+}
+
+/// `[track]`: the constant-velocity Kalman filter.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawTrack {
+    /// Nearest plausible range (camera depth), metres; nearer fixes are refused (default 0.3).
+    pub min_range_m: f64,
+    /// Farthest plausible range, metres; farther fixes are refused (default 12).
+    pub max_range_m: f64,
+    /// White-noise acceleration of the relative motion, m/s^2 standard deviation (default 1.5).
+    pub accel_std_mps2: f64,
+    /// Bearing noise of the centroid, pixels standard deviation (default 1.5).
+    pub centroid_std_px: f64,
+    /// Range-from-area noise, as a fraction of range (1 sigma; default 0.15).
+    pub range_std_frac: f64,
+    /// Floor on any measurement standard deviation, metres (default 0.02).
+    pub min_std_m: f64,
+    /// Velocity uncertainty when a track starts, m/s standard deviation (default 1.0).
+    pub init_velocity_std_mps: f64,
+    /// Mahalanobis gate: squared distance above which a fix is an outlier (default 16.27,
+    /// chi-square 3 dof at 99.9 %).
+    pub gate_mahalanobis_sq: f64,
+    /// Coast this long without an accepted fix, then declare the track lost, seconds
+    /// (default 1.0).
+    pub lost_after_s: f64,
+    /// Fixes gated out on every frame for this long restart the track on the latest one
+    /// (the leader reappeared elsewhere), seconds (default 0.25; below lost_after_s).
+    pub reinit_after_s: f64,
+}
+
+impl Default for RawTrack {
+    fn default() -> Self {
+        Self {
+            min_range_m: 0.3,
+            max_range_m: 12.0,
+            accel_std_mps2: 1.5,
+            centroid_std_px: 1.5,
+            range_std_frac: 0.15,
+            min_std_m: 0.02,
+            init_velocity_std_mps: 1.0,
+            gate_mahalanobis_sq: 16.27,
+            lost_after_s: 1.0,
+            reinit_after_s: 0.25,
+        }
+    }
+}
+
+/// `[control]`: formation setpoint and velocity law.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RawControl {
+    /// Where the follower should be relative to the leader, body FRD, metres
+    /// (default [-2.0, 0.0, 0.0]: 2 m behind, same height).
+    pub formation_offset_m: [f64; 3],
+    /// Gain k of the attractive potential U = k/2 |x - s|^2, 1/s (default 0.5).
+    pub gain_per_s: f64,
+    /// Diameter of the dead zone around the setpoint, metres (default 0.16).
+    pub dead_zone_diameter_m: f64,
+    /// Speed limit (norm of the command), m/s (default 0.2).
+    pub max_speed_mps: f64,
+}
+
+impl Default for RawControl {
+    fn default() -> Self {
+        Self { formation_offset_m: [-2.0, 0.0, 0.0], gain_per_s: 0.5, dead_zone_diameter_m: 0.16, max_speed_mps: 0.2 }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Typed layer.
+// ---------------------------------------------------------------------------------------------
+
+/// The validated configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// Folder that relative paths resolve against (the config file's folder's parent).
+    pub base_dir: PathBuf,
+    pub camera: CameraConfig,
+    pub leader: LeaderConfig,
+    pub inference: InferenceConfig,
+    pub measure: MeasureConfig,
+    pub track: TrackConfig,
+    pub control: ControlConfig,
+    // -- Live-flight sections (issue 4) go here: source, link, failsafe, recorder. --
+    /// The raw file as read, for sections validated by their own modules.
+    pub raw: RawConfig,
+}
+
+#[derive(Debug, Clone)]
+pub struct CameraConfig {
+    /// Horizontal / vertical field of view, radians.
+    pub hfov_rad: f64,
+    pub vfov_rad: f64,
+    /// Rotation taking camera-frame vectors (x right, y down, z forward) to body FRD.
+    pub body_from_camera: Matrix3<f64>,
+    /// Camera optical centre in body FRD, metres.
+    pub offset_body_m: Vector3<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct LeaderConfig {
+    pub width_m: f64,
+    pub height_m: f64,
+    pub silhouette_fill: f64,
+}
+
+impl LeaderConfig {
+    /// Effective frontal area, m^2 (width * height * fill).
+    pub fn effective_area_m2(&self) -> f64 {
+        self.width_m * self.height_m * self.silhouette_fill
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct InferenceConfig {
+    /// Resolved model path.
+    pub model: PathBuf,
+    /// Resolved library path, if configured.
+    pub onnxruntime_library: Option<PathBuf>,
+    pub input_name: String,
+    pub output_name: String,
+    pub input_width: usize,
+    pub input_height: usize,
+    pub intra_threads: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct MeasureConfig {
+    pub threshold: f32,
+    pub min_area_px: usize,
+    pub max_area_frac: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct TrackConfig {
+    pub min_range_m: f64,
+    pub max_range_m: f64,
+    pub accel_std_mps2: f64,
+    pub centroid_std_px: f64,
+    pub range_std_frac: f64,
+    pub min_std_m: f64,
+    pub init_velocity_std_mps: f64,
+    pub gate_mahalanobis_sq: f64,
+    pub lost_after_s: f64,
+    pub reinit_after_s: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct ControlConfig {
+    pub formation_offset_m: Vector3<f64>,
+    pub gain_per_s: f64,
+    /// Dead-zone radius, metres (half the configured diameter).
+    pub dead_zone_radius_m: f64,
+    pub max_speed_mps: f64,
+}
+
+/// The mounting rotation: body_from_camera = R_z(yaw) R_y(pitch) R_x(roll) * B, where B maps the
+/// camera axes (x right, y down, z forward) onto a forward-looking camera's body axes
+/// (forward = z_cam, right = x_cam, down = y_cam). Positive pitch tilts the camera up
+/// (aerospace convention: rotation about body y, right-handed).
+pub fn mount_rotation(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> Matrix3<f64> {
+    #[rustfmt::skip]
+    let b = Matrix3::new(
+        0.0, 0.0, 1.0,
+        1.0, 0.0, 0.0,
+        0.0, 1.0, 0.0,
+    );
+    let r = Rotation3::from_euler_angles(roll_rad, pitch_rad, yaw_rad);
+    r.matrix() * b
+}
+
+fn resolve(base: &Path, p: &str) -> PathBuf {
+    let p = Path::new(p);
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+impl RawConfig {
+    /// Parse TOML text; `origin` names the file in errors.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_path_buf(), message: e.to_string() })
+    }
+
+    /// Validate into typed values; relative paths resolve against `base_dir`.
+    pub fn validate(self, base_dir: &Path) -> Result<Config, ConfigError> {
+        let c = &self.camera;
+        let hfov = in_range("camera.hfov_deg", c.hfov_deg, 1.0, 170.0)?;
+        let vfov = in_range("camera.vfov_deg", c.vfov_deg, 1.0, 170.0)?;
+        let roll = in_range("camera.mount_roll_deg", c.mount_roll_deg, -180.0, 180.0)?;
+        let pitch = in_range("camera.mount_pitch_deg", c.mount_pitch_deg, -90.0, 90.0)?;
+        let yaw = in_range("camera.mount_yaw_deg", c.mount_yaw_deg, -180.0, 180.0)?;
+        let camera = CameraConfig {
+            hfov_rad: hfov.to_radians(),
+            vfov_rad: vfov.to_radians(),
+            body_from_camera: mount_rotation(roll.to_radians(), pitch.to_radians(), yaw.to_radians()),
+            offset_body_m: finite3("camera.offset_body_m", c.offset_body_m)?,
+        };
+
+        let l = &self.leader;
+        let leader = LeaderConfig {
+            width_m: positive("leader.width_m", l.width_m)?,
+            height_m: positive("leader.height_m", l.height_m)?,
+            silhouette_fill: positive("leader.silhouette_fill", l.silhouette_fill)?,
+        };
+        if leader.silhouette_fill > 1.0 {
+            return Err(ConfigError::invalid("leader.silhouette_fill", format!("must be in (0, 1], got {}", leader.silhouette_fill)));
+        }
+
+        let i = &self.inference;
+        if i.model.trim().is_empty() {
+            return Err(ConfigError::invalid("inference.model", "must name an ONNX file"));
+        }
+        for (key, name) in [("inference.input_name", &i.input_name), ("inference.output_name", &i.output_name)] {
+            if name.is_empty() {
+                return Err(ConfigError::invalid(key, "must not be empty"));
+            }
+        }
+        for (key, v) in [("inference.input_width", i.input_width), ("inference.input_height", i.input_height)] {
+            if !(8..=4096).contains(&v) {
+                return Err(ConfigError::invalid(key, format!("must be in [8, 4096] pixels, got {v}")));
+            }
+        }
+        if !(1..=64).contains(&i.intra_threads) {
+            return Err(ConfigError::invalid("inference.intra_threads", format!("must be in [1, 64], got {}", i.intra_threads)));
+        }
+        let inference = InferenceConfig {
+            model: resolve(base_dir, &i.model),
+            onnxruntime_library: if i.onnxruntime_library.trim().is_empty() {
+                None
+            } else {
+                Some(resolve(base_dir, &i.onnxruntime_library))
+            },
+            input_name: i.input_name.clone(),
+            output_name: i.output_name.clone(),
+            input_width: i.input_width as usize,
+            input_height: i.input_height as usize,
+            intra_threads: i.intra_threads as usize,
+        };
+
+        let m = &self.measure;
+        let threshold = finite("measure.threshold", m.threshold)?;
+        if !(threshold > 0.0 && threshold <= 1.0) {
+            return Err(ConfigError::invalid("measure.threshold", format!("must be in (0, 1], got {threshold}")));
+        }
+        let max_area_frac = positive("measure.max_area_frac", m.max_area_frac)?;
+        if max_area_frac > 1.0 {
+            return Err(ConfigError::invalid("measure.max_area_frac", format!("must be in (0, 1], got {max_area_frac}")));
+        }
+        if m.min_area_px == 0 {
+            return Err(ConfigError::invalid("measure.min_area_px", "must be >= 1 pixel"));
+        }
+        let pixels = (inference.input_width * inference.input_height) as f64;
+        ordered("measure.min_area_px", m.min_area_px as f64, "measure.max_area_frac (in pixels)", max_area_frac * pixels)?;
+        let measure = MeasureConfig { threshold: threshold as f32, min_area_px: m.min_area_px as usize, max_area_frac };
+
+        let t = &self.track;
+        let track = TrackConfig {
+            min_range_m: positive("track.min_range_m", t.min_range_m)?,
+            max_range_m: positive("track.max_range_m", t.max_range_m)?,
+            accel_std_mps2: positive("track.accel_std_mps2", t.accel_std_mps2)?,
+            centroid_std_px: positive("track.centroid_std_px", t.centroid_std_px)?,
+            range_std_frac: positive("track.range_std_frac", t.range_std_frac)?,
+            min_std_m: positive("track.min_std_m", t.min_std_m)?,
+            init_velocity_std_mps: positive("track.init_velocity_std_mps", t.init_velocity_std_mps)?,
+            gate_mahalanobis_sq: positive("track.gate_mahalanobis_sq", t.gate_mahalanobis_sq)?,
+            lost_after_s: positive("track.lost_after_s", t.lost_after_s)?,
+            reinit_after_s: positive("track.reinit_after_s", t.reinit_after_s)?,
+        };
+        ordered("track.min_range_m", track.min_range_m, "track.max_range_m", track.max_range_m)?;
+        ordered("track.reinit_after_s", track.reinit_after_s, "track.lost_after_s", track.lost_after_s)?;
+
+        let k = &self.control;
+        let control = ControlConfig {
+            formation_offset_m: finite3("control.formation_offset_m", k.formation_offset_m)?,
+            gain_per_s: positive("control.gain_per_s", k.gain_per_s)?,
+            dead_zone_radius_m: non_negative("control.dead_zone_diameter_m", k.dead_zone_diameter_m)? / 2.0,
+            max_speed_mps: positive("control.max_speed_mps", k.max_speed_mps)?,
+        };
+
+        Ok(Config { base_dir: base_dir.to_path_buf(), camera, leader, inference, measure, track, control, raw: self })
+    }
+}
+
+impl Config {
+    /// Read and validate a config file. Relative paths in it resolve against the parent of the
+    /// file's folder (the repository root for `config/follower.toml`).
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read { path: path.to_path_buf(), source: e })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parse and validate TOML text as if it were read from `origin`.
+    pub fn from_toml_str(text: &str, origin: &Path) -> Result<Config, ConfigError> {
+        RawConfig::from_toml_str(text, origin)?.validate(&base_dir_for(origin))
+    }
+
+    /// The defaults, with relative paths resolved against `base_dir`.
+    pub fn defaults(base_dir: &Path) -> Config {
+        RawConfig::default().validate(base_dir).expect("the built-in defaults are valid")
+    }
+}
+
+/// The folder relative paths resolve against: the parent of the config file's folder.
+pub fn base_dir_for(config_path: &Path) -> PathBuf {
+    let abs = if config_path.is_absolute() {
+        config_path.to_path_buf()
+    } else {
+        std::env::current_dir().map(|d| d.join(config_path)).unwrap_or_else(|_| config_path.to_path_buf())
+    };
+    let folder = abs.parent().map(Path::to_path_buf).unwrap_or_default();
+    folder.parent().map(Path::to_path_buf).unwrap_or(folder)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Config, ConfigError> {
+        Config::from_toml_str(text, Path::new("/repo/config/follower.toml"))
+    }
+
+    fn err(text: &str) -> String {
+        parse(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn empty_file_gives_the_defaults() {
+        let c = parse("").unwrap();
+        assert_eq!(c.inference.model, Path::new("/repo/models/follower_siamese_96x72.onnx"));
+        assert_eq!(c.control.formation_offset_m, Vector3::new(-2.0, 0.0, 0.0));
+        assert!((c.control.dead_zone_radius_m - 0.08).abs() < 1e-12);
+        assert_eq!(c.measure.threshold, 0.85);
+    }
+
+    #[test]
+    fn the_shipped_config_file_is_valid_and_equals_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/follower.toml");
+        let c = Config::load(&path).unwrap();
+        let d = Config::defaults(Path::new(env!("CARGO_MANIFEST_DIR")));
+        assert_eq!(format!("{:?}", c.raw.camera), format!("{:?}", d.raw.camera));
+        assert_eq!(format!("{:?}", c.raw.leader), format!("{:?}", d.raw.leader));
+        assert_eq!(format!("{:?}", c.raw.inference), format!("{:?}", d.raw.inference));
+        assert_eq!(format!("{:?}", c.raw.measure), format!("{:?}", d.raw.measure));
+        assert_eq!(format!("{:?}", c.raw.track), format!("{:?}", d.raw.track));
+        assert_eq!(format!("{:?}", c.raw.control), format!("{:?}", d.raw.control));
+        assert_eq!(c.inference.model, d.inference.model);
+    }
+
+    #[test]
+    fn unknown_keys_are_errors_naming_the_key() {
+        let e = err("[camera]\nhfov_degs = 40\n");
+        assert!(e.contains("hfov_degs"), "{e}");
+        let e = err("[cameras]\n");
+        assert!(e.contains("cameras"), "{e}");
+    }
+
+    #[test]
+    fn nan_negative_and_inverted_limits_are_errors_naming_the_key() {
+        assert!(err("[camera]\nhfov_deg = nan\n").contains("camera.hfov_deg"));
+        assert!(err("[leader]\nwidth_m = -0.5\n").contains("leader.width_m"));
+        assert!(err("[leader]\nsilhouette_fill = 1.5\n").contains("leader.silhouette_fill"));
+        assert!(err("[track]\nmin_range_m = 5.0\nmax_range_m = 2.0\n").contains("track.min_range_m"));
+        assert!(err("[track]\nreinit_after_s = 2.0\n").contains("track.reinit_after_s"));
+        assert!(err("[control]\nmax_speed_mps = inf\n").contains("control.max_speed_mps"));
+        assert!(err("[control]\nformation_offset_m = [0, nan, 0]\n").contains("control.formation_offset_m[1]"));
+        assert!(err("[control]\ndead_zone_diameter_m = -1\n").contains("control.dead_zone_diameter_m"));
+        assert!(err("[measure]\nthreshold = 0\n").contains("measure.threshold"));
+        assert!(err("[measure]\nmin_area_px = 5000\n").contains("measure.min_area_px"));
+        assert!(err("[inference]\nintra_threads = 0\n").contains("inference.intra_threads"));
+    }
+
+    #[test]
+    fn wrong_types_are_parse_errors() {
+        let e = err("[camera]\nhfov_deg = \"wide\"\n");
+        assert!(e.contains("hfov_deg") || e.contains("invalid type"), "{e}");
+    }
+
+    #[test]
+    fn relative_paths_resolve_against_the_config_folders_parent() {
+        let c = parse("[inference]\nmodel = \"m/x.onnx\"\nonnxruntime_library = \"lib/libonnxruntime.so.1\"\n").unwrap();
+        assert_eq!(c.inference.model, Path::new("/repo/m/x.onnx"));
+        assert_eq!(c.inference.onnxruntime_library.as_deref(), Some(Path::new("/repo/lib/libonnxruntime.so.1")));
+        let c = parse("[inference]\nmodel = \"/abs/x.onnx\"\n").unwrap();
+        assert_eq!(c.inference.model, Path::new("/abs/x.onnx"));
+    }
+
+    #[test]
+    fn level_mount_maps_camera_axes_to_frd() {
+        let r = mount_rotation(0.0, 0.0, 0.0);
+        // camera forward (z) -> body forward (x); camera right (x) -> body right (y); down -> down.
+        assert!((r * Vector3::z() - Vector3::x()).norm() < 1e-12);
+        assert!((r * Vector3::x() - Vector3::y()).norm() < 1e-12);
+        assert!((r * Vector3::y() - Vector3::z()).norm() < 1e-12);
+        // Pitched up 90 deg, the optical axis points up (body -z).
+        let r = mount_rotation(0.0, std::f64::consts::FRAC_PI_2, 0.0);
+        assert!((r * Vector3::z() - (-Vector3::z())).norm() < 1e-12);
+        // Yawed right 90 deg, the optical axis points right (body +y).
+        let r = mount_rotation(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        assert!((r * Vector3::z() - Vector3::y()).norm() < 1e-12);
+    }
+}

@@ -1,0 +1,276 @@
+//! Frames and the resize to the model input.
+//!
+//! A frame is 8-bit luma of any size with the source's timestamp in seconds (a V4L2 timestamp,
+//! or frame index / frame rate for a recording). The core never reads the wall clock: `dt` for
+//! the filter comes from these timestamps, which keeps a replay bit-for-bit repeatable.
+//!
+//! [`AreaResizer`] maps the whole frame (full field of view, no crop) onto the model's input
+//! grid by area averaging: each output pixel is the mean of the source area it covers, with
+//! fractional weights at the edges, so it works for any ratio, up or down. The weight tables are
+//! built when the source size changes and reused for every frame after that (no allocation per
+//! frame). Same size is an exact copy (`v / 255`), which keeps the Rust/Python parity exact.
+
+/// A borrowed frame: `luma` is `width * height` bytes, row-major, no padding.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameRef<'a> {
+    luma: &'a [u8],
+    width: usize,
+    height: usize,
+    /// Source timestamp, seconds.
+    t_s: f64,
+    /// Frame number from the source (0-based, counts frames delivered).
+    index: u64,
+}
+
+/// Why a frame was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error("frame size {width}x{height} is empty")]
+    Empty { width: usize, height: usize },
+    #[error("frame buffer holds {got} bytes, {width}x{height} needs {need}")]
+    Length { width: usize, height: usize, need: usize, got: usize },
+    #[error("frame timestamp {0} is not finite")]
+    Timestamp(f64),
+}
+
+impl<'a> FrameRef<'a> {
+    /// Checks that the buffer matches the size and that the timestamp is finite.
+    pub fn new(luma: &'a [u8], width: usize, height: usize, t_s: f64, index: u64) -> Result<Self, FrameError> {
+        if width == 0 || height == 0 {
+            return Err(FrameError::Empty { width, height });
+        }
+        let need = width.checked_mul(height).ok_or(FrameError::Empty { width, height })?;
+        if luma.len() != need {
+            return Err(FrameError::Length { width, height, need, got: luma.len() });
+        }
+        if !t_s.is_finite() {
+            return Err(FrameError::Timestamp(t_s));
+        }
+        Ok(Self { luma, width, height, t_s, index })
+    }
+    pub fn luma(&self) -> &'a [u8] {
+        self.luma
+    }
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    pub fn t_s(&self) -> f64 {
+        self.t_s
+    }
+    pub fn index(&self) -> u64 {
+        self.index
+    }
+}
+
+/// An owned frame whose buffer is reused from frame to frame by sources.
+#[derive(Debug, Clone, Default)]
+pub struct Frame {
+    pub luma: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+    pub t_s: f64,
+    pub index: u64,
+}
+
+impl Frame {
+    pub fn as_ref(&self) -> Result<FrameRef<'_>, FrameError> {
+        FrameRef::new(&self.luma, self.width, self.height, self.t_s, self.index)
+    }
+}
+
+/// One axis of the area-averaging map: for each output index, the source range it covers and
+/// the weight of each source index (overlap length, in source pixels).
+#[derive(Debug, Clone, Default)]
+struct AxisMap {
+    /// For output `o`: `taps[spans[o].0 .. spans[o].0 + spans[o].2]` are the weights of source
+    /// pixels `spans[o].1 ..`.
+    spans: Vec<(usize, usize, usize)>,
+    taps: Vec<f32>,
+    /// Source pixels per output pixel.
+    scale: f64,
+}
+
+impl AxisMap {
+    fn new(src: usize, dst: usize) -> Self {
+        let scale = src as f64 / dst as f64;
+        let mut spans = Vec::with_capacity(dst);
+        let mut taps = Vec::new();
+        for o in 0..dst {
+            let a = o as f64 * scale;
+            let b = (o + 1) as f64 * scale;
+            let first = a.floor() as usize;
+            let last = ((b.ceil() as usize).min(src)).max(first + 1);
+            let start = taps.len();
+            for s in first..last {
+                let w = (b.min((s + 1) as f64) - a.max(s as f64)).max(0.0);
+                taps.push(w as f32);
+            }
+            spans.push((start, first, last - first));
+        }
+        Self { spans, taps, scale }
+    }
+}
+
+/// Area-averaging resize from any luma size to a fixed output size, output in [0, 1].
+#[derive(Debug, Clone)]
+pub struct AreaResizer {
+    out_w: usize,
+    out_h: usize,
+    src_w: usize,
+    src_h: usize,
+    x: AxisMap,
+    y: AxisMap,
+    /// Horizontal pass result: src_h rows of out_w values.
+    rows: Vec<f32>,
+}
+
+impl AreaResizer {
+    pub fn new(out_w: usize, out_h: usize) -> Self {
+        Self { out_w, out_h, src_w: 0, src_h: 0, x: AxisMap::default(), y: AxisMap::default(), rows: Vec::new() }
+    }
+
+    pub fn out_size(&self) -> (usize, usize) {
+        (self.out_w, self.out_h)
+    }
+
+    fn prepare(&mut self, w: usize, h: usize) {
+        if (w, h) != (self.src_w, self.src_h) {
+            self.src_w = w;
+            self.src_h = h;
+            self.x = AxisMap::new(w, self.out_w);
+            self.y = AxisMap::new(h, self.out_h);
+            self.rows = vec![0.0; h * self.out_w];
+        }
+    }
+
+    /// Resizes `frame` into `out` (`out_w * out_h` values, luma / 255).
+    pub fn resize(&mut self, frame: &FrameRef<'_>, out: &mut [f32]) {
+        assert_eq!(out.len(), self.out_w * self.out_h, "output buffer size");
+        let (w, h, src) = (frame.width(), frame.height(), frame.luma());
+        if (w, h) == (self.out_w, self.out_h) {
+            // Exact: the same f32 division Python does for `frame / 255`.
+            for (o, &p) in out.iter_mut().zip(src) {
+                *o = p as f32 / 255.0;
+            }
+            return;
+        }
+        self.prepare(w, h);
+        let ow = self.out_w;
+        for (row, dst) in src.chunks_exact(w).zip(self.rows.chunks_exact_mut(ow)) {
+            for (d, &(start, first, n)) in dst.iter_mut().zip(&self.x.spans) {
+                let mut acc = 0.0f32;
+                for (wt, &p) in self.x.taps[start..start + n].iter().zip(&row[first..first + n]) {
+                    acc += wt * p as f32;
+                }
+                *d = acc;
+            }
+        }
+        let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
+        for (oy, &(start, first, n)) in self.y.spans.iter().enumerate() {
+            let dst = &mut out[oy * ow..(oy + 1) * ow];
+            dst.fill(0.0);
+            for (k, &wt) in self.y.taps[start..start + n].iter().enumerate() {
+                let r = &self.rows[(first + k) * ow..(first + k + 1) * ow];
+                for (d, &v) in dst.iter_mut().zip(r) {
+                    *d += wt * v;
+                }
+            }
+            for d in dst.iter_mut() {
+                *d *= norm;
+            }
+        }
+    }
+}
+
+/// Converts a model-input image in [0, 1] back to 8-bit luma (rounded, clamped).
+pub fn to_luma8(input: &[f32], out: &mut [u8]) {
+    for (o, &v) in out.iter_mut().zip(input) {
+        *o = (v * 255.0).round().clamp(0.0, 255.0) as u8;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn resize(w: usize, h: usize, luma: &[u8], ow: usize, oh: usize) -> Vec<f32> {
+        let f = FrameRef::new(luma, w, h, 0.0, 0).unwrap();
+        let mut r = AreaResizer::new(ow, oh);
+        let mut out = vec![0.0; ow * oh];
+        r.resize(&f, &mut out);
+        out
+    }
+
+    #[test]
+    fn frame_ref_checks_its_buffer() {
+        assert!(matches!(FrameRef::new(&[0; 5], 2, 3, 0.0, 0), Err(FrameError::Length { need: 6, .. })));
+        assert!(matches!(FrameRef::new(&[], 0, 3, 0.0, 0), Err(FrameError::Empty { .. })));
+        assert!(matches!(FrameRef::new(&[0; 6], 2, 3, f64::NAN, 0), Err(FrameError::Timestamp(_))));
+    }
+
+    #[test]
+    fn same_size_is_exact_division() {
+        let luma: Vec<u8> = (0..=255).collect();
+        let out = resize(16, 16, &luma, 16, 16);
+        for (o, &p) in out.iter().zip(&luma) {
+            assert_eq!(*o, p as f32 / 255.0);
+        }
+    }
+
+    #[test]
+    fn downscale_by_two_averages_blocks() {
+        // 4x2 -> 2x1: means of 2x2 blocks.
+        let luma = [0u8, 255, 10, 20, 255, 0, 30, 40];
+        let out = resize(4, 2, &luma, 2, 1);
+        assert!((out[0] - 127.5 / 255.0).abs() < 1e-6);
+        assert!((out[1] - 25.0 / 255.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fractional_scales_preserve_the_mean_and_constants() {
+        // 64x48 -> 96x72 (the webcam strip), 320x240 -> 96x72 (the authors' video).
+        for (w, h) in [(64, 48), (320, 240), (97, 71)] {
+            let luma: Vec<u8> = (0..w * h).map(|i| ((i * 37 + i / w * 11) % 256) as u8).collect();
+            let out = resize(w, h, &luma, 96, 72);
+            let mean_in = luma.iter().map(|&p| p as f64).sum::<f64>() / (w * h) as f64 / 255.0;
+            let mean_out = out.iter().map(|&p| p as f64).sum::<f64>() / out.len() as f64;
+            assert!((mean_in - mean_out).abs() < 1e-4, "{w}x{h}: {mean_in} vs {mean_out}");
+            let flat = vec![200u8; w * h];
+            let out = resize(w, h, &flat, 96, 72);
+            assert!(out.iter().all(|&v| (v - 200.0 / 255.0).abs() < 1e-5), "{w}x{h} constant");
+        }
+    }
+
+    #[test]
+    fn a_bright_pixel_lands_at_the_matching_place() {
+        // One bright pixel at (30, 20) of 320x240 maps to output (9, 6) of 96x72.
+        let (w, h) = (320, 240);
+        let mut luma = vec![0u8; w * h];
+        luma[20 * w + 30] = 255;
+        let out = resize(w, h, &luma, 96, 72);
+        let (i, _) = out.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap();
+        assert_eq!((i % 96, i / 96), (9, 6));
+    }
+
+    #[test]
+    fn size_change_rebuilds_tables() {
+        let mut r = AreaResizer::new(2, 2);
+        let mut out = vec![0.0; 4];
+        r.resize(&FrameRef::new(&[255; 16], 4, 4, 0.0, 0).unwrap(), &mut out);
+        assert!(out.iter().all(|&v| (v - 1.0).abs() < 1e-6));
+        r.resize(&FrameRef::new(&[0; 36], 6, 6, 0.0, 1).unwrap(), &mut out);
+        assert!(out.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn luma8_round_trip_is_exact() {
+        let luma: Vec<u8> = (0..=255).collect();
+        let f: Vec<f32> = luma.iter().map(|&p| p as f32 / 255.0).collect();
+        let mut back = vec![0u8; 256];
+        to_luma8(&f, &mut back);
+        assert_eq!(back, luma);
+    }
+}

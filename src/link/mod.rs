@@ -1,0 +1,1213 @@
+//! The MAVLink link to the autopilot: one connection (serial, UDP or TCP, any
+//! `mavlink::connect` address), a reader thread and a sender thread.
+//!
+//! Design:
+//! - The **reader thread** blocks on the connection and keeps [`AutopilotView`] current: the
+//!   autopilot's system id (locked on to the first autopilot HEARTBEAT, or the configured one),
+//!   its kind (PX4 / ArduPilot Copter), armed, mode, the age of its newest HEARTBEAT, its
+//!   ATTITUDE and COMMAND_ACKs. The `mavlink` crate's receive loops swallow errors, so a lost
+//!   autopilot is detected here by heartbeat age, not by an error.
+//! - The **sender thread** owns the clock and everything that goes out: HEARTBEAT at 1 Hz, a
+//!   setpoint for every frame the flight core proposes ([`Link::propose`]), and, when frames
+//!   stop, zero velocity on its own at `keepalive_rate_hz` (>= 10 Hz). Before every setpoint it
+//!   asks the [`Failsafe`] what may go out, so the 2-frame-period zero and the 10 Hz stream
+//!   hold even while the frame loop is stuck in a camera read. It sends STATUSTEXT on every
+//!   change of reason (leader acquired, lost, camera stalled, autopilot found or lost, mode
+//!   left, ...), requests the control mode with `--engage` (once per run: it never takes
+//!   control back after the pilot leaves the mode), and asks for ATTITUDE when de-rotation is
+//!   on.
+//! - The last check on every velocity ([`messages::check_velocity`]): finite and no faster than
+//!   the configured maximum, or zero goes out instead, with the reason logged and sent.
+//! - Signing (MAVLink 2): with a key file, outgoing messages are signed and unsigned or badly
+//!   signed input is dropped by the `mavlink` crate's reader.
+//! - Events (found, lost, mode changes, failsafe reasons, commands, STATUSTEXTs) go to an
+//!   [`EventSink`]; the flight recorder writes them as JSON lines.
+
+pub mod autopilot;
+pub mod messages;
+
+use crate::failsafe::{Decision, Failsafe, FailsafeSettings, Inputs, ModeInput, Output, Reason, TrackInput};
+use autopilot::AutopilotKind;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
+use mavlink::{MavConnection, MavHeader};
+use messages::GuardFault;
+use serde::Deserialize;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// The concrete connection type.
+type Conn = mavlink::Connection<MavMessage>;
+
+/// `[link]` in the config file, as written.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// Any `mavlink::connect` address: `serial:/dev/ttyACM0:921600` (default),
+    /// `udpout:127.0.0.1:14540`, `udpin:0.0.0.0:14550`, `tcpout:127.0.0.1:5760`. `--link`
+    /// overrides it.
+    pub address: String,
+    /// The system id this binary uses until the autopilot's first HEARTBEAT gives its own
+    /// (default 1). After that the binary sends with the autopilot's system id.
+    pub system_id: u8,
+    /// Only accept the autopilot with this system id (1..=255); 0 (default) locks on to the
+    /// first autopilot HEARTBEAT.
+    pub autopilot_system_id: u8,
+    /// The least rate of the setpoint stream when frames stop: the sender repeats (zero)
+    /// setpoints at this rate (Hz, default 20, at least 10).
+    pub keepalive_rate_hz: f64,
+    /// Also command a yaw rate that turns the follower toward the leader (mask 1479 instead
+    /// of 3527; default false).
+    pub yaw_rate_control: bool,
+    /// Yaw rate per radian of bearing to the leader (1/s, default 1.0).
+    pub yaw_rate_gain_per_s: f64,
+    /// Saturation of that yaw rate (deg/s, default 20).
+    pub max_yaw_rate_dps: f64,
+    /// `--engage`: stream setpoints this long before requesting the mode (s, default 1.5; PX4
+    /// accepts OFFBOARD only after about 1 s of stream).
+    pub engage_stream_s: f64,
+    /// `--engage`: seconds between mode requests until the HEARTBEAT confirms it (default 1.0).
+    pub engage_retry_s: f64,
+    /// `--engage`: give up after this many unconfirmed requests (default 5).
+    pub engage_max_attempts: u32,
+    /// MAVLink 2 signing key file: 32 raw bytes or 64 hexadecimal digits. Empty (default): no
+    /// signing. Relative paths resolve against the repository root (the config folder's
+    /// parent). With a key, output is signed and unsigned or badly signed input is refused.
+    pub signing_key_file: String,
+    /// The signing link id (default 0).
+    pub signing_link_id: u8,
+    /// Ask for ATTITUDE and de-rotate the camera measurement by the follower's roll and pitch
+    /// before the filter (default false).
+    pub attitude_derotation: bool,
+    /// ATTITUDE rate to request (Hz, default 50).
+    pub attitude_rate_hz: f64,
+    /// An ATTITUDE older than this is not used (s, default 0.2).
+    pub attitude_max_age_s: f64,
+    /// Most STATUSTEXTs per second to the ground station (default 5; extra ones are dropped
+    /// and counted).
+    pub statustext_max_per_s: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            address: "serial:/dev/ttyACM0:921600".into(),
+            system_id: 1,
+            autopilot_system_id: 0,
+            keepalive_rate_hz: 20.0,
+            yaw_rate_control: false,
+            yaw_rate_gain_per_s: 1.0,
+            max_yaw_rate_dps: 20.0,
+            engage_stream_s: 1.5,
+            engage_retry_s: 1.0,
+            engage_max_attempts: 5,
+            signing_key_file: String::new(),
+            signing_link_id: 0,
+            attitude_derotation: false,
+            attitude_rate_hz: 50.0,
+            attitude_max_age_s: 0.2,
+            statustext_max_per_s: 5.0,
+        }
+    }
+}
+
+/// A MAVLink 2 signing key.
+#[derive(Clone)]
+pub struct SigningKey {
+    /// The secret.
+    pub key: [u8; 32],
+    /// The file it came from.
+    pub path: PathBuf,
+}
+
+impl std::fmt::Debug for SigningKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SigningKey({})", self.path.display())
+    }
+}
+
+/// The validated `[link]` section.
+#[derive(Debug, Clone)]
+pub struct LinkParams {
+    /// The address (`--link` may replace it).
+    pub address: String,
+    /// See [`LinkConfig::system_id`].
+    pub system_id: u8,
+    /// `Some(id)` to accept only that autopilot.
+    pub autopilot_system_id: Option<u8>,
+    /// The keepalive period (s).
+    pub keepalive_period_s: f64,
+    /// Yaw-rate control on.
+    pub yaw_rate_control: bool,
+    /// Yaw-rate gain (1/s).
+    pub yaw_rate_gain_per_s: f64,
+    /// Yaw-rate limit (rad/s).
+    pub max_yaw_rate_rps: f64,
+    /// See [`LinkConfig::engage_stream_s`].
+    pub engage_stream_s: f64,
+    /// See [`LinkConfig::engage_retry_s`].
+    pub engage_retry_s: f64,
+    /// See [`LinkConfig::engage_max_attempts`].
+    pub engage_max_attempts: u32,
+    /// The signing key, when signing is on.
+    pub signing: Option<SigningKey>,
+    /// The signing link id.
+    pub signing_link_id: u8,
+    /// Attitude de-rotation on.
+    pub attitude_derotation: bool,
+    /// See [`LinkConfig::attitude_rate_hz`].
+    pub attitude_rate_hz: f64,
+    /// See [`LinkConfig::attitude_max_age_s`].
+    pub attitude_max_age_s: f64,
+    /// See [`LinkConfig::statustext_max_per_s`].
+    pub statustext_max_per_s: f64,
+}
+
+fn pos(key: &str, v: f64) -> Result<f64, String> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("link.{key} must be a positive finite number, got {v}"))
+    }
+}
+
+/// Reads a signing key file: 32 raw bytes, or 64 hexadecimal digits (surrounding white space
+/// ignored).
+pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    if bytes.len() == 32 {
+        let mut k = [0u8; 32];
+        k.copy_from_slice(&bytes);
+        return Ok(k);
+    }
+    let text = std::str::from_utf8(&bytes).map(str::trim).unwrap_or("");
+    if text.len() == 64 && text.bytes().all(|b| b.is_ascii_hexdigit()) {
+        let mut k = [0u8; 32];
+        for (i, k) in k.iter_mut().enumerate() {
+            *k = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|e| e.to_string())?;
+        }
+        return Ok(k);
+    }
+    Err(format!(
+        "{} is not a signing key: want 32 raw bytes or 64 hexadecimal digits, found {} bytes",
+        path.display(),
+        bytes.len()
+    ))
+}
+
+impl LinkConfig {
+    /// Checks every field, loads the signing key; relative paths resolve against `root`. The
+    /// error names the key.
+    pub fn validate(&self, root: &Path) -> Result<LinkParams, String> {
+        if self.address.trim().is_empty() {
+            return Err("link.address must not be empty".into());
+        }
+        if self.system_id == 0 {
+            return Err("link.system_id must be 1..=255, got 0".into());
+        }
+        let keepalive = pos("keepalive_rate_hz", self.keepalive_rate_hz)?;
+        if keepalive < 10.0 {
+            return Err(format!(
+                "link.keepalive_rate_hz must be at least 10 (the setpoint stream never drops below 10 Hz), got {keepalive}"
+            ));
+        }
+        let signing = if self.signing_key_file.trim().is_empty() {
+            None
+        } else {
+            let p = Path::new(self.signing_key_file.trim());
+            let path = if p.is_absolute() { p.to_path_buf() } else { root.join(p) };
+            let key = load_signing_key(&path).map_err(|e| format!("link.signing_key_file: {e}"))?;
+            Some(SigningKey { key, path })
+        };
+        if self.engage_max_attempts == 0 {
+            return Err("link.engage_max_attempts must be at least 1".into());
+        }
+        Ok(LinkParams {
+            address: self.address.trim().to_string(),
+            system_id: self.system_id,
+            autopilot_system_id: (self.autopilot_system_id != 0).then_some(self.autopilot_system_id),
+            keepalive_period_s: 1.0 / keepalive,
+            yaw_rate_control: self.yaw_rate_control,
+            yaw_rate_gain_per_s: pos("yaw_rate_gain_per_s", self.yaw_rate_gain_per_s)?,
+            max_yaw_rate_rps: pos("max_yaw_rate_dps", self.max_yaw_rate_dps)?.to_radians(),
+            engage_stream_s: pos("engage_stream_s", self.engage_stream_s)?,
+            engage_retry_s: pos("engage_retry_s", self.engage_retry_s)?,
+            engage_max_attempts: self.engage_max_attempts,
+            signing,
+            signing_link_id: self.signing_link_id,
+            attitude_derotation: self.attitude_derotation,
+            attitude_rate_hz: pos("attitude_rate_hz", self.attitude_rate_hz)?,
+            attitude_max_age_s: pos("attitude_max_age_s", self.attitude_max_age_s)?,
+            statustext_max_per_s: pos("statustext_max_per_s", self.statustext_max_per_s)?,
+        })
+    }
+}
+
+/// What the flight core proposes for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Proposal {
+    /// The frame index (for events and logs).
+    pub frame: u64,
+    /// The frame's timestamp (s, the source's clock): the setpoint's `time_boot_ms`.
+    pub t_s: f64,
+    /// Velocity command, body frame FRD (m/s).
+    pub cmd_body_mps: [f64; 3],
+    /// Leader position in the body frame FRD (m), for yaw-rate control; `None` if unknown.
+    pub leader_body_m: Option<[f64; 3]>,
+    /// The track state.
+    pub track: TrackInput,
+}
+
+/// The follower's attitude from ATTITUDE (rad).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Attitude {
+    /// Roll (rad).
+    pub roll: f64,
+    /// Pitch (rad).
+    pub pitch: f64,
+    /// Yaw (rad).
+    pub yaw: f64,
+}
+
+/// Rotation helper for the optional attitude de-rotation: turns a vector measured
+/// in the follower's body frame (FRD) into the level frame that shares the body's heading
+/// (x forward on the horizon, y right, z down), given the follower's roll and pitch (rad, the
+/// autopilot's ATTITUDE convention: roll about x, pitch about y, Z-Y-X Euler angles).
+///
+/// With R = Ry(pitch) * Rx(roll) the body-to-level rotation, p_level = R p_body.
+pub fn derotate_roll_pitch(p_body: [f64; 3], roll: f64, pitch: f64) -> [f64; 3] {
+    let (sr, cr) = roll.sin_cos();
+    let (sp, cp) = pitch.sin_cos();
+    let [x, y, z] = p_body;
+    // Rx(roll) first.
+    let y1 = cr * y - sr * z;
+    let z1 = sr * y + cr * z;
+    // Then Ry(pitch).
+    let x2 = cp * x + sp * z1;
+    let z2 = -sp * x + cp * z1;
+    [x2, y1, z2]
+}
+
+/// The autopilot as the link sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AutopilotView {
+    /// Its system id, once locked on.
+    pub system_id: Option<u8>,
+    /// Its component id.
+    pub component_id: u8,
+    /// PX4, ArduCopter, ...
+    pub kind: AutopilotKind,
+    /// Armed.
+    pub armed: bool,
+    /// Mode for the failsafe.
+    pub mode: ModeInput,
+    /// Raw `custom_mode`.
+    pub custom_mode: u32,
+    /// Age of the newest HEARTBEAT (s).
+    pub heartbeat_age_s: Option<f64>,
+    /// HEARTBEATs received from it.
+    pub heartbeats: u64,
+    /// Newest ATTITUDE and its age (s).
+    pub attitude: Option<(Attitude, f64)>,
+}
+
+/// A link event, for the flight recorder and the log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkEvent {
+    /// Seconds since the link opened (monotonic).
+    pub t_s: f64,
+    /// The newest frame index the core had proposed, if any.
+    pub frame: Option<u64>,
+    /// A short machine-readable kind: `autopilot_found`, `autopilot_lost`, `mode`, `reason`,
+    /// `engage_request`, `engaged`, `land_request`, `statustext`, `attitude_request`,
+    /// `shutdown`, ...
+    pub kind: &'static str,
+    /// Human-readable detail.
+    pub text: String,
+}
+
+/// Where link events go.
+pub type EventSink = Arc<dyn Fn(LinkEvent) + Send + Sync>;
+
+/// Counters, for the summary at the end and for tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    /// Setpoints sent.
+    pub setpoints: u64,
+    /// Of those, non-zero.
+    pub setpoints_nonzero: u64,
+    /// Setpoints sent by the keepalive (no new frame).
+    pub keepalives: u64,
+    /// HEARTBEATs sent.
+    pub heartbeats_sent: u64,
+    /// STATUSTEXTs sent.
+    pub statustexts: u64,
+    /// STATUSTEXTs dropped by the rate limit.
+    pub statustexts_dropped: u64,
+    /// Messages received (any sender, after signature checks).
+    pub received: u64,
+    /// Send errors.
+    pub send_errors: u64,
+    /// Receive errors returned by the connection.
+    pub recv_errors: u64,
+}
+
+#[derive(Default)]
+struct Counters {
+    setpoints: AtomicU64,
+    setpoints_nonzero: AtomicU64,
+    keepalives: AtomicU64,
+    heartbeats_sent: AtomicU64,
+    statustexts: AtomicU64,
+    statustexts_dropped: AtomicU64,
+    received: AtomicU64,
+    send_errors: AtomicU64,
+    recv_errors: AtomicU64,
+}
+
+impl Counters {
+    fn snapshot(&self) -> LinkStats {
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        LinkStats {
+            setpoints: l(&self.setpoints),
+            setpoints_nonzero: l(&self.setpoints_nonzero),
+            keepalives: l(&self.keepalives),
+            heartbeats_sent: l(&self.heartbeats_sent),
+            statustexts: l(&self.statustexts),
+            statustexts_dropped: l(&self.statustexts_dropped),
+            received: l(&self.received),
+            send_errors: l(&self.send_errors),
+            recv_errors: l(&self.recv_errors),
+        }
+    }
+}
+
+fn bump(a: &AtomicU64) {
+    a.fetch_add(1, Ordering::Relaxed);
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ApState {
+    system_id: Option<u8>,
+    component_id: u8,
+    kind: AutopilotKind,
+    armed: bool,
+    mode: ModeInput,
+    custom_mode: u32,
+    last_heartbeat: Option<Instant>,
+    heartbeats: u64,
+    attitude: Option<(Attitude, Instant)>,
+    last_ack: Option<(u32, u32, u64)>,
+}
+
+/// Why a setpoint is what it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SendReason {
+    Failsafe(Reason),
+    Guard(GuardFault),
+    Shutdown,
+}
+
+impl SendReason {
+    fn text(self) -> &'static str {
+        match self {
+            SendReason::Failsafe(r) => r.text(),
+            SendReason::Guard(g) => g.text(),
+            SendReason::Shutdown => "zero: shutting down",
+        }
+    }
+    fn severity(self) -> MavSeverity {
+        match self {
+            SendReason::Failsafe(Reason::Following) => MavSeverity::MAV_SEVERITY_INFO,
+            SendReason::Failsafe(
+                Reason::NoAutopilot | Reason::Disarmed | Reason::NotInControlMode | Reason::NoFrames
+                | Reason::LeaderSearching,
+            ) => MavSeverity::MAV_SEVERITY_NOTICE,
+            SendReason::Failsafe(
+                Reason::LostLeaderLand | Reason::LostLeaderStopStreaming | Reason::AutopilotLost,
+            )
+            | SendReason::Guard(_) => MavSeverity::MAV_SEVERITY_CRITICAL,
+            SendReason::Failsafe(_) | SendReason::Shutdown => MavSeverity::MAV_SEVERITY_WARNING,
+        }
+    }
+}
+
+/// The setpoint side's state, shared by the frame loop ([`Link::propose`] sends a frame's
+/// setpoint on the caller's thread, at once) and the sender thread (keepalives).
+struct Control {
+    failsafe: Failsafe,
+    /// The newest proposal and when it arrived.
+    proposal: Option<(Proposal, Instant)>,
+    /// Frames stopped (camera lost): everything is stale until the next proposal.
+    stalled: bool,
+    last_setpoint: Option<Instant>,
+    last_reason: Option<SendReason>,
+    last_was_follow: bool,
+    /// Since when setpoints have streamed without a gap while the autopilot was alive.
+    stream_since: Option<Instant>,
+    last_track: Option<TrackInput>,
+    stopping: bool,
+}
+
+struct Shared {
+    conn: Conn,
+    ap: Mutex<ApState>,
+    control: Mutex<Control>,
+    wake: Condvar,
+    texts: Mutex<VecDeque<(MavSeverity, String)>>,
+    stop: AtomicBool,
+    /// Set by the sender once its last zero setpoints have gone out.
+    stopped: AtomicBool,
+    counters: Counters,
+    t0: Instant,
+    params: LinkParams,
+    opts: LinkOptions,
+    events: EventSink,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic elsewhere must not stop the link: take the data as it is.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Options that come from the command line and the rest of the config.
+#[derive(Debug, Clone, Copy)]
+pub struct LinkOptions {
+    /// `--engage`: request the control mode (once).
+    pub engage: bool,
+    /// The failsafe's settings.
+    pub failsafe: FailsafeSettings,
+    /// The controller's speed limit (m/s): anything faster is refused.
+    pub max_speed_mps: f64,
+}
+
+/// Errors opening the link.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// The address does not parse or the transport does not open.
+    #[error("cannot open MAVLink link {address}: {source}{hint}")]
+    Open {
+        /// The address.
+        address: String,
+        /// Why.
+        source: std::io::Error,
+        /// A hint.
+        hint: &'static str,
+    },
+    /// A thread could not start.
+    #[error("cannot start the link thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// Opens `address` as `mavlink::connect` does, but gives serial ports a 100 ms read timeout
+/// (the crate's default of 1 ms makes the reader thread spin).
+fn open_connection(address: &str) -> std::io::Result<Conn> {
+    use mavlink::Connectable;
+    if let Some(rest) = address.strip_prefix("serial:") {
+        let (port, baud) = rest.rsplit_once(':').ok_or_else(|| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "serial address is serial:PORT:BAUD")
+        })?;
+        let baud: u32 = baud.parse().map_err(|_| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}"))
+        })?;
+        mavlink::SerialConfig::new(port.to_string(), baud)
+            .timeout(Duration::from_millis(100))
+            .connect::<MavMessage>()
+    } else {
+        mavlink::connect::<MavMessage>(address)
+    }
+}
+
+/// The running link. Dropping it stops the sender (after sending zero).
+pub struct Link {
+    shared: Arc<Shared>,
+    sender: Option<JoinHandle<()>>,
+}
+
+impl Link {
+    /// Opens the connection and starts the reader and sender threads.
+    pub fn open(params: &LinkParams, opts: LinkOptions, events: Option<EventSink>) -> Result<Link, LinkError> {
+        let address = params.address.clone();
+        let mut conn = open_connection(&address).map_err(|source| LinkError::Open {
+            hint: if address.starts_with("serial:") {
+                " (is the autopilot plugged in, and the port and baud rate right? \
+                 `--link udpout:127.0.0.1:14540` talks to a simulator)"
+            } else {
+                ""
+            },
+            address: address.clone(),
+            source,
+        })?;
+        conn.set_protocol_version(mavlink::MavlinkVersion::V2);
+        match &params.signing {
+            Some(k) => conn.setup_signing(Some(mavlink::SigningConfig::new(k.key, params.signing_link_id, true, false))),
+            None => conn.set_allow_recv_any_version(true),
+        }
+        let shared = Arc::new(Shared {
+            conn,
+            ap: Mutex::new(ApState {
+                system_id: None,
+                component_id: autopilot::AUTOPILOT_COMPONENT_ID,
+                kind: AutopilotKind::Other,
+                armed: false,
+                mode: ModeInput::Unknown,
+                custom_mode: 0,
+                last_heartbeat: None,
+                heartbeats: 0,
+                attitude: None,
+                last_ack: None,
+            }),
+            control: Mutex::new(Control {
+                failsafe: Failsafe::new(opts.failsafe),
+                proposal: None,
+                stalled: false,
+                last_setpoint: None,
+                last_reason: None,
+                last_was_follow: false,
+                stream_since: None,
+                last_track: None,
+                stopping: false,
+            }),
+            wake: Condvar::new(),
+            texts: Mutex::new(VecDeque::new()),
+            stop: AtomicBool::new(false),
+            stopped: AtomicBool::new(false),
+            counters: Counters::default(),
+            t0: Instant::now(),
+            params: params.clone(),
+            opts,
+            events: events.unwrap_or_else(|| Arc::new(|_| {})),
+        });
+        let r = shared.clone();
+        std::thread::Builder::new()
+            .name("mavlink-reader".into())
+            .spawn(move || reader_thread(r))
+            .map_err(LinkError::Thread)?;
+        let s = shared.clone();
+        let sender = std::thread::Builder::new()
+            .name("mavlink-sender".into())
+            .spawn(move || sender_thread(s))
+            .map_err(LinkError::Thread)?;
+        tracing::info!(address = %address, signing = params.signing.is_some(), engage = opts.engage, "MAVLink link open");
+        Ok(Link { shared, sender: Some(sender) })
+    }
+
+    /// The core's proposal for a new frame: the failsafe decides, and the setpoint (stamped
+    /// with the frame's time) goes out at once, on the caller's thread.
+    pub fn propose(&self, p: Proposal) {
+        let now = Instant::now();
+        let mut c = lock(&self.shared.control);
+        if c.stopping {
+            return;
+        }
+        c.proposal = Some((p, now));
+        c.stalled = false;
+        decide_and_send(&self.shared, &mut c, now, true);
+        drop(c);
+        self.shared.wake.notify_one();
+    }
+
+    /// Tells the link that frames stopped (camera lost, input ended): zero goes out now, not
+    /// a frame timeout later.
+    pub fn frames_stalled(&self) {
+        let now = Instant::now();
+        let mut c = lock(&self.shared.control);
+        if c.stopping || c.stalled {
+            return;
+        }
+        c.stalled = true;
+        decide_and_send(&self.shared, &mut c, now, false);
+        drop(c);
+        self.shared.wake.notify_one();
+    }
+
+    /// Queues a STATUSTEXT for the ground station.
+    pub fn status_text(&self, severity: MavSeverity, text: impl Into<String>) {
+        queue_text(&self.shared, severity, text.into());
+    }
+
+    /// The autopilot as seen now.
+    pub fn autopilot(&self) -> AutopilotView {
+        view(&self.shared, Instant::now())
+    }
+
+    /// The newest ATTITUDE if it is fresh enough to use.
+    pub fn attitude(&self) -> Option<Attitude> {
+        let v = self.autopilot();
+        v.attitude.and_then(|(a, age)| (age <= self.shared.params.attitude_max_age_s).then_some(a))
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> LinkStats {
+        self.shared.counters.snapshot()
+    }
+
+    /// Sends zero velocity (three times), a last STATUSTEXT, and stops the sender. The reader
+    /// thread stays blocked on the connection until the process exits.
+    pub fn shutdown(&mut self) {
+        self.stopper().stop(Duration::from_secs(2));
+        if let Some(h) = self.sender.take() {
+            let _ = h.join();
+        }
+    }
+
+    /// A handle that can only stop the link, for a signal watchdog thread.
+    pub fn stopper(&self) -> LinkStopper {
+        LinkStopper { shared: self.shared.clone() }
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
+
+/// Stops a link from another thread (see [`Link::stopper`]).
+#[derive(Clone)]
+pub struct LinkStopper {
+    shared: Arc<Shared>,
+}
+
+impl LinkStopper {
+    /// Asks the sender to send zero and stop, and waits up to `timeout` for the final zero
+    /// setpoints to have gone out.
+    pub fn stop(&self, timeout: Duration) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        self.shared.wake.notify_all();
+        let t = Instant::now();
+        while t.elapsed() < timeout && !self.shared.stopped.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
+impl Shared {
+    fn header(&self, ap: &ApState) -> MavHeader {
+        MavHeader {
+            system_id: u32::from(ap.system_id.unwrap_or(self.params.system_id)),
+            component_id: messages::COMPONENT_ID,
+            sequence: 0,
+        }
+    }
+
+    fn send(&self, ap: &ApState, msg: &MavMessage) -> bool {
+        match self.conn.send(&self.header(ap), msg) {
+            Ok(_) => true,
+            Err(e) => {
+                let n = self.counters.send_errors.fetch_add(1, Ordering::Relaxed);
+                if n < 3 || n % 100 == 0 {
+                    tracing::warn!(error = %e, count = n + 1, "MAVLink send failed");
+                }
+                false
+            }
+        }
+    }
+
+    fn event(&self, frame: Option<u64>, kind: &'static str, text: String) {
+        tracing::debug!(kind, text = %text, "link event");
+        (self.events)(LinkEvent { t_s: self.t0.elapsed().as_secs_f64(), frame, kind, text });
+    }
+}
+
+fn queue_text(shared: &Shared, severity: MavSeverity, text: String) {
+    let mut q = lock(&shared.texts);
+    if q.len() >= 32 {
+        bump(&shared.counters.statustexts_dropped);
+        return;
+    }
+    q.push_back((severity, text));
+    drop(q);
+    shared.wake.notify_one();
+}
+
+fn view_of(ap: &ApState, now: Instant) -> AutopilotView {
+    AutopilotView {
+        system_id: ap.system_id,
+        component_id: ap.component_id,
+        kind: ap.kind,
+        armed: ap.armed,
+        mode: ap.mode,
+        custom_mode: ap.custom_mode,
+        heartbeat_age_s: ap.last_heartbeat.map(|t| now.saturating_duration_since(t).as_secs_f64()),
+        heartbeats: ap.heartbeats,
+        attitude: ap.attitude.map(|(a, t)| (a, now.saturating_duration_since(t).as_secs_f64())),
+    }
+}
+
+fn view(shared: &Shared, now: Instant) -> AutopilotView {
+    view_of(&lock(&shared.ap), now)
+}
+
+fn reader_thread(shared: Arc<Shared>) {
+    loop {
+        // A panic while decoding hostile input must not end the reader: log and go on.
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| reader_loop(&shared)));
+        if r.is_err() {
+            tracing::error!("MAVLink reader panicked; restarting it");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+fn reader_loop(shared: &Shared) {
+    let mut last_error_log: Option<Instant> = None;
+    loop {
+        match shared.conn.recv() {
+            Ok((header, msg)) => {
+                bump(&shared.counters.received);
+                handle_message(shared, header, &msg);
+            }
+            Err(e) => {
+                bump(&shared.counters.recv_errors);
+                if last_error_log.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
+                    tracing::warn!(error = %e, "MAVLink receive error");
+                    last_error_log = Some(Instant::now());
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    }
+}
+
+fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
+    let Ok(sysid) = u8::try_from(header.system_id) else { return };
+    let mut ap = lock(&shared.ap);
+    match msg {
+        MavMessage::HEARTBEAT(hb) => {
+            if !autopilot::is_autopilot_heartbeat(header.component_id, hb) {
+                return;
+            }
+            let wanted = shared.params.autopilot_system_id.or(ap.system_id);
+            if wanted.is_some_and(|w| w != sysid) {
+                return;
+            }
+            ap.system_id = Some(sysid);
+            ap.component_id = header.component_id;
+            ap.kind = autopilot::kind_of(hb);
+            ap.armed = autopilot::is_armed(hb);
+            ap.mode = autopilot::mode_of(hb);
+            ap.custom_mode = hb.custom_mode;
+            ap.last_heartbeat = Some(Instant::now());
+            ap.heartbeats += 1;
+        }
+        MavMessage::ATTITUDE(a) if ap.system_id == Some(sysid) && header.component_id == ap.component_id => {
+            let att = Attitude { roll: a.roll as f64, pitch: a.pitch as f64, yaw: a.yaw as f64 };
+            if att.roll.is_finite() && att.pitch.is_finite() {
+                ap.attitude = Some((att, Instant::now()));
+            }
+        }
+        MavMessage::COMMAND_ACK(a) if ap.system_id == Some(sysid) => {
+            let n = ap.last_ack.map_or(1, |(_, _, n)| n + 1);
+            ap.last_ack = Some((a.command as u32, a.result as u32, n));
+        }
+        _ => {}
+    }
+}
+
+/// `time_boot_ms` for a setpoint: the frame's own time for a frame's setpoint (the frame clock:
+/// V4L2 time since boot for a camera, index / rate for a Y4M stream, which is what the
+/// simulator's lockstep matches), and that time plus the wall time since the frame for a
+/// keepalive.
+fn stamp_ms(shared: &Shared, c: &Control, now: Instant, new_frame: bool) -> u32 {
+    let ms = match c.proposal {
+        Some((p, at)) if p.t_s.is_finite() => {
+            let extra = if new_frame { 0.0 } else { now.saturating_duration_since(at).as_secs_f64() };
+            ((p.t_s + extra) * 1000.0).round()
+        }
+        _ => now.saturating_duration_since(shared.t0).as_secs_f64() * 1000.0,
+    };
+    (ms.max(0.0) as u64 & 0xffff_ffff) as u32
+}
+
+/// One setpoint decision and send. Called with the control state locked, by the frame loop
+/// (`new_frame`) or the sender thread (keepalive, stale frame, shutdown).
+fn decide_and_send(sh: &Shared, c: &mut Control, now: Instant, new_frame: bool) {
+    let ap = *lock(&sh.ap);
+    let v = view_of(&ap, now);
+    let params = &sh.params;
+    let opts = &sh.opts;
+    let frame = c.proposal.map(|(p, _)| p.frame);
+
+    // Leader acquired / lost, from the frames' track state.
+    if new_frame {
+        if let Some((p, _)) = c.proposal {
+            let tracked = matches!(p.track, TrackInput::Tracking | TrackInput::Coasting);
+            let was = c.last_track.is_some_and(|t| matches!(t, TrackInput::Tracking | TrackInput::Coasting));
+            if tracked && !was {
+                queue_text(sh, MavSeverity::MAV_SEVERITY_INFO, "leader acquired".into());
+                sh.event(frame, "leader", "acquired".into());
+            } else if !tracked && was {
+                queue_text(sh, MavSeverity::MAV_SEVERITY_WARNING, "leader lost".into());
+                sh.event(frame, "leader", "lost".into());
+            }
+            c.last_track = Some(p.track);
+        }
+    }
+
+    let frame_age = match (c.proposal, c.stalled) {
+        (_, true) => Some(f64::INFINITY),
+        (Some((_, at)), false) => Some(now.saturating_duration_since(at).as_secs_f64()),
+        (None, false) => None,
+    };
+    let yaw_on = params.yaw_rate_control;
+    let (out, reason, yaw) = if c.stopping {
+        (Some([0f32; 3]), SendReason::Shutdown, yaw_on.then_some(0.0))
+    } else {
+        let track = c.proposal.map_or(TrackInput::Searching, |(p, _)| p.track);
+        let d: Decision = c.failsafe.update(&Inputs {
+            now_s: now.saturating_duration_since(sh.t0).as_secs_f64(),
+            frame_age_s: frame_age,
+            track,
+            heartbeat_age_s: v.heartbeat_age_s,
+            armed: v.armed,
+            mode: v.mode,
+        });
+        if d.request_land {
+            match (autopilot::land_params(ap.kind), ap.system_id) {
+                (Some(p), Some(sys)) => {
+                    sh.send(&ap, &messages::set_mode(sys, ap.component_id, p));
+                    sh.event(frame, "land_request", format!("{} LAND requested", ap.kind.name()));
+                }
+                _ => sh.event(frame, "land_request", "LAND not available for this autopilot".into()),
+            }
+        }
+        match d.output {
+            Output::Follow => {
+                let p = c.proposal.map(|(p, _)| p);
+                let yaw_rate = match (yaw_on, p.and_then(|p| p.leader_body_m)) {
+                    (true, Some(l)) => (params.yaw_rate_gain_per_s * l[1].atan2(l[0]))
+                        .clamp(-params.max_yaw_rate_rps, params.max_yaw_rate_rps),
+                    _ => 0.0,
+                };
+                let cmd = p.map_or([0.0; 3], |p| p.cmd_body_mps);
+                match messages::check_velocity(cmd, yaw_rate, opts.max_speed_mps, params.max_yaw_rate_rps) {
+                    Ok((vel, y)) => (Some(vel), SendReason::Failsafe(d.reason), yaw_on.then_some(y)),
+                    Err(g) => (Some([0.0; 3]), SendReason::Guard(g), yaw_on.then_some(0.0)),
+                }
+            }
+            Output::Zero => (Some([0.0; 3]), SendReason::Failsafe(d.reason), yaw_on.then_some(0.0)),
+            Output::StopStreaming => (None, SendReason::Failsafe(d.reason), None),
+        }
+    };
+    if c.last_reason != Some(reason) {
+        match reason {
+            SendReason::Failsafe(Reason::Following) => tracing::info!(frame, "{}", reason.text()),
+            _ => tracing::warn!(frame, "{}", reason.text()),
+        }
+        sh.event(frame, "reason", reason.text().to_string());
+        queue_text(sh, reason.severity(), reason.text().to_string());
+        c.last_reason = Some(reason);
+    }
+    let alive = v.heartbeat_age_s.is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
+    match out {
+        Some(vel) => {
+            let target = ap.system_id.unwrap_or(params.system_id);
+            let msg = messages::velocity_setpoint(stamp_ms(sh, c, now, new_frame), target, ap.component_id, vel, yaw);
+            if sh.send(&ap, &msg) {
+                bump(&sh.counters.setpoints);
+                if vel != [0.0; 3] {
+                    bump(&sh.counters.setpoints_nonzero);
+                }
+                if !new_frame {
+                    bump(&sh.counters.keepalives);
+                }
+            }
+            if alive {
+                c.stream_since.get_or_insert(now);
+            } else {
+                c.stream_since = None;
+            }
+        }
+        None => c.stream_since = None,
+    }
+    c.last_setpoint = Some(now);
+    c.last_was_follow = reason == SendReason::Failsafe(Reason::Following);
+}
+
+/// The sender thread's own memory (events, `--engage`, ATTITUDE requests, STATUSTEXT rate).
+struct SenderState {
+    was_alive: bool,
+    last_mode: Option<(bool, u32, ModeInput)>,
+    last_ack_n: u64,
+    engage_done: bool,
+    engage_attempts: u32,
+    engage_last: Option<Instant>,
+    engage_mode_at_start: Option<u32>,
+    attitude_last_request: Option<Instant>,
+    tokens: f64,
+    last_refill: Instant,
+}
+
+fn send_texts(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64>) {
+    let now = Instant::now();
+    let rate = sh.params.statustext_max_per_s;
+    st.tokens = (st.tokens + now.duration_since(st.last_refill).as_secs_f64() * rate).min(rate.max(1.0));
+    st.last_refill = now;
+    // Over the rate, texts wait in the queue (which drops beyond 32).
+    while st.tokens >= 1.0 {
+        let Some((sev, text)) = lock(&sh.texts).pop_front() else { break };
+        st.tokens -= 1.0;
+        if sh.send(ap, &messages::statustext(sev, &text)) {
+            bump(&sh.counters.statustexts);
+        }
+        sh.event(frame, "statustext", text);
+    }
+}
+
+fn sender_thread(sh: Arc<Shared>) {
+    let params = sh.params.clone();
+    let opts = sh.opts;
+    let keepalive = Duration::from_secs_f64(params.keepalive_period_s);
+    let frame_timeout = Duration::from_secs_f64(opts.failsafe.frame_timeout_s);
+    let mut st = SenderState {
+        was_alive: false,
+        last_mode: None,
+        last_ack_n: 0,
+        engage_done: !opts.engage,
+        engage_attempts: 0,
+        engage_last: None,
+        engage_mode_at_start: None,
+        attitude_last_request: None,
+        tokens: params.statustext_max_per_s.max(1.0),
+        last_refill: Instant::now(),
+    };
+    let mut next_heartbeat = Instant::now();
+    queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, "follower started".into());
+    loop {
+        let now = Instant::now();
+        let ap = *lock(&sh.ap);
+        let v = view_of(&ap, now);
+        let alive = v.heartbeat_age_s.is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
+
+        if now >= next_heartbeat {
+            if sh.send(&ap, &messages::heartbeat()) {
+                bump(&sh.counters.heartbeats_sent);
+            }
+            next_heartbeat += Duration::from_secs(1);
+            if next_heartbeat <= now {
+                next_heartbeat = now + Duration::from_secs(1);
+            }
+        }
+
+        let mut c = lock(&sh.control);
+        let frame = c.proposal.map(|(p, _)| p.frame);
+
+        // Autopilot found / lost / mode changes / acks.
+        if alive != st.was_alive {
+            if alive {
+                let text = format!("autopilot found: {} sysid {}", ap.kind.name(), ap.system_id.unwrap_or(0));
+                tracing::info!("{text}");
+                sh.event(frame, "autopilot_found", text.clone());
+                queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, text);
+                st.attitude_last_request = None;
+            } else {
+                let text = format!("autopilot lost: no heartbeat for {:.1} s", v.heartbeat_age_s.unwrap_or(0.0));
+                tracing::warn!("{text}");
+                sh.event(frame, "autopilot_lost", text);
+                st.last_mode = None;
+            }
+            st.was_alive = alive;
+        }
+        if alive {
+            let m = (ap.armed, ap.custom_mode, ap.mode);
+            if st.last_mode != Some(m) {
+                let text = format!(
+                    "autopilot {} {}",
+                    if ap.armed { "armed" } else { "disarmed" },
+                    autopilot::mode_name(ap.kind, ap.custom_mode)
+                );
+                tracing::info!("{text}");
+                sh.event(frame, "mode", text);
+                st.last_mode = Some(m);
+            }
+        }
+        if let Some((cmd, result, n)) = ap.last_ack {
+            if n != st.last_ack_n {
+                st.last_ack_n = n;
+                sh.event(frame, "command_ack", format!("command {cmd} result {result}"));
+            }
+        }
+
+        if sh.stop.load(Ordering::SeqCst) {
+            // Zero three times a few ms apart (a lost UDP datagram must not leave the last
+            // command non-zero), the goodbye, then the mark that `LinkStopper` waits for.
+            c.stopping = true;
+            for k in 0..3 {
+                if k > 0 {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                decide_and_send(&sh, &mut c, Instant::now(), false);
+            }
+            drop(c);
+            queue_text(&sh, MavSeverity::MAV_SEVERITY_NOTICE, "follower stopping: zero velocity".into());
+            st.tokens = st.tokens.max(2.0);
+            send_texts(&sh, &mut st, &ap, frame);
+            sh.event(frame, "shutdown", "zero velocity sent, link stopped".into());
+            sh.stopped.store(true, Ordering::SeqCst);
+            return;
+        }
+
+        // Keepalive: at least every keepalive period, and at once when the frame that allowed
+        // a non-zero command goes stale.
+        let due = c.last_setpoint.is_none_or(|t| now.saturating_duration_since(t) >= keepalive);
+        let stale = c.last_was_follow
+            && (c.stalled || c.proposal.is_none_or(|(_, at)| now.saturating_duration_since(at) >= frame_timeout));
+        if due || stale {
+            decide_and_send(&sh, &mut c, now, false);
+        }
+
+        // --engage: request the mode at most `engage_max_attempts` times, only before it has
+        // ever been confirmed, and give up for good if the pilot changes mode meanwhile: the
+        // binary never takes control back.
+        if !st.engage_done {
+            if alive && v.mode == ModeInput::Control {
+                st.engage_done = true;
+                let text = format!("engaged: {} confirmed", ap.kind.control_mode_name());
+                sh.event(frame, "engaged", text.clone());
+                queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, text);
+            } else if alive && st.engage_mode_at_start.is_some_and(|m| m != ap.custom_mode) {
+                st.engage_done = true;
+                let text = "engage cancelled: pilot changed mode".to_string();
+                sh.event(frame, "engage_cancelled", text.clone());
+                queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
+            } else if alive
+                && v.armed
+                && c.stream_since.is_some_and(|t| now.duration_since(t).as_secs_f64() >= params.engage_stream_s)
+                && st.engage_last.is_none_or(|t| now.duration_since(t).as_secs_f64() >= params.engage_retry_s)
+            {
+                match (autopilot::engage_params(ap.kind), ap.system_id) {
+                    (Some(p), Some(sys)) if st.engage_attempts < params.engage_max_attempts => {
+                        st.engage_attempts += 1;
+                        st.engage_last = Some(now);
+                        st.engage_mode_at_start.get_or_insert(ap.custom_mode);
+                        sh.send(&ap, &messages::set_mode(sys, ap.component_id, p));
+                        let text = format!(
+                            "engage: requesting {} ({}/{})",
+                            ap.kind.control_mode_name(),
+                            st.engage_attempts,
+                            params.engage_max_attempts
+                        );
+                        sh.event(frame, "engage_request", text.clone());
+                        queue_text(&sh, MavSeverity::MAV_SEVERITY_NOTICE, text);
+                    }
+                    (Some(_), _) => {
+                        st.engage_done = true;
+                        let text = "engage failed: mode not confirmed".to_string();
+                        sh.event(frame, "engage_failed", text.clone());
+                        queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
+                    }
+                    (None, _) => {
+                        st.engage_done = true;
+                        let text = format!("engage refused: {}", ap.kind.name());
+                        sh.event(frame, "engage_failed", text.clone());
+                        queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
+                    }
+                }
+            }
+        }
+
+        // ATTITUDE for de-rotation: ask until it arrives, every 2 s.
+        if params.attitude_derotation && alive {
+            let fresh = v.attitude.is_some_and(|(_, age)| age <= params.attitude_max_age_s);
+            if !fresh && st.attitude_last_request.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(2)) {
+                if let Some(sys) = ap.system_id {
+                    sh.send(&ap, &messages::request_attitude(sys, ap.component_id, params.attitude_rate_hz));
+                    sh.event(frame, "attitude_request", format!("ATTITUDE at {} Hz", params.attitude_rate_hz));
+                }
+                st.attitude_last_request = Some(now);
+            }
+        }
+
+        // Sleep until the next thing is due (25 ms at most), or a proposal, text or stop.
+        let mut deadline = next_heartbeat.min(now + Duration::from_millis(25));
+        if let Some(t) = c.last_setpoint {
+            deadline = deadline.min(t + keepalive);
+        }
+        if c.last_was_follow {
+            if let Some((_, at)) = c.proposal {
+                deadline = deadline.min(at + frame_timeout);
+            }
+        }
+        drop(c);
+        send_texts(&sh, &mut st, &ap, frame);
+        if !lock(&sh.texts).is_empty() {
+            let rate = params.statustext_max_per_s;
+            deadline = deadline.min(now + Duration::from_secs_f64(((1.0 - st.tokens) / rate).clamp(0.001, 1.0)));
+        }
+        let c = lock(&sh.control);
+        let wait = deadline.saturating_duration_since(Instant::now());
+        if !wait.is_zero() && !sh.stop.load(Ordering::SeqCst) {
+            let _ = sh.wake.wait_timeout(c, wait);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_defaults_validate() {
+        let c: LinkConfig = toml::from_str("").unwrap();
+        let p = c.validate(Path::new("/")).unwrap();
+        assert_eq!(p.address, "serial:/dev/ttyACM0:921600");
+        assert!((p.keepalive_period_s - 0.05).abs() < 1e-12);
+        assert!(p.signing.is_none());
+        assert!(toml::from_str::<LinkConfig>("nope = 1").is_err());
+    }
+
+    #[test]
+    fn config_errors_name_the_key() {
+        for (k, v) in [
+            ("keepalive_rate_hz", "5.0"),
+            ("keepalive_rate_hz", "nan"),
+            ("system_id", "0"),
+            ("yaw_rate_gain_per_s", "-1.0"),
+            ("engage_max_attempts", "0"),
+            ("signing_key_file", "\"/nonexistent/key\""),
+        ] {
+            let c: LinkConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
+            let e = c.validate(Path::new("/")).unwrap_err();
+            assert!(e.contains(&format!("link.{k}")), "{k}: {e}");
+        }
+    }
+
+    #[test]
+    fn signing_keys_raw_or_hex() {
+        let dir = tempfile::tempdir().unwrap();
+        let raw = dir.path().join("raw.key");
+        std::fs::write(&raw, [7u8; 32]).unwrap();
+        assert_eq!(load_signing_key(&raw).unwrap(), [7u8; 32]);
+        let hex = dir.path().join("hex.key");
+        std::fs::write(&hex, format!("{}\n", "0a".repeat(32))).unwrap();
+        assert_eq!(load_signing_key(&hex).unwrap(), [10u8; 32]);
+        let bad = dir.path().join("bad.key");
+        std::fs::write(&bad, "short").unwrap();
+        assert!(load_signing_key(&bad).is_err());
+        let c = LinkConfig { signing_key_file: "hex.key".into(), ..Default::default() };
+        assert_eq!(c.validate(dir.path()).unwrap().signing.unwrap().key, [10u8; 32]);
+    }
+
+    #[test]
+    fn derotation_undoes_roll_and_pitch() {
+        // A point straight ahead on the horizon, seen from a body pitched up by 0.2 rad,
+        // appears below the body x axis (z > 0 in FRD); de-rotation puts it back.
+        let pitch: f64 = 0.2;
+        let p_body = [pitch.cos() * 3.0, 0.0, pitch.sin() * 3.0];
+        let p = derotate_roll_pitch(p_body, 0.0, pitch);
+        assert!((p[0] - 3.0).abs() < 1e-12 && p[1].abs() < 1e-12 && p[2].abs() < 1e-12, "{p:?}");
+        // Roll right by 0.3 rad: a point to the right on the horizon appears below body y.
+        let roll: f64 = 0.3;
+        let p_body = [0.0, roll.cos() * 2.0, -roll.sin() * 2.0];
+        let p = derotate_roll_pitch(p_body, roll, 0.0);
+        assert!(p[0].abs() < 1e-12 && (p[1] - 2.0).abs() < 1e-12 && p[2].abs() < 1e-12, "{p:?}");
+        // Norm preserved.
+        let q = derotate_roll_pitch([1.0, 2.0, 3.0], 0.4, -0.7);
+        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+        assert!((n - 14f64.sqrt()).abs() < 1e-12);
+    }
+}

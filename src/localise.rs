@@ -1,0 +1,185 @@
+//! Localisation: blob (centroid, area) -> leader position in the camera frame and in the body
+//! frame.
+//!
+//! Geometry (the contract's, shared with the Python renderer):
+//! - Image W x H pixels (the model input), pixel (i, j) covers [i, i+1) x [j, j+1). Pinhole with
+//!   the principal point at (W/2, H/2) and focal lengths fx = (W/2) / tan(hfov/2),
+//!   fy = (H/2) / tan(vfov/2), in pixels.
+//! - Camera frame: x right, y down, z forward along the optical axis, metres. A point (X, Y, Z)
+//!   projects to u = W/2 + fx X/Z, v = H/2 + fy Y/Z.
+//!
+//! Range from area. A fronto-parallel patch of area a at depth Z covers a fx fy / Z^2 pixels.
+//! The leader's effective frontal area is a = width * height * silhouette_fill, and the blob
+//! covers n = A_t W H pixels, so
+//!
+//! ```text
+//! Z = sqrt(a fx fy / (A_t W H))
+//! ```
+//!
+//! Bearing from the centroid (cx, cy), inverting the projection at that depth:
+//! X = (cx - W/2) Z / fx, Y = (cy - H/2) Z / fy. The leader's "position" is the centre of its
+//! bounding box, which the mass centroid of a level, symmetric silhouette approximates.
+//!
+//! Body frame (FRD: x forward, y right, z down, origin at the follower's reference point):
+//! p_body = R_bc p_cam + t, where R_bc = R_z(yaw) R_y(pitch) R_x(roll) B is the configured
+//! mounting (see [`crate::config::mount_rotation`]; B maps a forward-looking camera's axes, so
+//! that with zero angles forward = z_cam, right = x_cam, down = y_cam) and t is the camera's
+//! offset in the body frame.
+//!
+//! The error of Z grows with range (dZ/Z = -1/2 dA/A, and the area of a distant blob is a few
+//! pixels), which [`CameraModel::measurement_cov`] expresses for the filter.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::config::{CameraConfig, LeaderConfig, TrackConfig};
+
+/// Intrinsics and mounting, fixed at start-up.
+#[derive(Debug, Clone)]
+pub struct CameraModel {
+    pub width: usize,
+    pub height: usize,
+    /// Focal lengths, pixels.
+    pub fx: f64,
+    pub fy: f64,
+    pub body_from_camera: Matrix3<f64>,
+    pub offset_body_m: Vector3<f64>,
+    /// Leader effective frontal area, m^2.
+    pub leader_area_m2: f64,
+}
+
+/// A leader position fix from one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    /// Camera frame (x right, y down, z forward), metres.
+    pub cam_m: Vector3<f64>,
+    /// Body frame FRD, metres.
+    pub body_m: Vector3<f64>,
+}
+
+impl CameraModel {
+    pub fn new(width: usize, height: usize, cam: &CameraConfig, leader: &LeaderConfig) -> Self {
+        let fx = (width as f64 / 2.0) / (cam.hfov_rad / 2.0).tan();
+        let fy = (height as f64 / 2.0) / (cam.vfov_rad / 2.0).tan();
+        Self {
+            width,
+            height,
+            fx,
+            fy,
+            body_from_camera: cam.body_from_camera,
+            offset_body_m: cam.offset_body_m,
+            leader_area_m2: leader.effective_area_m2(),
+        }
+    }
+
+    /// Camera-frame position from centroid (pixels) and area fraction; None if the area is not
+    /// positive.
+    pub fn camera_point(&self, centroid_px: [f64; 2], area_frac: f64) -> Option<Vector3<f64>> {
+        if !(area_frac > 0.0) {
+            return None;
+        }
+        let (w, h) = (self.width as f64, self.height as f64);
+        let z = (self.leader_area_m2 * self.fx * self.fy / (area_frac * w * h)).sqrt();
+        let x = (centroid_px[0] - w / 2.0) * z / self.fx;
+        let y = (centroid_px[1] - h / 2.0) * z / self.fy;
+        Some(Vector3::new(x, y, z))
+    }
+
+    /// Camera frame -> body frame.
+    pub fn to_body(&self, cam: &Vector3<f64>) -> Vector3<f64> {
+        self.body_from_camera * cam + self.offset_body_m
+    }
+
+    /// Both frames at once.
+    pub fn fix(&self, centroid_px: [f64; 2], area_frac: f64) -> Option<Fix> {
+        let cam_m = self.camera_point(centroid_px, area_frac)?;
+        Some(Fix { cam_m, body_m: self.to_body(&cam_m) })
+    }
+
+    /// Projects a camera-frame point to pixels (for tests and overlays).
+    pub fn project(&self, cam: &Vector3<f64>) -> [f64; 2] {
+        [self.width as f64 / 2.0 + self.fx * cam.x / cam.z, self.height as f64 / 2.0 + self.fy * cam.y / cam.z]
+    }
+
+    /// Projects a body-frame point into the image (pixels), if it is in front of the camera.
+    pub fn project_body(&self, body: &Vector3<f64>) -> Option<[f64; 2]> {
+        let cam = self.body_from_camera.transpose() * (body - self.offset_body_m);
+        (cam.z > 1e-6).then(|| self.project(&cam))
+    }
+
+    /// Measurement covariance of a fix, in the body frame: in the camera frame, lateral
+    /// sigma = centroid_std_px * Z / f (a pixel of centroid error is Z/f metres), depth
+    /// sigma = range_std_frac * Z, each at least min_std_m; then rotated, R_b = R_bc R_c R_bc^T.
+    pub fn measurement_cov(&self, cam: &Vector3<f64>, t: &TrackConfig) -> Matrix3<f64> {
+        let z = cam.z.abs();
+        let sx = (t.centroid_std_px * z / self.fx).max(t.min_std_m);
+        let sy = (t.centroid_std_px * z / self.fy).max(t.min_std_m);
+        let sz = (t.range_std_frac * z).max(t.min_std_m);
+        let rc = Matrix3::from_diagonal(&Vector3::new(sx * sx, sy * sy, sz * sz));
+        self.body_from_camera * rc * self.body_from_camera.transpose()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{mount_rotation, Config};
+    use std::path::Path;
+
+    fn model() -> CameraModel {
+        let c = Config::defaults(Path::new("/"));
+        CameraModel::new(96, 72, &c.camera, &c.leader)
+    }
+
+    #[test]
+    fn focal_lengths_follow_the_contract() {
+        let m = model();
+        assert!((m.fx - 48.0 / (18.5f64).to_radians().tan()).abs() < 1e-9);
+        assert!((m.fy - 36.0 / (14.0f64).to_radians().tan()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn area_and_centroid_invert_the_projection() {
+        let m = model();
+        for p in [Vector3::new(0.0, 0.0, 2.0), Vector3::new(0.3, -0.2, 1.5), Vector3::new(-0.8, 0.4, 4.0)] {
+            // The pixels a patch of the leader's area covers at depth z.
+            let n = m.leader_area_m2 * m.fx * m.fy / (p.z * p.z);
+            let c = m.project(&p);
+            let got = m.camera_point(c, n / (96.0 * 72.0)).unwrap();
+            assert!((got - p).norm() < 1e-9, "{got} vs {p}");
+        }
+        assert!(m.camera_point([48.0, 36.0], 0.0).is_none());
+    }
+
+    #[test]
+    fn image_centre_is_straight_ahead_in_body_frame() {
+        let m = model();
+        let f = m.fix([48.0, 36.0], 0.01).unwrap();
+        assert!(f.body_m.x > 0.0 && f.body_m.y.abs() < 1e-12 && f.body_m.z.abs() < 1e-12);
+        // Right of centre is body +y, below centre is body +z (down).
+        let f = m.fix([60.0, 50.0], 0.01).unwrap();
+        assert!(f.body_m.y > 0.0 && f.body_m.z > 0.0);
+    }
+
+    #[test]
+    fn mounting_rotation_and_offset_apply() {
+        let mut m = model();
+        m.body_from_camera = mount_rotation(0.0, 20f64.to_radians(), 0.0);
+        m.offset_body_m = Vector3::new(0.1, 0.0, 0.05);
+        // Straight along a camera pitched up 20 deg: forward and up (negative z).
+        let p = m.to_body(&Vector3::new(0.0, 0.0, 2.0));
+        assert!((p.x - (0.1 + 2.0 * 20f64.to_radians().cos())).abs() < 1e-12);
+        assert!((p.z - (0.05 - 2.0 * 20f64.to_radians().sin())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn measurement_noise_grows_with_range_and_is_spd() {
+        let m = model();
+        let t = Config::defaults(Path::new("/")).track;
+        let near = m.measurement_cov(&Vector3::new(0.0, 0.0, 1.0), &t);
+        let far = m.measurement_cov(&Vector3::new(0.0, 0.0, 4.0), &t);
+        assert!(far.trace() > near.trace());
+        assert!(far.cholesky().is_some());
+        // Depth noise is along body x for a forward camera.
+        assert!(far[(0, 0)] > far[(1, 1)] && far[(0, 0)] > far[(2, 2)]);
+    }
+}

@@ -1,0 +1,344 @@
+//! The flight core: one frame in, one velocity command out, every intermediate value recorded.
+//!
+//! [`Pipeline`] owns the resize, the segmenter, measurement, localisation, the filter and the
+//! controller, and all their buffers, allocated at start-up. [`Pipeline::step`] runs them on one
+//! frame and fills the same [`StepRecord`] every time: no heap allocation per frame in steady
+//! state (a counting-allocator test in `tests/` holds it to that). It never fails: a frame that
+//! cannot be used (bad buffer, inference error, heatmap with NaN/Inf) is refused in the record
+//! ([`StepRecord::refusal`]) and the command is zero.
+//!
+//! Replay (`follower replay`) and flight (`follower fly`) call the same `step`; the time in
+//! the record is the frame's, so a replay is deterministic apart from `stage_us`.
+
+use std::time::Instant;
+
+use nalgebra::Vector3;
+
+use crate::config::Config;
+use crate::control::Controller;
+use crate::frame::{AreaResizer, FrameRef};
+use crate::localise::CameraModel;
+use crate::measure::{self, Blob, Measurement};
+use crate::segment::{OrtSegmenter, SegmentError, Segmenter};
+use crate::track::{FixOutcome, TrackState, Tracker};
+
+/// Why a frame gave no detection (an ordinary value, not an error).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// Nothing, or fewer than `measure.min_area_px` pixels, above threshold.
+    TooSmall,
+    /// More than `measure.max_area_frac` of the image above threshold.
+    TooLarge,
+    /// The range from area falls outside [`track.min_range_m`, `track.max_range_m`].
+    RangeOutOfBounds,
+    /// The Mahalanobis gate refused the fix.
+    Gated,
+}
+
+/// Why a frame was refused: nothing from it may move the follower.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// The frame buffer did not match its size, or its timestamp was not finite.
+    BadFrame,
+    /// The segmenter failed on this frame.
+    InferenceFailed,
+    /// The heatmap held NaN or Inf.
+    NonFiniteHeatmap,
+}
+
+impl Rejection {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Rejection::TooSmall => "too_small",
+            Rejection::TooLarge => "too_large",
+            Rejection::RangeOutOfBounds => "range_out_of_bounds",
+            Rejection::Gated => "gated",
+        }
+    }
+}
+
+impl Refusal {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Refusal::BadFrame => "bad_frame",
+            Refusal::InferenceFailed => "inference_failed",
+            Refusal::NonFiniteHeatmap => "non_finite_heatmap",
+        }
+    }
+}
+
+/// Time spent in each stage of one step, microseconds (wall clock: for profiling only, never
+/// for control).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageTimes {
+    pub resize: f64,
+    pub segment: f64,
+    pub measure: f64,
+    pub localise: f64,
+    pub track: f64,
+    pub control: f64,
+    pub total: f64,
+}
+
+impl StageTimes {
+    pub const NAMES: [&'static str; 7] = ["resize", "segment", "measure", "localise", "track", "control", "total"];
+    pub fn values(&self) -> [f64; 7] {
+        [self.resize, self.segment, self.measure, self.localise, self.track, self.control, self.total]
+    }
+}
+
+/// Everything one step computed. Units and frames in the field names.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct StepRecord {
+    /// Frame timestamp, s.
+    pub t_s: f64,
+    /// Frame index from the source.
+    pub frame: u64,
+    /// A fix from this frame was accepted by the filter (or started a track).
+    pub detected: bool,
+    /// Set when the frame was refused (command zero).
+    pub refusal: Option<Refusal>,
+    /// Set when the frame gave no usable fix.
+    pub rejection: Option<Rejection>,
+    /// The blob measured in the heatmap (zero when refused).
+    pub blob: Blob,
+    /// Raw fix, camera frame (x right, y down, z forward), m.
+    pub leader_cam_m: Option<Vector3<f64>>,
+    /// Raw fix, body frame FRD, m.
+    pub leader_meas_body_m: Option<Vector3<f64>>,
+    /// Squared Mahalanobis distance of the fix, when it reached the filter's gate.
+    pub mahalanobis_sq: Option<f64>,
+    /// Filtered leader position, body FRD, m (when tracking or coasting).
+    pub leader_body_m: Option<Vector3<f64>>,
+    /// Filtered leader velocity, body FRD, m/s.
+    pub leader_vel_body_mps: Option<Vector3<f64>>,
+    pub track: TrackState,
+    /// Formation setpoint, body FRD, m.
+    pub setpoint_body_m: Option<Vector3<f64>>,
+    /// Velocity command, body FRD (forward, right, down), m/s. Always finite, |v| <= limit.
+    pub cmd_body_mps: Vector3<f64>,
+    pub stage_us: StageTimes,
+}
+
+impl StepRecord {
+    /// Whether the command is non-zero.
+    pub fn commanding(&self) -> bool {
+        self.cmd_body_mps != Vector3::zeros()
+    }
+}
+
+/// Why a pipeline could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Segment(#[from] SegmentError),
+    #[error("the segmenter takes {got:?} (w, h) but the config says {want:?} (inference.input_width/input_height)")]
+    SizeMismatch { got: (usize, usize), want: (usize, usize) },
+}
+
+/// The flight core.
+pub struct Pipeline {
+    resizer: AreaResizer,
+    segmenter: Box<dyn Segmenter>,
+    measure_cfg: crate::config::MeasureConfig,
+    camera: CameraModel,
+    tracker: Tracker,
+    controller: Controller,
+    track_cfg: crate::config::TrackConfig,
+    input: Vec<f32>,
+    heatmap: Vec<f32>,
+    record: StepRecord,
+}
+
+fn us(since: Instant) -> f64 {
+    // Rounded to 0.1 us: the figure is for profiling.
+    (since.elapsed().as_secs_f64() * 1e7).round() / 10.0
+}
+
+impl Pipeline {
+    /// Builds the core with the ONNX Runtime segmenter named by the config.
+    pub fn from_config(cfg: &Config) -> Result<Self, PipelineError> {
+        let seg = OrtSegmenter::new(&cfg.inference, &cfg.base_dir)?;
+        Self::with_segmenter(cfg, Box::new(seg))
+    }
+
+    /// Builds the core around any segmenter of the configured input size.
+    pub fn with_segmenter(cfg: &Config, segmenter: Box<dyn Segmenter>) -> Result<Self, PipelineError> {
+        let want = (cfg.inference.input_width, cfg.inference.input_height);
+        let got = segmenter.input_size();
+        if got != want {
+            return Err(PipelineError::SizeMismatch { got, want });
+        }
+        let (w, h) = want;
+        Ok(Self {
+            resizer: AreaResizer::new(w, h),
+            segmenter,
+            measure_cfg: cfg.measure.clone(),
+            camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader),
+            tracker: Tracker::new(cfg.track.clone()),
+            controller: Controller::new(cfg.control.clone()),
+            track_cfg: cfg.track.clone(),
+            input: vec![0.0; w * h],
+            heatmap: vec![0.0; w * h],
+            record: StepRecord::default(),
+        })
+    }
+
+    /// Model input size (w, h).
+    pub fn input_size(&self) -> (usize, usize) {
+        self.resizer.out_size()
+    }
+    /// The last model input (luma / 255, row-major).
+    pub fn model_input(&self) -> &[f32] {
+        &self.input
+    }
+    /// The last heatmap (raw network output, row-major).
+    pub fn heatmap(&self) -> &[f32] {
+        &self.heatmap
+    }
+    /// The last record.
+    pub fn record(&self) -> &StepRecord {
+        &self.record
+    }
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+    pub fn threshold(&self) -> f32 {
+        self.measure_cfg.threshold
+    }
+
+    /// Refuses a frame that is not a valid `FrameRef` (for sources that hand raw buffers): the
+    /// filter still advances to `t_s` if it is finite, and the command is zero.
+    pub fn refuse(&mut self, t_s: f64, frame: u64, refusal: Refusal) -> &StepRecord {
+        let start = Instant::now();
+        let t = if t_s.is_finite() { t_s } else { self.record.t_s };
+        self.begin(t, frame);
+        self.record.refusal = Some(refusal);
+        self.finish_track(t, None);
+        self.record.cmd_body_mps = Vector3::zeros();
+        self.record.setpoint_body_m = None;
+        self.record.stage_us.total = us(start);
+        &self.record
+    }
+
+    fn begin(&mut self, t_s: f64, frame: u64) {
+        let r = &mut self.record;
+        r.t_s = t_s;
+        r.frame = frame;
+        r.detected = false;
+        r.refusal = None;
+        r.rejection = None;
+        r.blob = Blob::default();
+        r.leader_cam_m = None;
+        r.leader_meas_body_m = None;
+        r.mahalanobis_sq = None;
+        r.leader_body_m = None;
+        r.leader_vel_body_mps = None;
+        r.setpoint_body_m = None;
+        r.cmd_body_mps = Vector3::zeros();
+        r.stage_us = StageTimes::default();
+    }
+
+    /// Runs the tracker with a fix (or none) and records its outcome.
+    fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, nalgebra::Matrix3<f64>)>) {
+        let outcome = self.tracker.step(t, fix);
+        let r = &mut self.record;
+        match outcome {
+            FixOutcome::Initialised => r.detected = true,
+            FixOutcome::Accepted { mahalanobis_sq } => {
+                r.detected = true;
+                r.mahalanobis_sq = Some(mahalanobis_sq);
+            }
+            FixOutcome::Gated { mahalanobis_sq } => {
+                r.rejection = Some(Rejection::Gated);
+                r.mahalanobis_sq = Some(mahalanobis_sq);
+            }
+            FixOutcome::None => {}
+        }
+        r.track = self.tracker.state();
+        r.leader_body_m = self.tracker.position();
+        r.leader_vel_body_mps = self.tracker.velocity();
+    }
+
+    /// One frame through the whole chain.
+    pub fn step(&mut self, frame: FrameRef<'_>) -> &StepRecord {
+        let t0 = Instant::now();
+        let t = frame.t_s();
+        self.begin(t, frame.index());
+
+        self.resizer.resize(&frame, &mut self.input);
+        let t1 = Instant::now();
+        self.record.stage_us.resize = (t1 - t0).as_secs_f64() * 1e6;
+
+        let seg = self.segmenter.segment(&self.input, &mut self.heatmap);
+        let t2 = Instant::now();
+        self.record.stage_us.segment = (t2 - t1).as_secs_f64() * 1e6;
+        if let Err(e) = seg {
+            tracing::warn!(frame = frame.index(), error = %e, "inference failed; frame refused, command zero");
+            self.record.refusal = Some(Refusal::InferenceFailed);
+        }
+
+        let (w, h) = self.resizer.out_size();
+        let mut fix = None;
+        if self.record.refusal.is_none() {
+            match measure::measure(&self.heatmap, w, h, &self.measure_cfg) {
+                Measurement::NonFinite { index } => {
+                    tracing::warn!(frame = frame.index(), index, "heatmap holds NaN/Inf; frame refused, command zero");
+                    self.record.refusal = Some(Refusal::NonFiniteHeatmap);
+                }
+                Measurement::TooSmall(b) => {
+                    self.record.blob = b;
+                    self.record.rejection = Some(Rejection::TooSmall);
+                }
+                Measurement::TooLarge(b) => {
+                    self.record.blob = b;
+                    self.record.rejection = Some(Rejection::TooLarge);
+                }
+                Measurement::Detected(b) => {
+                    self.record.blob = b;
+                    fix = b.centroid_px.map(|c| (c, b.area_frac));
+                }
+            }
+        }
+        let t3 = Instant::now();
+        self.record.stage_us.measure = (t3 - t2).as_secs_f64() * 1e6;
+
+        let mut body_fix = None;
+        if let Some((c, a)) = fix {
+            if let Some(f) = self.camera.fix(c, a) {
+                self.record.leader_cam_m = Some(f.cam_m);
+                self.record.leader_meas_body_m = Some(f.body_m);
+                if f.cam_m.z < self.track_cfg.min_range_m || f.cam_m.z > self.track_cfg.max_range_m {
+                    self.record.rejection = Some(Rejection::RangeOutOfBounds);
+                } else {
+                    body_fix = Some((f.body_m, self.camera.measurement_cov(&f.cam_m, &self.track_cfg)));
+                }
+            }
+        }
+        let t4 = Instant::now();
+        self.record.stage_us.localise = (t4 - t3).as_secs_f64() * 1e6;
+
+        self.finish_track(t, body_fix);
+        let t5 = Instant::now();
+        self.record.stage_us.track = (t5 - t4).as_secs_f64() * 1e6;
+
+        if self.record.refusal.is_none() {
+            let out = self.controller.update(self.record.track, self.record.leader_body_m);
+            self.record.setpoint_body_m = out.setpoint_body_m;
+            self.record.cmd_body_mps = out.cmd_body_mps;
+        }
+        let t6 = Instant::now();
+        let r = &mut self.record.stage_us;
+        r.control = (t6 - t5).as_secs_f64() * 1e6;
+        r.total = (t6 - t0).as_secs_f64() * 1e6;
+        for v in [&mut r.resize, &mut r.segment, &mut r.measure, &mut r.localise, &mut r.track, &mut r.control, &mut r.total] {
+            *v = (*v * 10.0).round() / 10.0;
+        }
+        &self.record
+    }
+
+    /// Forgets the track (for a source restart).
+    pub fn reset_track(&mut self) {
+        self.tracker.reset();
+    }
+}

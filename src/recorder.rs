@@ -1,0 +1,664 @@
+//! The flight recorder: every flight becomes a folder that `follower replay` can re-run.
+//!
+//! A flight folder (`<recorder.dir>/flight-YYYYMMDD-HHMMSS[-N]/`, UTC) holds:
+//! - `frames.y4m`: the frames, `C mono`, at the source's nominal rate, one Y4M frame per step;
+//!   each frame header carries its source timestamp and index as `FRAME Xt=<s> Xi=<index>`.
+//!   By default (`frames = "model_input"`) these are the model-input frames (the core's
+//!   resized input, luma rounded back to 8 bits); `frames = "camera"` records the full
+//!   camera frames instead (larger, and bit-exact for a replay even when the core resizes).
+//! - `telemetry.jsonl`: the core's per-frame record in the replay schema (`crate::telemetry`),
+//!   one line per frame in `frames.y4m`, in the same order;
+//! - `events.jsonl`: link and flight events (`{"t_s", "frame", "event", "text"}`);
+//! - `flight.json`: what flew (source, link, config file, model, versions) and, at the end,
+//!   the counters (frames, drops, why recording stopped);
+//! - `config.toml`: a copy of the config file used, if any.
+//!
+//! Design:
+//! - It never blocks the control loop: the loop hands each step to a bounded queue with
+//!   `try_send`; a full queue drops that step's recording (frame and telemetry together, so
+//!   the two files stay aligned), never the flight, and counts the drop. A writer thread does
+//!   all file I/O. Frame buffers come from a small pool, so steady state allocates no frame
+//!   buffers.
+//! - It caps its space: `max_total_mb` over the whole `dir`, this flight included (space used
+//!   by earlier flights is counted at start). Before each write it checks the budget, and at
+//!   the cap it stops recording cleanly (the flight goes on).
+//! - A full disk (or any write error) stops recording cleanly too: the file is cut back to its
+//!   last whole line or frame, so every file stays readable.
+//! - Power loss: each file receives only whole lines (and whole frames) per write, flushed
+//!   every `flush_interval_s` and synced to the device (`fdatasync`), so after a power cut the
+//!   logs hold every line up to the last sync; at worst the very last line is partial, which a
+//!   JSON-lines reader skips.
+
+use crate::link::LinkEvent;
+use crate::pipeline::StepRecord;
+use serde::Deserialize;
+use std::fs::{File, OpenOptions};
+use std::io::{Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Which frames go to `frames.y4m`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FramesKind {
+    /// The core's model input (small: 96 x 72 by default).
+    ModelInput,
+    /// The camera frames as captured (luma).
+    Camera,
+}
+
+/// `[recorder]` in the config file, as written.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecorderConfig {
+    /// Record flights (default true).
+    pub enabled: bool,
+    /// Folder of flight folders; relative paths resolve against the repository root (the
+    /// config folder's parent) (default "flights").
+    pub dir: String,
+    /// `"model_input"` (default) or `"camera"`: which frames to record.
+    pub frames: FramesKind,
+    /// Space cap for the whole `dir`, earlier flights included (MiB, default 2048).
+    pub max_total_mb: f64,
+    /// Steps the queue holds before it drops recording (default 120: 4 s at 30 fps).
+    pub queue_steps: usize,
+    /// Flush and sync the files this often (s, default 1.0).
+    pub flush_interval_s: f64,
+}
+
+impl Default for RecorderConfig {
+    fn default() -> Self {
+        RecorderConfig {
+            enabled: true,
+            dir: "flights".into(),
+            frames: FramesKind::ModelInput,
+            max_total_mb: 2048.0,
+            queue_steps: 120,
+            flush_interval_s: 1.0,
+        }
+    }
+}
+
+/// The validated `[recorder]` section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecorderParams {
+    /// Recording on.
+    pub enabled: bool,
+    /// Resolved folder of flight folders.
+    pub dir: PathBuf,
+    /// Which frames.
+    pub frames: FramesKind,
+    /// Space cap (bytes).
+    pub max_total_bytes: u64,
+    /// Queue length (steps).
+    pub queue_steps: usize,
+    /// Flush period.
+    pub flush_interval: Duration,
+}
+
+impl RecorderConfig {
+    /// Checks every field; relative paths resolve against `root`. The error names the key.
+    pub fn validate(&self, root: &Path) -> Result<RecorderParams, String> {
+        if self.dir.trim().is_empty() {
+            return Err("recorder.dir must not be empty".into());
+        }
+        if !(self.max_total_mb.is_finite() && self.max_total_mb > 0.0) {
+            return Err(format!("recorder.max_total_mb must be a positive number of MiB, got {}", self.max_total_mb));
+        }
+        if !(1..=100_000).contains(&self.queue_steps) {
+            return Err(format!("recorder.queue_steps must be in [1, 100000], got {}", self.queue_steps));
+        }
+        if !(self.flush_interval_s.is_finite() && self.flush_interval_s > 0.0 && self.flush_interval_s <= 60.0) {
+            return Err(format!("recorder.flush_interval_s must be in (0, 60] s, got {}", self.flush_interval_s));
+        }
+        let d = Path::new(self.dir.trim());
+        Ok(RecorderParams {
+            enabled: self.enabled,
+            dir: if d.is_absolute() { d.to_path_buf() } else { root.join(d) },
+            frames: self.frames,
+            max_total_bytes: (self.max_total_mb * 1024.0 * 1024.0) as u64,
+            queue_steps: self.queue_steps,
+            flush_interval: Duration::from_secs_f64(self.flush_interval_s),
+        })
+    }
+}
+
+/// What flew, for `flight.json`.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct FlightMeta {
+    /// The source (`v4l:/dev/video0`, `y4m:-`, ...).
+    pub source: String,
+    /// The link address.
+    pub link: String,
+    /// The config file, if any.
+    pub config_file: Option<String>,
+    /// The model file.
+    pub model: String,
+    /// `--engage` given.
+    pub engage: bool,
+    /// Nominal frame rate of the source.
+    pub fps: f64,
+    /// This binary's version.
+    pub follower_version: String,
+}
+
+/// Counters, also written to `flight.json` at the end.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RecorderStats {
+    /// Steps written (frame + telemetry line).
+    pub steps_written: u64,
+    /// Steps dropped because the queue was full.
+    pub steps_dropped_queue_full: u64,
+    /// Events written.
+    pub events_written: u64,
+    /// Events dropped because the queue was full.
+    pub events_dropped_queue_full: u64,
+    /// Items discarded after recording stopped.
+    pub discarded_after_stop: u64,
+    /// Bytes written by this flight.
+    pub bytes_written: u64,
+    /// Why recording stopped before the flight ended, if it did.
+    pub stopped: Option<String>,
+}
+
+enum Item {
+    Step { frame: Vec<u8>, width: usize, height: usize, t_s: f64, index: u64, telemetry: Vec<u8> },
+    Event(Vec<u8>),
+    Stop,
+}
+
+#[derive(Default)]
+struct Shared {
+    steps_dropped: AtomicU64,
+    events_dropped: AtomicU64,
+    stopped: AtomicBool,
+    pool: Mutex<Vec<Vec<u8>>>,
+}
+
+/// The running recorder.
+pub struct Recorder {
+    tx: SyncSender<Item>,
+    shared: Arc<Shared>,
+    writer: Option<JoinHandle<RecorderStats>>,
+    folder: PathBuf,
+    frames: FramesKind,
+    telemetry_buf: Vec<u8>,
+    t0: Instant,
+}
+
+/// A cheap handle that only records events (for the link's event sink).
+#[derive(Clone)]
+pub struct EventRecorder {
+    tx: SyncSender<Item>,
+    shared: Arc<Shared>,
+}
+
+impl EventRecorder {
+    /// Queues a link event (dropped and counted if the queue is full).
+    pub fn link_event(&self, e: &LinkEvent) {
+        let line = serde_json::json!({"t_s": e.t_s, "frame": e.frame, "event": e.kind, "text": e.text});
+        let mut b = line.to_string().into_bytes();
+        b.push(b'\n');
+        if self.shared.stopped.load(Ordering::Relaxed) {
+            return;
+        }
+        if self.tx.try_send(Item::Event(b)).is_err() {
+            self.shared.events_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Total size of the files under `dir` (bytes; 0 if it does not exist).
+pub fn dir_size(dir: &Path) -> u64 {
+    let mut total = 0;
+    let Ok(rd) = std::fs::read_dir(dir) else { return 0 };
+    for e in rd.flatten() {
+        match e.metadata() {
+            Ok(m) if m.is_dir() => total += dir_size(&e.path()),
+            Ok(m) => total += m.len(),
+            Err(_) => {}
+        }
+    }
+    total
+}
+
+/// UTC civil date and time of a Unix time (Howard Hinnant's days-to-civil algorithm).
+fn utc(unix_s: u64) -> (i64, u32, u32, u32, u32, u32) {
+    let days = (unix_s / 86_400) as i64;
+    let secs = unix_s % 86_400;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    (y, m, d, (secs / 3600) as u32, (secs / 60 % 60) as u32, (secs % 60) as u32)
+}
+
+/// A new, empty flight folder under `dir`.
+fn new_flight_folder(dir: &Path) -> std::io::Result<PathBuf> {
+    std::fs::create_dir_all(dir)?;
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (y, mo, d, h, mi, s) = utc(now);
+    let base = format!("flight-{y:04}{mo:02}{d:02}-{h:02}{mi:02}{s:02}");
+    for n in 0..1000 {
+        let name = if n == 0 { base.clone() } else { format!("{base}-{n}") };
+        let p = dir.join(name);
+        match std::fs::create_dir(&p) {
+            Ok(()) => return Ok(p),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::other("too many flight folders with the same time stamp"))
+}
+
+impl Recorder {
+    /// Creates the flight folder, writes `flight.json` (and `config.toml`), and starts the
+    /// writer thread. `Ok(None)` when recording is off or the space cap is already reached
+    /// (with a warning).
+    pub fn start(params: &RecorderParams, meta: &FlightMeta, config_text: Option<&str>) -> std::io::Result<Option<Recorder>> {
+        if !params.enabled {
+            return Ok(None);
+        }
+        let used = dir_size(&params.dir);
+        // Room for the folder's small files and the final lines.
+        const RESERVE: u64 = 64 * 1024;
+        if used + RESERVE >= params.max_total_bytes {
+            tracing::warn!(
+                dir = %params.dir.display(),
+                used_mb = used as f64 / 1048576.0,
+                cap_mb = params.max_total_bytes as f64 / 1048576.0,
+                "flight recorder off: its folder is at recorder.max_total_mb; delete old flights"
+            );
+            return Ok(None);
+        }
+        let folder = new_flight_folder(&params.dir)?;
+        let meta_json = serde_json::json!({ "flight": meta, "started_unix_s": unix_now(), "frames": format!("{:?}", params.frames) });
+        std::fs::write(folder.join("flight.json"), serde_json::to_string_pretty(&meta_json).unwrap_or_default() + "\n")?;
+        if let Some(text) = config_text {
+            std::fs::write(folder.join("config.toml"), text)?;
+        }
+        let open = |name: &str| OpenOptions::new().create_new(true).append(true).open(folder.join(name));
+        let files = Files {
+            y4m: LineFile::new(open("frames.y4m")?),
+            telemetry: LineFile::new(open("telemetry.jsonl")?),
+            events: LineFile::new(open("events.jsonl")?),
+            y4m_header: None,
+        };
+        let (tx, rx) = sync_channel(params.queue_steps);
+        let shared = Arc::new(Shared::default());
+        let budget = params.max_total_bytes.saturating_sub(used + dir_size(&folder) + RESERVE);
+        let w = WriterState {
+            rx,
+            files,
+            shared: shared.clone(),
+            budget,
+            fps: meta.fps,
+            flush_interval: params.flush_interval,
+            folder: folder.clone(),
+            meta: meta_json,
+            stats: RecorderStats::default(),
+        };
+        let writer = std::thread::Builder::new().name("flight-recorder".into()).spawn(move || w.run())?;
+        tracing::info!(folder = %folder.display(), "flight recorder on");
+        Ok(Some(Recorder {
+            tx,
+            shared,
+            writer: Some(writer),
+            folder,
+            frames: params.frames,
+            telemetry_buf: Vec::with_capacity(1024),
+            t0: Instant::now(),
+        }))
+    }
+
+    /// The flight folder.
+    pub fn folder(&self) -> &Path {
+        &self.folder
+    }
+
+    /// Which frames this recorder wants: the fly loop passes the model input or the camera
+    /// frame to [`Recorder::step`] accordingly.
+    pub fn frames_kind(&self) -> FramesKind {
+        self.frames
+    }
+
+    /// Records one step: the frame (8-bit luma, `width * height`) and the core's record.
+    /// Never blocks; returns false if the step was dropped.
+    pub fn step(&mut self, luma: &[u8], width: usize, height: usize, record: &StepRecord) -> bool {
+        self.step_with(width, height, record, |buf| buf.extend_from_slice(luma))
+    }
+
+    /// Records one step whose frame is the model input (`[0, 1]` floats, rounded to 8 bits).
+    pub fn step_model_input(&mut self, input: &[f32], width: usize, height: usize, record: &StepRecord) -> bool {
+        self.step_with(width, height, record, |buf| {
+            buf.extend(input.iter().map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8))
+        })
+    }
+
+    fn step_with(&mut self, width: usize, height: usize, record: &StepRecord, fill: impl FnOnce(&mut Vec<u8>)) -> bool {
+        if self.shared.stopped.load(Ordering::Relaxed) {
+            return false;
+        }
+        let mut frame = self.shared.pool.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        frame.clear();
+        fill(&mut frame);
+        self.telemetry_buf.clear();
+        if crate::telemetry::write_record(&mut self.telemetry_buf, record).is_err() {
+            return false;
+        }
+        let telemetry = self.telemetry_buf.clone();
+        let item = Item::Step { frame, width, height, t_s: record.t_s, index: record.frame, telemetry };
+        match self.tx.try_send(item) {
+            Ok(()) => true,
+            Err(TrySendError::Full(Item::Step { frame, .. })) | Err(TrySendError::Disconnected(Item::Step { frame, .. })) => {
+                self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
+                if let Ok(mut p) = self.shared.pool.lock() {
+                    p.push(frame);
+                }
+                false
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// A handle for events (e.g. the link's).
+    pub fn events(&self) -> EventRecorder {
+        EventRecorder { tx: self.tx.clone(), shared: self.shared.clone() }
+    }
+
+    /// Records a flight event from the fly loop.
+    pub fn event(&self, kind: &'static str, frame: Option<u64>, text: impl Into<String>) {
+        self.events().link_event(&LinkEvent { t_s: self.t0.elapsed().as_secs_f64(), frame, kind, text: text.into() });
+    }
+
+    /// Whether recording has stopped (space cap, disk full, write error).
+    pub fn stopped(&self) -> bool {
+        self.shared.stopped.load(Ordering::Relaxed)
+    }
+
+    /// Stops the writer after it has written what is queued, flushes and syncs everything,
+    /// and returns the counters. Waits at most `timeout` (the writer keeps going in the
+    /// background if the disk is that slow).
+    pub fn finish(mut self, timeout: Duration) -> RecorderStats {
+        self.finish_inner(timeout)
+    }
+
+    fn finish_inner(&mut self, timeout: Duration) -> RecorderStats {
+        // The queue may be full: keep trying until the stop marker is in.
+        let deadline = Instant::now() + timeout;
+        loop {
+            match self.tx.try_send(Item::Stop) {
+                Ok(()) | Err(TrySendError::Disconnected(_)) => break,
+                Err(TrySendError::Full(_)) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                Err(TrySendError::Full(_)) => break,
+            }
+        }
+        let Some(h) = self.writer.take() else { return RecorderStats::default() };
+        while !h.is_finished() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if h.is_finished() {
+            h.join().unwrap_or_default()
+        } else {
+            tracing::warn!("flight recorder still writing after {:.1} s; leaving it", timeout.as_secs_f64());
+            RecorderStats::default()
+        }
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            self.finish_inner(Duration::from_secs(5));
+        }
+    }
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// A file that receives whole units (lines, frames) only: it buffers them, writes the buffer
+/// with one call, and on a write error cuts the file back to the last whole unit.
+struct LineFile {
+    file: File,
+    buf: Vec<u8>,
+    good_len: u64,
+}
+
+impl LineFile {
+    fn new(file: File) -> Self {
+        LineFile { file, buf: Vec::with_capacity(1 << 16), good_len: 0 }
+    }
+    fn pending(&self) -> usize {
+        self.buf.len()
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        match self.file.write_all(&self.buf) {
+            Ok(()) => {
+                self.good_len += self.buf.len() as u64;
+                self.buf.clear();
+                Ok(())
+            }
+            Err(e) => {
+                // Cut back to the last whole unit (truncating frees space, so this works on a
+                // full disk too).
+                let _ = self.file.set_len(self.good_len);
+                let _ = self.file.seek(SeekFrom::End(0));
+                self.buf.clear();
+                Err(e)
+            }
+        }
+    }
+    fn sync(&mut self) -> std::io::Result<()> {
+        self.flush()?;
+        self.file.sync_data()
+    }
+}
+
+struct Files {
+    y4m: LineFile,
+    telemetry: LineFile,
+    events: LineFile,
+    y4m_header: Option<(usize, usize)>,
+}
+
+struct WriterState {
+    rx: Receiver<Item>,
+    files: Files,
+    shared: Arc<Shared>,
+    budget: u64,
+    fps: f64,
+    flush_interval: Duration,
+    folder: PathBuf,
+    meta: serde_json::Value,
+    stats: RecorderStats,
+}
+
+/// The Y4M frame-rate ratio for a frame rate.
+fn fps_ratio(fps: f64) -> (u64, u64) {
+    if !(fps.is_finite() && fps > 0.0) {
+        return (30, 1);
+    }
+    let r = fps.round();
+    if (fps - r).abs() < 1e-6 {
+        return (r as u64, 1);
+    }
+    ((fps * 1000.0).round() as u64, 1000)
+}
+
+impl WriterState {
+    fn run(mut self) -> RecorderStats {
+        let mut last_flush = Instant::now();
+        loop {
+            let wait = self.flush_interval.saturating_sub(last_flush.elapsed());
+            match self.rx.recv_timeout(wait) {
+                Ok(Item::Stop) => break,
+                Ok(item) => self.write(item),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+            if last_flush.elapsed() >= self.flush_interval {
+                self.sync_all();
+                last_flush = Instant::now();
+            }
+        }
+        self.sync_all();
+        self.stats.steps_dropped_queue_full = self.shared.steps_dropped.load(Ordering::Relaxed);
+        self.stats.events_dropped_queue_full = self.shared.events_dropped.load(Ordering::Relaxed);
+        // Final counters into flight.json (best effort: the disk may be full).
+        let mut meta = self.meta.clone();
+        meta["ended_unix_s"] = serde_json::json!(unix_now());
+        meta["recorder"] = serde_json::to_value(&self.stats).unwrap_or_default();
+        let _ = std::fs::write(self.folder.join("flight.json"), serde_json::to_string_pretty(&meta).unwrap_or_default() + "\n");
+        tracing::info!(folder = %self.folder.display(), steps = self.stats.steps_written, dropped = self.stats.steps_dropped_queue_full, "flight recorder closed");
+        self.stats
+    }
+
+    fn stop(&mut self, why: String) {
+        if self.stats.stopped.is_none() {
+            tracing::warn!(folder = %self.folder.display(), "flight recorder stopped: {why} (the flight goes on)");
+            self.stats.stopped = Some(why);
+            self.shared.stopped.store(true, Ordering::Relaxed);
+        }
+    }
+
+    fn charge(&mut self, n: usize) -> bool {
+        if self.stats.stopped.is_some() {
+            self.stats.discarded_after_stop += 1;
+            return false;
+        }
+        if self.stats.bytes_written + n as u64 > self.budget {
+            self.stop(format!("space cap reached ({} bytes written)", self.stats.bytes_written));
+            self.stats.discarded_after_stop += 1;
+            return false;
+        }
+        self.stats.bytes_written += n as u64;
+        true
+    }
+
+    fn write(&mut self, item: Item) {
+        match item {
+            Item::Step { frame, width, height, t_s, index, telemetry } => {
+                let header = match self.files.y4m_header {
+                    None => {
+                        let (n, d) = fps_ratio(self.fps);
+                        Some(format!("YUV4MPEG2 W{width} H{height} F{n}:{d} Ip A1:1 Cmono\n"))
+                    }
+                    Some(wh) if wh != (width, height) => {
+                        // A Y4M file has one size: a size change (camera reopened at another
+                        // size) ends the frame recording.
+                        self.stop(format!("frame size changed from {}x{} to {width}x{height}", wh.0, wh.1));
+                        self.recycle(frame);
+                        return;
+                    }
+                    Some(_) => None,
+                };
+                let fh = format!("FRAME Xt={t_s} Xi={index}\n");
+                let n = header.as_ref().map_or(0, String::len) + fh.len() + frame.len() + telemetry.len();
+                if frame.len() == width * height && self.charge(n) {
+                    if let Some(h) = header {
+                        self.files.y4m.buf.extend_from_slice(h.as_bytes());
+                        self.files.y4m_header = Some((width, height));
+                    }
+                    self.files.y4m.buf.extend_from_slice(fh.as_bytes());
+                    self.files.y4m.buf.extend_from_slice(&frame);
+                    self.files.telemetry.buf.extend_from_slice(&telemetry);
+                    self.stats.steps_written += 1;
+                }
+                self.recycle(frame);
+            }
+            Item::Event(line) => {
+                if self.charge(line.len()) {
+                    self.files.events.buf.extend_from_slice(&line);
+                    self.stats.events_written += 1;
+                }
+            }
+            Item::Stop => {}
+        }
+        // Write out whole units as they accumulate (one write call each buffer).
+        if self.files.y4m.pending() >= 1 << 16 || self.files.telemetry.pending() >= 1 << 15 {
+            self.flush_all();
+        }
+    }
+
+    fn recycle(&self, frame: Vec<u8>) {
+        if let Ok(mut p) = self.shared.pool.lock() {
+            if p.len() < 8 {
+                p.push(frame);
+            }
+        }
+    }
+
+    fn flush_all(&mut self) {
+        let r = [self.files.y4m.flush(), self.files.telemetry.flush(), self.files.events.flush()];
+        if let Some(e) = r.into_iter().find_map(Result::err) {
+            self.stop(format!("write error: {e}"));
+        }
+    }
+
+    fn sync_all(&mut self) {
+        let r = [self.files.y4m.sync(), self.files.telemetry.sync(), self.files.events.sync()];
+        if let Some(e) = r.into_iter().find_map(Result::err) {
+            self.stop(format!("write error: {e}"));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_dates() {
+        assert_eq!(utc(0), (1970, 1, 1, 0, 0, 0));
+        assert_eq!(utc(951_782_400), (2000, 2, 29, 0, 0, 0));
+        assert_eq!(utc(1_797_260_645), (2026, 12, 14, 15, 4, 5));
+    }
+
+    #[test]
+    fn config_defaults_and_errors_name_the_key() {
+        let c: RecorderConfig = toml::from_str("").unwrap();
+        let p = c.validate(Path::new("/repo")).unwrap();
+        assert!(p.enabled);
+        assert_eq!(p.dir, Path::new("/repo/flights"));
+        assert_eq!(p.frames, FramesKind::ModelInput);
+        for (k, v) in [("max_total_mb", "-1"), ("queue_steps", "0"), ("flush_interval_s", "nan"), ("dir", "\"\"")] {
+            let c: RecorderConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
+            let e = c.validate(Path::new("/repo")).unwrap_err();
+            assert!(e.contains(&format!("recorder.{k}")), "{k}: {e}");
+        }
+        assert!(toml::from_str::<RecorderConfig>("frames = \"raw\"").is_err());
+        assert!(toml::from_str::<RecorderConfig>("size = 1").is_err());
+    }
+
+    #[test]
+    fn fps_ratios() {
+        assert_eq!(fps_ratio(30.0), (30, 1));
+        assert_eq!(fps_ratio(29.97), (29970, 1000));
+        assert_eq!(fps_ratio(f64::NAN), (30, 1));
+    }
+
+    #[test]
+    fn line_file_cuts_back_to_the_last_whole_unit_on_error() {
+        // /dev/full fails every write with ENOSPC.
+        let Ok(f) = OpenOptions::new().append(true).open("/dev/full") else { return };
+        let mut lf = LineFile::new(f);
+        lf.buf.extend_from_slice(b"{\"a\":1}\n");
+        assert!(lf.flush().is_err());
+        assert_eq!(lf.good_len, 0);
+        assert!(lf.buf.is_empty());
+    }
+}

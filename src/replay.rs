@@ -1,0 +1,220 @@
+//! `follower replay`: a recorded video through the same [`Pipeline::step`] the flight loop
+//! calls, with telemetry (JSON lines), an overlay video and a summary.
+//!
+//! A truncated or corrupt video ends the replay with a clear message and a non-zero exit; the
+//! telemetry and overlay files hold every frame read before it, flushed. Deterministic: frame
+//! timestamps come from the video, so two replays differ only in `stage_us`.
+
+use std::fmt;
+use std::io::{IsTerminal, Write};
+use std::path::Path;
+use std::process::ExitCode;
+
+use anyhow::Context;
+
+use crate::cli::ReplayArgs;
+use crate::overlay::OverlayWriter;
+use crate::pipeline::{Pipeline, StageTimes, StepRecord};
+use crate::source::{self, FrameSource, SourceError};
+use crate::telemetry::TelemetryWriter;
+
+/// Median and 99th percentile of one stage, microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageStat {
+    pub median_us: f64,
+    pub p99_us: f64,
+}
+
+/// What a replay did.
+#[derive(Debug, Clone, Default)]
+pub struct ReplaySummary {
+    pub frames: u64,
+    pub detections: u64,
+    pub refused: u64,
+    /// Frames with a non-zero velocity command.
+    pub commands: u64,
+    /// Per stage, in [`StageTimes::NAMES`] order.
+    pub stages: [StageStat; 7],
+}
+
+impl ReplaySummary {
+    pub fn detection_rate(&self) -> f64 {
+        if self.frames == 0 {
+            0.0
+        } else {
+            self.detections as f64 / self.frames as f64
+        }
+    }
+}
+
+impl fmt::Display for ReplaySummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "frames:           {}", self.frames)?;
+        writeln!(f, "detection rate:   {:.1} % ({} frames)", 100.0 * self.detection_rate(), self.detections)?;
+        writeln!(f, "refused frames:   {}", self.refused)?;
+        writeln!(f, "commands issued:  {} frames with a non-zero velocity", self.commands)?;
+        writeln!(f, "stage time (us):  median / p99")?;
+        for (name, s) in StageTimes::NAMES.iter().zip(&self.stages) {
+            writeln!(f, "  {name:<9} {:>9.1} / {:>9.1}", s.median_us, s.p99_us)?;
+        }
+        Ok(())
+    }
+}
+
+/// The outcome: the summary always, and the error that ended the replay early, if any.
+pub struct ReplayOutcome {
+    pub summary: ReplaySummary,
+    pub error: Option<anyhow::Error>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let k = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[k]
+}
+
+/// Where the per-frame results go.
+pub trait ReplaySink {
+    fn frame(&mut self, pipeline: &Pipeline, rec: &StepRecord) -> anyhow::Result<()>;
+    fn finish(&mut self) -> anyhow::Result<()>;
+}
+
+/// Telemetry file and overlay video, either optional.
+pub struct FileSinks<W: Write> {
+    pub telemetry: Option<TelemetryWriter<W>>,
+    pub overlay: Option<OverlayWriter<std::io::BufWriter<std::fs::File>>>,
+}
+
+impl<W: Write> ReplaySink for FileSinks<W> {
+    fn frame(&mut self, p: &Pipeline, rec: &StepRecord) -> anyhow::Result<()> {
+        if let Some(t) = &mut self.telemetry {
+            t.write(rec).context("cannot write telemetry")?;
+        }
+        if let Some(o) = &mut self.overlay {
+            let cam = p.camera();
+            o.write(p.model_input(), p.heatmap(), p.threshold(), rec, |b| cam.project_body(b))
+                .map_err(|e| anyhow::anyhow!("cannot write the overlay: {e}"))?;
+        }
+        Ok(())
+    }
+    fn finish(&mut self) -> anyhow::Result<()> {
+        if let Some(t) = &mut self.telemetry {
+            t.flush().context("cannot write telemetry")?;
+        }
+        Ok(())
+    }
+}
+
+/// Runs every frame of `src` through `pipeline`. Stops at the end of the source or at the first
+/// source error (reported in the outcome); the sink is finished (flushed) either way.
+pub fn run(
+    pipeline: &mut Pipeline,
+    src: &mut dyn FrameSource,
+    sink: &mut dyn ReplaySink,
+    progress: Option<&indicatif::ProgressBar>,
+) -> ReplayOutcome {
+    let mut s = ReplaySummary::default();
+    let mut times: [Vec<f64>; 7] = Default::default();
+    let mut error = None;
+    loop {
+        let frame = match src.next_frame() {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => {
+                error = Some(source_error(e, s.frames));
+                break;
+            }
+        };
+        let rec = pipeline.step(frame);
+        s.frames += 1;
+        s.detections += rec.detected as u64;
+        s.refused += rec.refusal.is_some() as u64;
+        s.commands += rec.commanding() as u64;
+        for (v, t) in times.iter_mut().zip(rec.stage_us.values()) {
+            v.push(t);
+        }
+        let rec = rec.clone();
+        if let Err(e) = sink.frame(pipeline, &rec) {
+            error = Some(e);
+            break;
+        }
+        if let Some(p) = progress {
+            p.inc(1);
+        }
+    }
+    if let Err(e) = sink.finish() {
+        error.get_or_insert(e);
+    }
+    for (stat, v) in s.stages.iter_mut().zip(times.iter_mut()) {
+        v.sort_by(f64::total_cmp);
+        *stat = StageStat { median_us: percentile(v, 0.5), p99_us: percentile(v, 0.99) };
+    }
+    ReplayOutcome { summary: s, error }
+}
+
+fn source_error(e: SourceError, frames: u64) -> anyhow::Error {
+    anyhow::anyhow!("the video ended early after {frames} frames: {e}")
+}
+
+/// `follower replay`.
+pub fn run_cli(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
+    let mut cfg = crate::cli::load_config(args.config.as_deref())?;
+    if let Some(m) = &args.model {
+        cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
+    }
+    let mut src = source::open_recording(&args.video, args.fps).with_context(|| format!("cannot read {}", args.video.display()))?;
+    let mut pipeline = Pipeline::from_config(&cfg)?;
+    tracing::info!(source = %src.describe(), model = %cfg.inference.model.display(), "replaying");
+
+    let telemetry = match &args.telemetry {
+        Some(p) => Some(TelemetryWriter::new(create(p)?)),
+        None => None,
+    };
+    let overlay = match &args.overlay {
+        Some(p) => {
+            let (w, h) = pipeline.input_size();
+            let fps = src.frame_rate_hz().unwrap_or(24.0);
+            Some(
+                OverlayWriter::new(std::io::BufWriter::new(create(p)?), w, h, fps)
+                    .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", p.display()))?,
+            )
+        }
+        None => None,
+    };
+    let mut sinks = FileSinks { telemetry, overlay };
+
+    let bar = (!args.no_progress && std::io::stderr().is_terminal()).then(|| {
+        let b = match src.len_hint() {
+            Some(n) => indicatif::ProgressBar::new(n),
+            None => indicatif::ProgressBar::new_spinner(),
+        };
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {pos}/{len} frames {per_sec} {wide_bar}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let out = run(&mut pipeline, src.as_mut(), &mut sinks, bar.as_ref());
+    drop(sinks); // flushes the overlay
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let mut stdout = std::io::stdout().lock();
+    let _ = write!(stdout, "{}", out.summary);
+    let _ = stdout.flush();
+    match out.error {
+        None => Ok(ExitCode::SUCCESS),
+        Some(e) => {
+            if let Some(p) = &args.telemetry {
+                eprintln!("telemetry for the {} frames read is complete in {}", out.summary.frames, p.display());
+            }
+            Err(e)
+        }
+    }
+}
+
+fn create(p: &Path) -> anyhow::Result<std::fs::File> {
+    std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))
+}

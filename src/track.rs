@@ -1,0 +1,327 @@
+//! Tracking: a constant-velocity Kalman filter on the leader's position relative to the
+//! follower, in the body frame (FRD, metres).
+//!
+//! State x = [p; v] (6), with p the leader position and v its rate of change. Between frames,
+//! dt = t_frame - t_previous (seconds, from the frame timestamps):
+//!
+//! ```text
+//! F = [I  dt I; 0  I]
+//! Q = sigma_a^2 [dt^4/4 I  dt^3/2 I; dt^3/2 I  dt^2 I]   (white-noise acceleration)
+//! ```
+//!
+//! A fix z = p_body with covariance R (from [`crate::localise::CameraModel::measurement_cov`],
+//! growing with range) is gated by its squared Mahalanobis distance d^2 = y^T S^-1 y,
+//! y = z - H x, S = H P H^T + R; a fix with d^2 above the gate is an outlier and the filter
+//! coasts as if there were none. The update uses the Joseph form and re-symmetrises P, so P
+//! stays symmetric positive definite.
+//!
+//! A run of fixes that are all gated out for `reinit_after_s` (every frame with a fix, none
+//! accepted) means the leader is somewhere the filter did not expect (a false track, a jump):
+//! the track restarts on the latest fix.
+//!
+//! States: `searching` (no track yet), `tracking` (a fix was accepted this frame), `coasting`
+//! (no accepted fix this frame, the last one within `lost_after_s`), `lost` (none for longer;
+//! the estimate is dropped and the next fix starts a new track).
+//!
+//! The model ignores the follower's own rotation between frames; at the 0.2 m/s speed limit
+//! and the frame rate the filter runs at, its process noise absorbs it.
+
+use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
+
+use crate::config::TrackConfig;
+
+/// Track state, as written to telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrackState {
+    #[default]
+    Searching,
+    Tracking,
+    Coasting,
+    Lost,
+}
+
+impl TrackState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrackState::Searching => "searching",
+            TrackState::Tracking => "tracking",
+            TrackState::Coasting => "coasting",
+            TrackState::Lost => "lost",
+        }
+    }
+    /// Whether the estimate is valid (the controller may act on it).
+    pub fn has_estimate(self) -> bool {
+        matches!(self, TrackState::Tracking | TrackState::Coasting)
+    }
+}
+
+/// What happened to the fix offered this frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum FixOutcome {
+    /// No fix was offered.
+    #[default]
+    None,
+    /// It started a new track.
+    Initialised,
+    /// It updated the track; d^2 given.
+    Accepted { mahalanobis_sq: f64 },
+    /// It was rejected by the gate; d^2 given.
+    Gated { mahalanobis_sq: f64 },
+}
+
+/// The filter and its state machine.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    cfg: TrackConfig,
+    state: TrackState,
+    x: Vector6<f64>,
+    p: Matrix6<f64>,
+    /// Time of the filter's estimate.
+    t: f64,
+    /// Time of the last accepted fix.
+    t_fix: f64,
+    /// Start of the current run of frames whose fixes were all gated, if any.
+    gated_since: Option<f64>,
+}
+
+type Matrix36 = SMatrix<f64, 3, 6>;
+
+impl Tracker {
+    pub fn new(cfg: TrackConfig) -> Self {
+        Self { cfg, state: TrackState::Searching, x: Vector6::zeros(), p: Matrix6::identity(), t: 0.0, t_fix: 0.0, gated_since: None }
+    }
+
+    pub fn state(&self) -> TrackState {
+        self.state
+    }
+    /// Filtered leader position (body FRD, m), when the state has an estimate.
+    pub fn position(&self) -> Option<Vector3<f64>> {
+        self.state.has_estimate().then(|| self.x.fixed_rows::<3>(0).into_owned())
+    }
+    pub fn velocity(&self) -> Option<Vector3<f64>> {
+        self.state.has_estimate().then(|| self.x.fixed_rows::<3>(3).into_owned())
+    }
+    pub fn covariance(&self) -> &Matrix6<f64> {
+        &self.p
+    }
+
+    /// Advances to time `t` (seconds) and offers a fix (body position, covariance), if any.
+    /// Returns what became of the fix.
+    pub fn step(&mut self, t: f64, fix: Option<(Vector3<f64>, Matrix3<f64>)>) -> FixOutcome {
+        if self.state.has_estimate() {
+            // Timestamps going backwards (a source restart) predict nothing rather than rewind.
+            let dt = (t - self.t).max(0.0);
+            self.predict(dt);
+            self.t = self.t.max(t);
+        }
+        let outcome = match (self.state.has_estimate(), fix) {
+            (_, None) => FixOutcome::None,
+            (false, Some((z, r))) => {
+                self.initialise(t, z, r);
+                FixOutcome::Initialised
+            }
+            (true, Some((z, r))) => match self.update(t, z, r) {
+                // Consistently gated for reinit_after_s: the leader is elsewhere now.
+                FixOutcome::Gated { .. } if t - *self.gated_since.get_or_insert(t) >= self.cfg.reinit_after_s => {
+                    self.initialise(t, z, r);
+                    FixOutcome::Initialised
+                }
+                other => other,
+            },
+        };
+        if !matches!(outcome, FixOutcome::Gated { .. }) {
+            self.gated_since = None;
+        }
+        self.state = match outcome {
+            FixOutcome::Initialised | FixOutcome::Accepted { .. } => TrackState::Tracking,
+            FixOutcome::None | FixOutcome::Gated { .. } => match self.state {
+                TrackState::Searching => TrackState::Searching,
+                TrackState::Lost => TrackState::Lost,
+                _ if t - self.t_fix > self.cfg.lost_after_s => TrackState::Lost,
+                _ => TrackState::Coasting,
+            },
+        };
+        outcome
+    }
+
+    /// Forgets the track (back to searching).
+    pub fn reset(&mut self) {
+        self.state = TrackState::Searching;
+    }
+
+    fn initialise(&mut self, t: f64, z: Vector3<f64>, r: Matrix3<f64>) {
+        self.x = Vector6::new(z.x, z.y, z.z, 0.0, 0.0, 0.0);
+        self.p = Matrix6::zeros();
+        self.p.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+        let v = self.cfg.init_velocity_std_mps.powi(2);
+        self.p.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * v));
+        self.t = t;
+        self.t_fix = t;
+        self.gated_since = None;
+    }
+
+    fn predict(&mut self, dt: f64) {
+        if dt == 0.0 {
+            return;
+        }
+        let mut f = Matrix6::identity();
+        f.fixed_view_mut::<3, 3>(0, 3).copy_from(&(Matrix3::identity() * dt));
+        let q = self.cfg.accel_std_mps2.powi(2);
+        let i3 = Matrix3::<f64>::identity();
+        let mut qm = Matrix6::zeros();
+        qm.fixed_view_mut::<3, 3>(0, 0).copy_from(&(i3 * (q * dt.powi(4) / 4.0)));
+        qm.fixed_view_mut::<3, 3>(0, 3).copy_from(&(i3 * (q * dt.powi(3) / 2.0)));
+        qm.fixed_view_mut::<3, 3>(3, 0).copy_from(&(i3 * (q * dt.powi(3) / 2.0)));
+        qm.fixed_view_mut::<3, 3>(3, 3).copy_from(&(i3 * (q * dt * dt)));
+        self.x = f * self.x;
+        self.p = f * self.p * f.transpose() + qm;
+        self.symmetrise();
+    }
+
+    fn update(&mut self, t: f64, z: Vector3<f64>, r: Matrix3<f64>) -> FixOutcome {
+        let mut h = Matrix36::zeros();
+        h.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+        let y = z - h * self.x;
+        let s = h * self.p * h.transpose() + r;
+        let Some(s_inv) = s.try_inverse() else { return FixOutcome::Gated { mahalanobis_sq: f64::INFINITY } };
+        let d2 = (y.transpose() * s_inv * y)[(0, 0)];
+        if !(d2 <= self.cfg.gate_mahalanobis_sq) {
+            return FixOutcome::Gated { mahalanobis_sq: d2 };
+        }
+        let k = self.p * h.transpose() * s_inv;
+        self.x += k * y;
+        let ikh = Matrix6::identity() - k * h;
+        self.p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
+        self.symmetrise();
+        self.t_fix = t;
+        FixOutcome::Accepted { mahalanobis_sq: d2 }
+    }
+
+    fn symmetrise(&mut self) {
+        self.p = (self.p + self.p.transpose()) * 0.5;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use proptest::prelude::*;
+    use std::path::Path;
+
+    fn cfg() -> TrackConfig {
+        Config::defaults(Path::new("/")).track
+    }
+    fn r(s: f64) -> Matrix3<f64> {
+        Matrix3::identity() * (s * s)
+    }
+
+    #[test]
+    fn states_follow_fixes_and_time() {
+        let mut t = Tracker::new(cfg());
+        assert_eq!(t.state(), TrackState::Searching);
+        assert_eq!(t.step(0.0, None), FixOutcome::None);
+        assert_eq!(t.state(), TrackState::Searching);
+        assert_eq!(t.position(), None);
+        assert_eq!(t.step(0.1, Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Initialised);
+        assert_eq!(t.state(), TrackState::Tracking);
+        assert!(matches!(t.step(0.2, Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Accepted { .. }));
+        t.step(0.5, None);
+        assert_eq!(t.state(), TrackState::Coasting);
+        assert!(t.position().is_some());
+        t.step(1.19, None);
+        assert_eq!(t.state(), TrackState::Coasting);
+        t.step(1.21, None);
+        assert_eq!(t.state(), TrackState::Lost);
+        assert_eq!(t.position(), None);
+        t.step(1.3, None);
+        assert_eq!(t.state(), TrackState::Lost);
+        assert_eq!(t.step(1.4, Some((Vector3::new(3.0, 1.0, 0.0), r(0.1)))), FixOutcome::Initialised);
+        assert_eq!(t.state(), TrackState::Tracking);
+        assert_eq!(t.position(), Some(Vector3::new(3.0, 1.0, 0.0)));
+    }
+
+    #[test]
+    fn outliers_are_gated_and_the_track_coasts() {
+        let mut t = Tracker::new(cfg());
+        for k in 0..10 {
+            t.step(k as f64 * 0.05, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        }
+        let out = t.step(0.5, Some((Vector3::new(2.0, 3.0, 0.0), r(0.05))));
+        assert!(matches!(out, FixOutcome::Gated { mahalanobis_sq } if mahalanobis_sq > 100.0), "{out:?}");
+        assert_eq!(t.state(), TrackState::Coasting);
+        assert!((t.position().unwrap() - Vector3::new(2.0, 0.0, 0.0)).norm() < 0.05);
+    }
+
+    #[test]
+    fn persistent_gated_fixes_restart_the_track() {
+        let mut t = Tracker::new(cfg());
+        for k in 0..10 {
+            t.step(k as f64 * 0.05, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        }
+        let far = Vector3::new(4.0, 1.0, 0.0);
+        let mut outcomes = vec![];
+        for k in 10..18 {
+            outcomes.push(t.step(k as f64 * 0.05, Some((far, r(0.05)))));
+        }
+        // Gated at 0.50, 0.55, 0.60, 0.65, 0.70; restarted at 0.75 (0.25 s after the first).
+        assert!(outcomes[..5].iter().all(|o| matches!(o, FixOutcome::Gated { .. })), "{outcomes:?}");
+        assert_eq!(outcomes[5], FixOutcome::Initialised);
+        assert!(matches!(outcomes[6], FixOutcome::Accepted { .. }));
+        assert_eq!(t.position().map(|p| (p - far).norm() < 1e-6), Some(true));
+        // A frame without a fix breaks the run.
+        let mut t = Tracker::new(cfg());
+        t.step(0.0, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        for k in 1..10 {
+            let fix = (k % 3 != 0).then_some((far, r(0.05)));
+            assert_ne!(t.step(k as f64 * 0.1, fix), FixOutcome::Initialised, "k = {k}");
+        }
+    }
+
+    #[test]
+    fn converges_on_a_moving_leader_and_learns_its_velocity() {
+        let mut t = Tracker::new(cfg());
+        let v = Vector3::new(0.3, -0.2, 0.1);
+        for k in 0..120 {
+            let time = k as f64 / 24.0;
+            let p = Vector3::new(2.0, 0.0, 0.0) + v * time;
+            // Deterministic "noise" of +-2 cm.
+            let n = Vector3::new(((k * 7) % 5) as f64 - 2.0, ((k * 3) % 5) as f64 - 2.0, ((k * 11) % 5) as f64 - 2.0) * 0.01;
+            t.step(time, Some((p + n, r(0.03))));
+        }
+        let time = 119.0 / 24.0;
+        assert!((t.position().unwrap() - (Vector3::new(2.0, 0.0, 0.0) + v * time)).norm() < 0.05);
+        assert!((t.velocity().unwrap() - v).norm() < 0.1);
+    }
+
+    #[test]
+    fn backwards_time_does_not_rewind() {
+        let mut t = Tracker::new(cfg());
+        t.step(1.0, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        t.step(0.5, None);
+        assert_eq!(t.state(), TrackState::Coasting);
+        assert!(t.covariance().cholesky().is_some());
+    }
+
+    proptest! {
+        /// Under any sequence of fixes, gaps and dt, P stays symmetric positive definite.
+        #[test]
+        fn covariance_stays_symmetric_positive_definite(
+            steps in proptest::collection::vec(
+                (0.001f64..0.5, proptest::option::of((-5.0f64..5.0, -5.0f64..5.0, 0.3f64..10.0, 0.005f64..2.0))),
+                1..60)
+        ) {
+            let mut tr = Tracker::new(cfg());
+            let mut time = 0.0;
+            for (dt, fix) in steps {
+                time += dt;
+                let fix = fix.map(|(x, y, z, s)| (Vector3::new(z, x, y), Matrix3::from_diagonal(&Vector3::new(s * s, 0.5 * s * s, 2.0 * s * s))));
+                tr.step(time, fix);
+                let p = tr.covariance();
+                prop_assert!((p - p.transpose()).abs().max() <= 1e-12 * p.abs().max().max(1.0));
+                prop_assert!(p.cholesky().is_some(), "P not positive definite: {p}");
+                prop_assert!(p.iter().all(|v| v.is_finite()));
+            }
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! The ONNX Runtime segmenter on generated models: exact output, shape and name checks, files
+//! that are missing or not ONNX, and a model whose heatmap holds Inf (refused, zero command).
+
+mod common;
+
+use common::onnx::{self, Dim};
+use follower::frame::FrameRef;
+use follower::pipeline::{Pipeline, Refusal};
+use follower::segment::{OrtSegmenter, SegmentError, Segmenter};
+
+fn segmenter(model: &[u8]) -> (tempfile::TempDir, Result<OrtSegmenter, SegmentError>) {
+    let d = tempfile::tempdir().unwrap();
+    let p = common::write(d.path(), "m.onnx", model);
+    let cfg = common::config_with_model(&p);
+    let s = OrtSegmenter::new(&cfg.inference, &cfg.base_dir);
+    (d, s)
+}
+
+#[test]
+fn identity_model_returns_the_input_exactly() {
+    let (_d, s) = segmenter(&onnx::elementwise("Identity", 96, 72));
+    let mut s = s.unwrap();
+    assert_eq!(s.input_size(), (96, 72));
+    let input: Vec<f32> = (0..96 * 72).map(|i| (i % 256) as f32 / 255.0).collect();
+    let mut heat = vec![0.0; 96 * 72];
+    for _ in 0..3 {
+        s.segment(&input, &mut heat).unwrap();
+        assert_eq!(heat, input);
+    }
+    assert!(follower::segment::loaded_library().is_some());
+}
+
+#[test]
+fn dynamic_dimensions_are_accepted() {
+    let dims = [Dim::Sym("n"), Dim::N(1), Dim::Sym("h"), Dim::Sym("w")];
+    let (_d, s) = segmenter(&onnx::single_op("Relu", "frame", "heatmap", &dims));
+    let mut s = s.unwrap();
+    let input = vec![0.25f32; 96 * 72];
+    let mut heat = vec![0.0; 96 * 72];
+    s.segment(&input, &mut heat).unwrap();
+    assert_eq!(heat, input);
+}
+
+#[test]
+fn table1_network_runs_at_96x72() {
+    let (_d, s) = segmenter(&onnx::table1(96, 72, 7));
+    let mut s = s.unwrap();
+    let input: Vec<f32> = (0..96 * 72).map(|i| ((i * 31) % 256) as f32 / 255.0).collect();
+    let mut heat = vec![-1.0; 96 * 72];
+    s.segment(&input, &mut heat).unwrap();
+    assert!(heat.iter().all(|v| v.is_finite() && *v >= 0.0), "ReLU output");
+    assert!(heat.iter().any(|v| *v > 0.0));
+}
+
+#[test]
+fn wrong_shape_is_refused_naming_both_shapes() {
+    let (_d, s) = segmenter(&onnx::elementwise("Identity", 64, 48));
+    let e = s.err().expect("a 64x48 model must be refused").to_string();
+    assert!(e.contains("[1, 1, 48, 64]") && e.contains("[1, 1, 72, 96]"), "{e}");
+}
+
+#[test]
+fn wrong_names_are_refused() {
+    let dims = [Dim::N(1), Dim::N(1), Dim::N(72), Dim::N(96)];
+    let (_d, s) = segmenter(&onnx::single_op("Identity", "input", "heatmap", &dims));
+    let e = s.err().unwrap().to_string();
+    assert!(e.contains("`input`") && e.contains("`frame`"), "{e}");
+    let (_d, s) = segmenter(&onnx::single_op("Identity", "frame", "output", &dims));
+    let e = s.err().unwrap().to_string();
+    assert!(e.contains("`output`") && e.contains("`heatmap`"), "{e}");
+}
+
+#[test]
+fn missing_and_non_onnx_files_are_clear_errors() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = common::config_with_model(&d.path().join("absent.onnx"));
+    let e = OrtSegmenter::new(&cfg.inference, &cfg.base_dir).err().unwrap();
+    assert!(matches!(e, SegmentError::ModelMissing { .. }), "{e}");
+    assert!(e.to_string().contains("absent.onnx"));
+
+    let (_d, s) = segmenter(b"this is not an ONNX model\n");
+    let e = s.err().unwrap();
+    assert!(matches!(e, SegmentError::ModelInvalid { .. }), "{e}");
+    assert!(e.to_string().contains("could not be loaded as an ONNX model"), "{e}");
+}
+
+#[test]
+fn a_heatmap_with_inf_is_refused_and_the_command_is_zero() {
+    // Reciprocal: 1/x, so any black pixel gives +Inf.
+    let d = tempfile::tempdir().unwrap();
+    let p = common::write(d.path(), "recip.onnx", &onnx::elementwise("Reciprocal", 96, 72));
+    let cfg = common::config_with_model(&p);
+    let mut pipe = Pipeline::from_config(&cfg).unwrap();
+    let mut luma = vec![200u8; 96 * 72];
+    luma[100] = 0;
+    let rec = pipe.step(FrameRef::new(&luma, 96, 72, 0.0, 0).unwrap());
+    assert_eq!(rec.refusal, Some(Refusal::NonFiniteHeatmap));
+    assert!(!rec.detected);
+    assert_eq!(rec.cmd_body_mps, nalgebra::Vector3::zeros());
+    let mut line = Vec::new();
+    follower::telemetry::write_record(&mut line, rec).unwrap();
+    assert!(String::from_utf8(line).unwrap().contains("\"refused\":\"non_finite_heatmap\""));
+}

@@ -1,0 +1,74 @@
+//! Parity: the Rust heatmap (ort) against Python onnxruntime on the golden frames in
+//! tests/fixtures/golden/ (written by `python -m followerml golden`), within 1e-5. Skips, saying
+//! so, until the fixtures and the model they name exist.
+
+mod common;
+
+use follower::frame::{AreaResizer, FrameRef};
+use follower::segment::{OrtSegmenter, Segmenter};
+
+fn read_pgm(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
+    // Binary P5: "P5" ws W ws H ws MAX single-ws data; comments start with '#'.
+    let mut fields = Vec::new();
+    let mut i = 0;
+    while fields.len() < 4 {
+        while bytes[i].is_ascii_whitespace() {
+            i += 1;
+        }
+        if bytes[i] == b'#' {
+            while bytes[i] != b'\n' {
+                i += 1;
+            }
+            continue;
+        }
+        let start = i;
+        while !bytes[i].is_ascii_whitespace() {
+            i += 1;
+        }
+        fields.push(String::from_utf8(bytes[start..i].to_vec()).unwrap());
+    }
+    assert_eq!(fields[0], "P5");
+    assert_eq!(fields[3], "255");
+    let (w, h): (usize, usize) = (fields[1].parse().unwrap(), fields[2].parse().unwrap());
+    (w, h, bytes[i + 1..i + 1 + w * h].to_vec())
+}
+
+#[test]
+fn rust_heatmaps_match_python_onnxruntime() {
+    let dir = common::repo_root().join("tests/fixtures/golden");
+    let index = dir.join("index.json");
+    if !index.is_file() {
+        return common::skip("parity", "tests/fixtures/golden/index.json does not exist yet (python -m followerml golden writes it)");
+    }
+    let idx: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index).unwrap()).unwrap();
+    let model = common::repo_root().join(idx["model"].as_str().unwrap());
+    if !model.is_file() {
+        return common::skip("parity", &format!("the model {} named by index.json does not exist", model.display()));
+    }
+    let cfg = common::config_with_model(&model);
+    let mut seg = OrtSegmenter::new(&cfg.inference, &cfg.base_dir).unwrap();
+    let frames = idx["frames"].as_array().unwrap();
+    assert!(!frames.is_empty());
+    let mut worst = 0.0f32;
+    let mut resizer = AreaResizer::new(96, 72);
+    for name in frames {
+        let name = name.as_str().unwrap();
+        let (w, h, luma) = read_pgm(&std::fs::read(dir.join(format!("{name}.pgm"))).unwrap());
+        assert_eq!((w, h), (96, 72), "{name}");
+        let golden: Vec<f32> = std::fs::read(dir.join(format!("{name}.heatmap.f32")))
+            .unwrap()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        assert_eq!(golden.len(), 96 * 72, "{name}");
+        // The same path as the pipeline: resize (exact at 96x72) then the segmenter.
+        let mut input = vec![0.0f32; 96 * 72];
+        resizer.resize(&FrameRef::new(&luma, w, h, 0.0, 0).unwrap(), &mut input);
+        let mut heat = vec![0.0f32; 96 * 72];
+        seg.segment(&input, &mut heat).unwrap();
+        let d = heat.iter().zip(&golden).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        println!("{name}: max |rust - python| = {d:e}");
+        worst = worst.max(d);
+    }
+    assert!(worst <= 1e-5, "max abs difference {worst:e} > 1e-5");
+}

@@ -1,0 +1,40 @@
+//! End-to-end replay of the committed clip (tests/fixtures/replay_clip.y4m, rendered by the
+//! Python side: the procedural quadcopter over clutter, with an absent stretch) with the
+//! shipped model, against replay_clip_truth.jsonl: localisation error bounds, zero commands
+//! once the absent leader is lost, and two runs byte-identical apart from `stage_us`.
+//! Skips, saying so, until the clip and the model exist.
+
+mod common;
+
+#[test]
+fn replay_clip_against_truth() {
+    let fx = common::repo_root().join("tests/fixtures");
+    let (clip, truth) = (fx.join("replay_clip.y4m"), fx.join("replay_clip_truth.jsonl"));
+    if !clip.is_file() || !truth.is_file() {
+        return common::skip("replay_clip", "tests/fixtures/replay_clip.y4m / replay_clip_truth.jsonl do not exist yet");
+    }
+    let Some(model) = common::shipped_model() else {
+        return common::skip("replay_clip", "models/follower_siamese_96x72.onnx does not exist yet");
+    };
+    let d = tempfile::tempdir().unwrap();
+    let (a, b) = (d.path().join("a.jsonl"), d.path().join("b.jsonl"));
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    for t in [&a, &b] {
+        let out = common::follower(&["replay", &s(&clip), "--model", &s(&model), "--telemetry", &s(t)]);
+        assert!(out.status.success(), "{}", common::text(&out));
+        if t == &a {
+            println!("{}", String::from_utf8_lossy(&out.stdout));
+        }
+    }
+    let ta = std::fs::read_to_string(&a).unwrap();
+    assert_eq!(common::without_stage_times(&ta), common::without_stage_times(&std::fs::read_to_string(&b).unwrap()));
+
+    let cfg = common::config_with_model(&model);
+    let sc = common::score(&common::read_telemetry(&a), &common::read_truth(&truth), cfg.track.lost_after_s);
+    println!("{sc:#?}");
+    assert!(sc.detected_visible as f64 >= 0.7 * sc.visible as f64, "detections on visible frames: {sc:?}");
+    assert!(sc.range_rel_median < 0.2 && sc.range_rel_p90 < 0.4, "range error {sc:?}");
+    assert!(sc.lateral_median_m < 0.15 && sc.lateral_p90_m < 0.4, "lateral error {sc:?}");
+    assert!(sc.long_absent > 0, "the clip has an absence longer than the lost time");
+    assert_eq!(sc.long_absent_commanding, 0, "commands while the leader is absent: {sc:?}");
+}
