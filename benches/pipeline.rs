@@ -55,6 +55,11 @@ fn stages(c: &mut Criterion) {
     c.bench_function("resize_96x72_identity", |b| {
         b.iter(|| r.resize(&FrameRef::new(black_box(frame), 96, 72, 0.0, 0).unwrap(), &mut input))
     });
+    let cam320: Vec<u8> = (0..320 * 240).map(|i| (i % 251) as u8).collect();
+    let mut r3 = AreaResizer::new(96, 72);
+    c.bench_function("resize_320x240_to_96x72", |b| {
+        b.iter(|| r3.resize(&FrameRef::new(black_box(&cam320), 320, 240, 0.0, 0).unwrap(), &mut input))
+    });
     let cam640: Vec<u8> = (0..640 * 480).map(|i| (i % 251) as u8).collect();
     let mut r2 = AreaResizer::new(96, 72);
     c.bench_function("resize_640x480_to_96x72", |b| {

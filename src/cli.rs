@@ -30,6 +30,8 @@ pub enum Command {
     /// Run a recorded video through the flight core: telemetry, overlay, summary.
     Replay(ReplayArgs),
     // -- `fly` (issue 4) goes here. --
+    /// Fly: camera (or Y4M) in, velocity setpoints out to the autopilot over MAVLink.
+    Fly(crate::fly::FlyArgs),
 }
 
 #[derive(Debug, Clone, Args)]
@@ -88,5 +90,6 @@ pub fn load_config(path: Option<&Path>) -> anyhow::Result<Config> {
 pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Replay(args) => crate::replay::run_cli(&args),
+        Command::Fly(args) => crate::fly::run_cli(&args),
     }
 }

@@ -115,6 +115,11 @@ pub struct RawConfig {
     pub track: RawTrack,
     pub control: RawControl,
     // -- Live-flight sections (issue 4) go here: source, link, failsafe, recorder. --
+    // Each is validated by its own module when `follower fly` starts.
+    pub source: crate::camera::SourceConfig,
+    pub link: crate::link::LinkConfig,
+    pub failsafe: crate::failsafe::FailsafeConfig,
+    pub recorder: crate::recorder::RecorderConfig,
 }
 
 /// `[camera]`: intrinsics (as seen in the model-input image) and mounting on the airframe.
@@ -241,6 +246,9 @@ pub struct RawTrack {
     /// Fixes gated out on every frame for this long restart the track on the latest one
     /// (the leader reappeared elsewhere), seconds (default 0.25; below lost_after_s).
     pub reinit_after_s: f64,
+    /// Consecutive accepted fixes a new track needs before the controller acts on it
+    /// (default 3; at least 1). One frame of clutter then never moves the drone.
+    pub confirm_fixes: u32,
 }
 
 impl Default for RawTrack {
@@ -256,6 +264,7 @@ impl Default for RawTrack {
             gate_mahalanobis_sq: 16.27,
             lost_after_s: 1.0,
             reinit_after_s: 0.25,
+            confirm_fixes: 3,
         }
     }
 }
@@ -358,6 +367,7 @@ pub struct TrackConfig {
     pub gate_mahalanobis_sq: f64,
     pub lost_after_s: f64,
     pub reinit_after_s: f64,
+    pub confirm_fixes: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -483,6 +493,11 @@ impl RawConfig {
             gate_mahalanobis_sq: positive("track.gate_mahalanobis_sq", t.gate_mahalanobis_sq)?,
             lost_after_s: positive("track.lost_after_s", t.lost_after_s)?,
             reinit_after_s: positive("track.reinit_after_s", t.reinit_after_s)?,
+            confirm_fixes: if t.confirm_fixes >= 1 {
+                t.confirm_fixes
+            } else {
+                return Err(ConfigError::invalid("track.confirm_fixes", "must be at least 1"));
+            },
         };
         ordered("track.min_range_m", track.min_range_m, "track.max_range_m", track.max_range_m)?;
         ordered("track.reinit_after_s", track.reinit_after_s, "track.lost_after_s", track.lost_after_s)?;
@@ -579,6 +594,7 @@ mod tests {
         assert!(err("[leader]\nsilhouette_fill = 1.5\n").contains("leader.silhouette_fill"));
         assert!(err("[track]\nmin_range_m = 5.0\nmax_range_m = 2.0\n").contains("track.min_range_m"));
         assert!(err("[track]\nreinit_after_s = 2.0\n").contains("track.reinit_after_s"));
+        assert!(err("[track]\nconfirm_fixes = 0\n").contains("track.confirm_fixes"));
         assert!(err("[control]\nmax_speed_mps = inf\n").contains("control.max_speed_mps"));
         assert!(err("[control]\nformation_offset_m = [0, nan, 0]\n").contains("control.formation_offset_m[1]"));
         assert!(err("[control]\ndead_zone_diameter_m = -1\n").contains("control.dead_zone_diameter_m"));

@@ -400,10 +400,11 @@ mod tests {
     }
 
     /// The expected decision, written independently of the implementation from the module's
-    /// priority list, for a failsafe that has been in control and has seen `missing_for` s of
-    /// missing leader (`missing_for` < 0: the leader was seen just now).
+    /// priority list, for a failsafe that was in control with the leader in view, and has now
+    /// seen these inputs for a short time (`long_missing` false) or for longer than
+    /// `lost_leader_timeout_s` (true).
     fn oracle(i: &Inputs, action: LostLeaderAction, long_missing: bool) -> (Output, Reason) {
-        let hb_ok = i.heartbeat_age_s.map_or(false, |a| a < AP_TIMEOUT);
+        let hb_ok = i.heartbeat_age_s.is_some_and(|a| a < AP_TIMEOUT);
         if !hb_ok {
             return (
                 Output::Zero,
@@ -416,7 +417,7 @@ mod tests {
         if i.mode != ModeInput::Control {
             return (Output::Zero, Reason::NotInControlMode);
         }
-        let fresh = i.frame_age_s.map_or(false, |a| a < FRAME_TIMEOUT);
+        let fresh = i.frame_age_s.is_some_and(|a| a < FRAME_TIMEOUT);
         let seen = fresh && (i.track == TrackInput::Tracking || i.track == TrackInput::Coasting);
         if seen {
             return (Output::Follow, Reason::Following);

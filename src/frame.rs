@@ -123,7 +123,7 @@ pub struct AreaResizer {
     src_h: usize,
     x: AxisMap,
     y: AxisMap,
-    /// Horizontal pass result: src_h rows of out_w values.
+    /// Vertical pass result: out_h rows of src_w values.
     rows: Vec<f32>,
 }
 
@@ -142,7 +142,7 @@ impl AreaResizer {
             self.src_h = h;
             self.x = AxisMap::new(w, self.out_w);
             self.y = AxisMap::new(h, self.out_h);
-            self.rows = vec![0.0; h * self.out_w];
+            self.rows = vec![0.0; self.out_h * w];
         }
     }
 
@@ -158,28 +158,28 @@ impl AreaResizer {
             return;
         }
         self.prepare(w, h);
-        let ow = self.out_w;
-        for (row, dst) in src.chunks_exact(w).zip(self.rows.chunks_exact_mut(ow)) {
-            for (d, &(start, first, n)) in dst.iter_mut().zip(&self.x.spans) {
-                let mut acc = 0.0f32;
-                for (wt, &p) in self.x.taps[start..start + n].iter().zip(&row[first..first + n]) {
-                    acc += wt * p as f32;
+        // Vertical pass first: whole source rows, contiguous, which the compiler vectorises;
+        // it leaves out_h rows of src_w sums. Then the horizontal pass on those few rows.
+        for (oy, &(start, first, n)) in self.y.spans.iter().enumerate() {
+            let acc = &mut self.rows[oy * w..(oy + 1) * w];
+            acc.fill(0.0);
+            for (k, &wt) in self.y.taps[start..start + n].iter().enumerate() {
+                let r = &src[(first + k) * w..(first + k + 1) * w];
+                for (a, &p) in acc.iter_mut().zip(r) {
+                    *a += wt * p as f32;
                 }
-                *d = acc;
             }
         }
         let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
-        for (oy, &(start, first, n)) in self.y.spans.iter().enumerate() {
-            let dst = &mut out[oy * ow..(oy + 1) * ow];
-            dst.fill(0.0);
-            for (k, &wt) in self.y.taps[start..start + n].iter().enumerate() {
-                let r = &self.rows[(first + k) * ow..(first + k + 1) * ow];
-                for (d, &v) in dst.iter_mut().zip(r) {
-                    *d += wt * v;
+        for (row, dst) in self.rows.chunks_exact(w).zip(out.chunks_exact_mut(self.out_w)) {
+            for (d, &(start, first, n)) in dst.iter_mut().zip(&self.x.spans) {
+                let taps = &self.x.taps[start..start + n];
+                let px = &row[first..first + n];
+                let mut acc = 0.0f32;
+                for (wt, &v) in taps.iter().zip(px) {
+                    acc += wt * v;
                 }
-            }
-            for d in dst.iter_mut() {
-                *d *= norm;
+                *d = acc * norm;
             }
         }
     }

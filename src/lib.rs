@@ -41,5 +41,6 @@ pub mod track;
 // Live flight edges (issue 4) are declared below this line.
 pub mod camera;
 pub mod failsafe;
+pub mod fly;
 pub mod link;
 pub mod recorder;

@@ -74,7 +74,7 @@ impl CameraModel {
     /// Camera-frame position from centroid (pixels) and area fraction; None if the area is not
     /// positive.
     pub fn camera_point(&self, centroid_px: [f64; 2], area_frac: f64) -> Option<Vector3<f64>> {
-        if !(area_frac > 0.0) {
+        if area_frac.is_nan() || area_frac <= 0.0 {
             return None;
         }
         let (w, h) = (self.width as f64, self.height as f64);

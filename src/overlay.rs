@@ -75,11 +75,11 @@ impl<W: Write> OverlayWriter<W> {
             }
         }
         // Heatmap tint: chroma is one sample per model pixel at this scale.
-        for k in 0..w * h {
-            let p = if heatmap[k].is_finite() { heatmap[k].clamp(0.0, 1.0) } else { 1.0 };
+        for ((u, v), &hv) in self.u.iter_mut().zip(self.v.iter_mut()).zip(&heatmap[..w * h]) {
+            let p = if hv.is_finite() { hv.clamp(0.0, 1.0) } else { 1.0 };
             let (du, dv) = if p >= threshold { (-60.0, 110.0) } else { (-25.0 * p, 60.0 * p) };
-            self.u[k] = (128.0 + du).round() as u8;
-            self.v[k] = (128.0 + dv).round() as u8;
+            *u = (128.0 + du).round() as u8;
+            *v = (128.0 + dv).round() as u8;
         }
         // Filtered position: green square.
         if let Some(c) = rec.leader_body_m.as_ref().and_then(&project) {
@@ -92,6 +92,7 @@ impl<W: Write> OverlayWriter<W> {
         let (yv, uv, vv, name): (u8, u8, u8, &[u8]) = match (rec.refusal, rec.track) {
             (Some(_), _) => (60, 220, 110, b"REFUSED"),
             (None, TrackState::Searching) => (128, 128, 128, b"SEARCHING"),
+            (None, TrackState::Confirming) => (128, 128, 128, b"CONFIRMING"),
             (None, TrackState::Tracking) => (150, 44, 21, b"TRACKING"),
             (None, TrackState::Coasting) => (210, 16, 146, b"COASTING"),
             (None, TrackState::Lost) => (81, 90, 240, b"LOST"),

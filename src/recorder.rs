@@ -651,6 +651,139 @@ mod tests {
         assert_eq!(fps_ratio(f64::NAN), (30, 1));
     }
 
+    fn params(dir: &Path, cap_mb: f64, queue: usize) -> RecorderParams {
+        RecorderConfig { dir: dir.display().to_string(), max_total_mb: cap_mb, queue_steps: queue, ..Default::default() }
+            .validate(Path::new("/"))
+            .unwrap()
+    }
+
+    fn record(k: u64) -> StepRecord {
+        StepRecord { t_s: k as f64 / 20.0, frame: k, ..Default::default() }
+    }
+
+    fn meta() -> FlightMeta {
+        FlightMeta { fps: 20.0, ..Default::default() }
+    }
+
+    #[test]
+    fn a_full_queue_drops_recording_never_blocks_and_counts() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Recorder::start(&params(dir.path(), 100.0, 4), &meta(), None).unwrap().unwrap();
+        // Stand in for a stalled disk: a recorder whose writer never reads its queue.
+        let (tx, rx) = sync_channel(4);
+        let real_tx = std::mem::replace(&mut r.tx, tx);
+        let luma = vec![7u8; 96 * 72];
+        let t0 = Instant::now();
+        let queued: usize = (0..1000).map(|k| r.step(&luma, 96, 72, &record(k)) as usize).sum();
+        let per_step = t0.elapsed() / 1000;
+        assert_eq!(queued, 4);
+        assert_eq!(r.shared.steps_dropped.load(Ordering::Relaxed), 996);
+        assert!(per_step < Duration::from_millis(1), "a step took {per_step:?}");
+        drop(rx);
+        r.tx = real_tx;
+        let stats = r.finish(Duration::from_secs(5));
+        assert_eq!(stats.steps_dropped_queue_full, 996);
+    }
+
+    #[test]
+    fn frames_and_telemetry_stay_aligned_and_readable() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Recorder::start(&params(dir.path(), 100.0, 64), &meta(), Some("# config\n")).unwrap().unwrap();
+        let folder = r.folder().to_path_buf();
+        let input = vec![0.5f32; 96 * 72];
+        for k in 0..50 {
+            assert!(r.step_model_input(&input, 96, 72, &record(k)));
+            if k % 10 == 0 {
+                r.event("test", Some(k), "an \"event\" with quotes");
+            }
+        }
+        let stats = r.finish(Duration::from_secs(5));
+        assert_eq!((stats.steps_written, stats.events_written), (50, 5));
+        let y4m = std::fs::read(folder.join("frames.y4m")).unwrap();
+        assert!(y4m.starts_with(b"YUV4MPEG2 W96 H72 F20:1 Ip A1:1 Cmono\nFRAME Xt=0 Xi=0\n"));
+        // 128 = round(0.5 * 255).
+        let mut d = y4m::Decoder::new(&y4m[..]).unwrap();
+        let mut n = 0;
+        while let Ok(f) = d.read_frame() {
+            assert!(f.get_y_plane().iter().all(|&v| v == 128));
+            n += 1;
+        }
+        assert_eq!(n, 50);
+        let tel = std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap();
+        assert_eq!(tel.lines().count(), 50);
+        for (k, l) in tel.lines().enumerate() {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            assert_eq!(v["frame"], k as u64);
+        }
+        for l in std::fs::read_to_string(folder.join("events.jsonl")).unwrap().lines() {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            assert_eq!(v["event"], "test");
+        }
+        let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
+        assert_eq!(meta["recorder"]["steps_written"], 50);
+        assert_eq!(std::fs::read_to_string(folder.join("config.toml")).unwrap(), "# config\n");
+    }
+
+    #[test]
+    fn the_space_cap_stops_recording_cleanly_and_counts_earlier_flights() {
+        let dir = tempfile::tempdir().unwrap();
+        // An earlier flight of 0.3 MiB; a cap of 0.5 MiB leaves ~0.14 MiB (after the 64 KiB
+        // reserve) for this one: about 20 steps of 7 KiB.
+        std::fs::create_dir(dir.path().join("flight-old")).unwrap();
+        std::fs::write(dir.path().join("flight-old/frames.y4m"), vec![0u8; 300 * 1024]).unwrap();
+        let mut r = Recorder::start(&params(dir.path(), 0.5, 1000), &meta(), None).unwrap().unwrap();
+        let folder = r.folder().to_path_buf();
+        let luma = vec![1u8; 96 * 72];
+        for k in 0..200 {
+            r.step(&luma, 96, 72, &record(k));
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        let stats = r.finish(Duration::from_secs(5));
+        assert!(stats.stopped.as_deref().unwrap_or("").contains("space cap"), "{stats:?}");
+        assert!(stats.steps_written > 5 && stats.steps_written < 40, "{stats:?}");
+        assert!(dir_size(dir.path()) <= (0.5 * 1048576.0) as u64, "{} bytes", dir_size(dir.path()));
+        // What was written is whole: frames and telemetry lines match.
+        let tel = std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap();
+        assert_eq!(tel.lines().count() as u64, stats.steps_written);
+        let y4m = std::fs::read(folder.join("frames.y4m")).unwrap();
+        let header = y4m.iter().position(|&b| b == b'\n').unwrap() + 1;
+        let frames = y4m[header..].windows(5).filter(|w| w == b"FRAME").count() as u64;
+        assert_eq!(frames, stats.steps_written);
+        // A full folder: the next flight does not record at all.
+        std::fs::write(dir.path().join("flight-old/big"), vec![0u8; 400 * 1024]).unwrap();
+        assert!(Recorder::start(&params(dir.path(), 0.5, 10), &meta(), None).unwrap().is_none());
+    }
+
+    #[test]
+    fn a_full_disk_stops_recording_cleanly() {
+        // /dev/full fails every write with ENOSPC, as a full SD card does.
+        let Ok(full) = OpenOptions::new().append(true).open("/dev/full") else { return };
+        let lf = || LineFile::new(full.try_clone().unwrap());
+        let dir = tempfile::tempdir().unwrap();
+        let (tx, rx) = sync_channel(16);
+        let shared = Arc::new(Shared::default());
+        let w = WriterState {
+            rx,
+            files: Files { y4m: lf(), telemetry: lf(), events: lf(), y4m_header: None },
+            shared: shared.clone(),
+            budget: u64::MAX,
+            fps: 20.0,
+            flush_interval: Duration::from_millis(10),
+            folder: dir.path().to_path_buf(),
+            meta: serde_json::json!({}),
+            stats: RecorderStats::default(),
+        };
+        let h = std::thread::spawn(move || w.run());
+        for k in 0..5 {
+            tx.send(Item::Step { frame: vec![0; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, telemetry: b"{}\n".to_vec() }).unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        tx.send(Item::Stop).unwrap();
+        let stats = h.join().unwrap();
+        assert!(stats.stopped.as_deref().unwrap_or("").contains("write error"), "{stats:?}");
+        assert!(shared.stopped.load(Ordering::Relaxed));
+    }
+
     #[test]
     fn line_file_cuts_back_to_the_last_whole_unit_on_error() {
         // /dev/full fails every write with ENOSPC.

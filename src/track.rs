@@ -19,7 +19,13 @@
 //! accepted) means the leader is somewhere the filter did not expect (a false track, a jump):
 //! the track restarts on the latest fix.
 //!
-//! States: `searching` (no track yet), `tracking` (a fix was accepted this frame), `coasting`
+//! A new track is not acted on at once: it is `confirming` until `confirm_fixes` consecutive
+//! frames have given fixes that the filter accepted. A single false detection (a blob of
+//! clutter for one frame) therefore never moves the drone; the cost is a delay of
+//! `confirm_fixes - 1` frames when the leader appears.
+//!
+//! States: `searching` (no track yet), `confirming` (a new track collecting fixes; no
+//! estimate for the controller), `tracking` (a fix was accepted this frame), `coasting`
 //! (no accepted fix this frame, the last one within `lost_after_s`), `lost` (none for longer;
 //! the estimate is dropped and the next fix starts a new track).
 //!
@@ -35,6 +41,7 @@ use crate::config::TrackConfig;
 pub enum TrackState {
     #[default]
     Searching,
+    Confirming,
     Tracking,
     Coasting,
     Lost,
@@ -44,6 +51,7 @@ impl TrackState {
     pub fn as_str(self) -> &'static str {
         match self {
             TrackState::Searching => "searching",
+            TrackState::Confirming => "confirming",
             TrackState::Tracking => "tracking",
             TrackState::Coasting => "coasting",
             TrackState::Lost => "lost",
@@ -52,6 +60,11 @@ impl TrackState {
     /// Whether the estimate is valid (the controller may act on it).
     pub fn has_estimate(self) -> bool {
         matches!(self, TrackState::Tracking | TrackState::Coasting)
+    }
+    /// Whether the filter holds a state it predicts and updates (a confirmed track, or a
+    /// candidate being confirmed).
+    fn filter_active(self) -> bool {
+        self.has_estimate() || self == TrackState::Confirming
     }
 }
 
@@ -82,13 +95,15 @@ pub struct Tracker {
     t_fix: f64,
     /// Start of the current run of frames whose fixes were all gated, if any.
     gated_since: Option<f64>,
+    /// Consecutive accepted fixes of the track being confirmed.
+    confirmations: u32,
 }
 
 type Matrix36 = SMatrix<f64, 3, 6>;
 
 impl Tracker {
     pub fn new(cfg: TrackConfig) -> Self {
-        Self { cfg, state: TrackState::Searching, x: Vector6::zeros(), p: Matrix6::identity(), t: 0.0, t_fix: 0.0, gated_since: None }
+        Self { cfg, state: TrackState::Searching, x: Vector6::zeros(), p: Matrix6::identity(), t: 0.0, t_fix: 0.0, gated_since: None, confirmations: 0 }
     }
 
     pub fn state(&self) -> TrackState {
@@ -108,13 +123,13 @@ impl Tracker {
     /// Advances to time `t` (seconds) and offers a fix (body position, covariance), if any.
     /// Returns what became of the fix.
     pub fn step(&mut self, t: f64, fix: Option<(Vector3<f64>, Matrix3<f64>)>) -> FixOutcome {
-        if self.state.has_estimate() {
+        if self.state.filter_active() {
             // Timestamps going backwards (a source restart) predict nothing rather than rewind.
             let dt = (t - self.t).max(0.0);
             self.predict(dt);
             self.t = self.t.max(t);
         }
-        let outcome = match (self.state.has_estimate(), fix) {
+        let outcome = match (self.state.filter_active(), fix) {
             (_, None) => FixOutcome::None,
             (false, Some((z, r))) => {
                 self.initialise(t, z, r);
@@ -133,15 +148,32 @@ impl Tracker {
             self.gated_since = None;
         }
         self.state = match outcome {
-            FixOutcome::Initialised | FixOutcome::Accepted { .. } => TrackState::Tracking,
+            FixOutcome::Initialised => {
+                self.confirmations = 1;
+                self.confirmed_or_confirming()
+            }
+            FixOutcome::Accepted { .. } if self.state == TrackState::Confirming => {
+                self.confirmations += 1;
+                self.confirmed_or_confirming()
+            }
+            FixOutcome::Accepted { .. } => TrackState::Tracking,
             FixOutcome::None | FixOutcome::Gated { .. } => match self.state {
-                TrackState::Searching => TrackState::Searching,
+                // A candidate that misses a frame was not the leader: forget it.
+                TrackState::Searching | TrackState::Confirming => TrackState::Searching,
                 TrackState::Lost => TrackState::Lost,
                 _ if t - self.t_fix > self.cfg.lost_after_s => TrackState::Lost,
                 _ => TrackState::Coasting,
             },
         };
         outcome
+    }
+
+    fn confirmed_or_confirming(&self) -> TrackState {
+        if self.confirmations >= self.cfg.confirm_fixes {
+            TrackState::Tracking
+        } else {
+            TrackState::Confirming
+        }
     }
 
     /// Forgets the track (back to searching).
@@ -185,7 +217,7 @@ impl Tracker {
         let s = h * self.p * h.transpose() + r;
         let Some(s_inv) = s.try_inverse() else { return FixOutcome::Gated { mahalanobis_sq: f64::INFINITY } };
         let d2 = (y.transpose() * s_inv * y)[(0, 0)];
-        if !(d2 <= self.cfg.gate_mahalanobis_sq) {
+        if d2.is_nan() || d2 > self.cfg.gate_mahalanobis_sq {
             return FixOutcome::Gated { mahalanobis_sq: d2 };
         }
         let k = self.p * h.transpose() * s_inv;
@@ -209,8 +241,10 @@ mod tests {
     use proptest::prelude::*;
     use std::path::Path;
 
+    /// The defaults without confirmation, so the tests below exercise the filter itself;
+    /// confirmation has its own test with the default config.
     fn cfg() -> TrackConfig {
-        Config::defaults(Path::new("/")).track
+        TrackConfig { confirm_fixes: 1, ..Config::defaults(Path::new("/")).track }
     }
     fn r(s: f64) -> Matrix3<f64> {
         Matrix3::identity() * (s * s)
@@ -239,6 +273,28 @@ mod tests {
         assert_eq!(t.step(1.4, Some((Vector3::new(3.0, 1.0, 0.0), r(0.1)))), FixOutcome::Initialised);
         assert_eq!(t.state(), TrackState::Tracking);
         assert_eq!(t.position(), Some(Vector3::new(3.0, 1.0, 0.0)));
+    }
+
+    #[test]
+    fn a_new_track_needs_consecutive_fixes_before_it_counts() {
+        let defaults = Config::defaults(Path::new("/")).track;
+        assert_eq!(defaults.confirm_fixes, 3);
+        let mut t = Tracker::new(defaults);
+        let fix = Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)));
+        // One frame of clutter: a candidate that is dropped at the next frame without a fix.
+        assert_eq!(t.step(0.0, fix), FixOutcome::Initialised);
+        assert_eq!(t.state(), TrackState::Confirming);
+        assert_eq!(t.position(), None);
+        t.step(0.04, None);
+        assert_eq!(t.state(), TrackState::Searching);
+        // Three consecutive accepted fixes confirm it.
+        t.step(0.08, fix);
+        t.step(0.12, fix);
+        assert_eq!(t.state(), TrackState::Confirming);
+        assert_eq!(t.position(), None);
+        assert!(matches!(t.step(0.16, fix), FixOutcome::Accepted { .. }));
+        assert_eq!(t.state(), TrackState::Tracking);
+        assert!(t.position().is_some());
     }
 
     #[test]

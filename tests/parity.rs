@@ -35,10 +35,13 @@ fn read_pgm(bytes: &[u8]) -> (usize, usize, Vec<u8>) {
 
 #[test]
 fn rust_heatmaps_match_python_onnxruntime() {
-    let dir = common::repo_root().join("tests/fixtures/golden");
+    // FOLLOWER_GOLDEN_DIR points the test at another folder of the same layout (manual checks).
+    let dir = std::env::var_os("FOLLOWER_GOLDEN_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| common::repo_root().join("tests/fixtures/golden"));
     let index = dir.join("index.json");
     if !index.is_file() {
-        return common::skip("parity", "tests/fixtures/golden/index.json does not exist yet (python -m followerml golden writes it)");
+        return common::skip("parity", &format!("{} does not exist yet (python -m followerml golden writes it)", index.display()));
     }
     let idx: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index).unwrap()).unwrap();
     let model = common::repo_root().join(idx["model"].as_str().unwrap());

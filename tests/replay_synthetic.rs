@@ -29,10 +29,10 @@ fn synthetic_clip_end_to_end() {
     let sc = common::score(&tel, &truth, cfg.track.lost_after_s);
     println!("{sc:#?}");
     assert_eq!(sc.detected_visible, sc.visible, "every visible frame detected by the identity model");
-    // Bounds: pixel quantisation of a disc of 40 to 500 pixels, and the stray specks, which the
-    // paper's whole-image first moment includes in the centroid.
-    assert!(sc.range_rel_median < 0.04 && sc.range_rel_p90 < 0.08, "range error {sc:?}");
-    assert!(sc.lateral_median_m < 0.03 && sc.lateral_p90_m < 0.08, "lateral error {sc:?}");
+    // Bounds: pixel quantisation of a disc of about 30 to 350 pixels (the clip is fixed and the
+    // model exact, so they are tight: a half-pixel centroid offset fails them).
+    assert!(sc.range_rel_median < 0.02 && sc.range_rel_p90 < 0.05, "range error {sc:?}");
+    assert!(sc.lateral_median_m < 0.005 && sc.lateral_p90_m < 0.015, "lateral error {sc:?}");
     assert!(sc.long_absent >= 10, "the clip has a long absence");
     assert_eq!(sc.long_absent_commanding, 0, "commands while the leader is gone: {sc:?}");
     assert_eq!(sc.long_absent_no_track, sc.long_absent);

@@ -142,8 +142,9 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         "relative above 1)",
         "",
         "## Training",
-        f"- losses: eqs. 1-5, w = {meta.get('w')} (ramped from 0 over {meta.get('ramp_steps')} "
-        f"steps), w_s = {meta.get('ws')}",
+        f"- losses: eqs. 1-5, w = {meta.get('w')} (ramped linearly from "
+        f"{float(meta.get('w_start', 0.0)):.4f} over {meta.get('ramp_steps')} steps), "
+        f"w_s = {meta.get('ws')}",
         f"- Adam, lr {meta.get('lr')}, batch {meta.get('batch')} pairs x accum {meta.get('accum')} "
         f"x world {meta.get('world')}",
         f"- image passes (both Siamese branches): {meta.get('passes')} "

@@ -42,9 +42,21 @@ def total_loss(h_t: torch.Tensor, h_n: torch.Tensor, m_t: torch.Tensor, m_n: tor
     return lh + ws * ls, lh, ls
 
 
-def ramped_w(step: int, ramp_steps: int, w_final: float = W_DEFAULT) -> float:
-    """w ramps linearly from 0 to w_final over the first ramp_steps optimizer steps (the final
-    ReLU dies within ~50 steps when w starts at its final value)."""
+def ramped_w(step: int, ramp_steps: int, w_final: float = W_DEFAULT, w_start: float = 0.0) -> float:
+    """w moves linearly from w_start to w_final over the first ramp_steps optimizer steps, then
+    stays at w_final (the loss itself is always eq. 3 with the current w).
+
+    w_start = 0 is the ramp of the issue (with w = 0.01 from step 0 the final ReLU can die).
+    ``balanced_w`` gives a start at which an undiscriminating network feels no net push up or
+    down, which avoids both the dead-ReLU trap and its mirror image, the saturated all-on
+    output (H >= 1 everywhere, where P = min(H, 1) has zero gradient)."""
     if ramp_steps <= 0:
         return w_final
-    return w_final * min(1.0, step / ramp_steps)
+    a = min(1.0, step / ramp_steps)
+    return w_start + (w_final - w_start) * a
+
+
+def balanced_w(target_frac: float) -> float:
+    """The w at which sum(M) = 0 for the given target pixel fraction: target / background."""
+    t = min(max(target_frac, 0.0), 0.5)
+    return t / (1.0 - t)

@@ -4,10 +4,16 @@ One optimizer step sees ``batch * accum`` pairs per process; both frames of ever
 through the same network (the two Siamese branches share weights), so one step counts
 ``2 * batch * accum * world`` image passes. Training stops at ``--passes``.
 
-- w (background weight of eq. 2) ramps 0 -> 0.01 over the first ``--ramp`` steps: with the
-  final w from step 0 the last ReLU dies and the output stays all zero.
-- Dead-output detection after the ramp, at every checkpoint and before the final save: a dead
-  model raises :class:`DeadOutput` (exit status 3) and no final.pt is written.
+- w (background weight of eq. 2) moves linearly from ``--w-start`` to 0.01 over the first
+  ``--ramp`` steps. Two traps, both measured on this data: with w = 0.01 from step 0 the last
+  ReLU can die (all zero); with a ramp from 0 every pixel is pushed past H = 1 within ~150
+  steps, where P = min(H, 1) has zero gradient, and the output freezes all-on (97 % of the
+  background at H >= 1 after 60k passes). The default start, 'balanced' (target/background
+  pixel ratio of the bank, ~0.024 here), gives an undiscriminating network no net push either
+  way while it learns features.
+- Dead-output detection after the ramp, at every checkpoint and before the final save: an
+  all-zero, zero-recall or saturated (background at H >= 1 beyond ``--max-saturated``) model
+  raises :class:`DeadOutput` (exit status 3) and no final.pt is written.
 - Data order is a pure function of (seed, epoch, rank), and the checkpoint stores the position
   (epoch, pair offset) plus model, optimizer and RNG state: ``--resume`` continues exactly.
 - Under ``torchrun`` (WORLD_SIZE > 1): DistributedDataParallel (gloo on CPU, nccl on CUDA), each
@@ -36,10 +42,14 @@ from .model import FollowerNet
 
 EXIT_DEAD = 3
 DEAD_RECALL = 0.005  # recall at P >= 0.5 below this after the ramp counts as dead
+MAX_SATURATED = 0.95  # background fraction at H >= 1 that counts as the (stuck) all-on state
+SATURATED_STRIKES = 3  # consecutive checkpoint checks over MAX_SATURATED before aborting
+W_START_DEFAULT = "balanced"
 
 
 class DeadOutput(RuntimeError):
-    """The network's output died (all zero, or no target pixel reaches 0.5)."""
+    """The network's output died (all zero, or no target pixel reaches 0.5), or it is stuck
+    saturated (H >= 1 on nearly all background pixels, where the clipped loss has no gradient)."""
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -53,7 +63,14 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--accum", type=int, default=1, help="micro-batches per optimizer step")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--ramp", type=int, default=300, help="optimizer steps to ramp w from 0")
+    p.add_argument("--ramp", type=int, default=300, help="optimizer steps of the w ramp")
+    p.add_argument("--w-start", default=W_START_DEFAULT,
+                   help="w at step 0 of the ramp: a number, or 'balanced' (target/background "
+                        "pixel ratio of the training bank)")
+    p.add_argument("--max-saturated", type=float, default=MAX_SATURATED,
+                   help="abort when this fraction of validation background pixels has H >= 1 "
+                        f"at {SATURATED_STRIKES} checkpoints in a row after the ramp, or at the "
+                        "end (the all-on trap); 1 disables")
     p.add_argument("--bank-pairs", type=int, default=20000)
     p.add_argument("--bank-seed", type=int, default=None, help="bank seed (default: --seed)")
     p.add_argument("--procedural-only", action="store_true",
@@ -96,7 +113,7 @@ def _val_indices(bank: inject.Bank, fold: int, seed: int, n: int = 128) -> np.nd
 
 @torch.no_grad()
 def check_alive(model: torch.nn.Module, frames: np.ndarray, masks: np.ndarray,
-                device: torch.device, after_ramp: bool) -> dict:
+                device: torch.device, after_ramp: bool, max_saturated: float = 1.0) -> dict:
     """Output statistics on the validation batch; raises DeadOutput when dead."""
     was = model.training
     model.eval()
@@ -110,12 +127,17 @@ def check_alive(model: torch.nn.Module, frames: np.ndarray, masks: np.ndarray,
         "nonzero_frac": float((p > 0).mean()),
         "recall_05": float((p[m] >= 0.5).mean()) if m.any() else float("nan"),
         "fp_frac_05": float((p[~m] >= 0.5).mean()),
+        "bg_saturated": float((p[~m] >= 1.0).mean()),
     }
     if stats["max"] <= 0.0:
         raise DeadOutput(f"dead output: heatmap is all zero on the validation batch ({stats})")
     if after_ramp and m.any() and stats["recall_05"] < DEAD_RECALL:
         raise DeadOutput(f"dead output: target recall at 0.5 is {stats['recall_05']:.4f} "
                          f"after the w ramp ({stats})")
+    if after_ramp and max_saturated < 1.0 and stats["bg_saturated"] >= max_saturated:
+        raise DeadOutput(f"saturated output: {stats['bg_saturated']:.3f} of the background pixels "
+                         f"have H >= 1 after the w ramp, where P = min(H, 1) has no gradient "
+                         f"({stats})")
     return stats
 
 
@@ -168,6 +190,9 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     random.seed(args.seed)
     model = FollowerNet().to(device)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    target_frac = float(bank.masks[train_idx].mean())
+    w_start = (losses.balanced_w(target_frac) if str(args.w_start) == "balanced"
+               else float(args.w_start))
     pairs_per_step = args.batch * args.accum * world
     passes_per_step = 2 * pairs_per_step
     total_steps = max(1, math.ceil(args.passes / passes_per_step))
@@ -208,7 +233,8 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         return idx
 
     meta = {
-        "ws": args.ws, "w": args.w, "seed": args.seed, "fold": args.fold, "lr": args.lr,
+        "ws": args.ws, "w": args.w, "w_start": w_start, "target_pixel_frac": target_frac,
+        "seed": args.seed, "fold": args.fold, "lr": args.lr,
         "batch": args.batch, "accum": args.accum, "world": world, "ramp_steps": args.ramp,
         "passes_target": args.passes, "bank": bank.describe(), "train_pairs": int(len(train_idx)),
         "device": str(device), "torch": torch.__version__,
@@ -246,10 +272,11 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     lh_v = ls_v = float("nan")
     stats: dict = {}
     checked_ramp = step >= args.ramp
+    strikes = 0
     net.train()
     try:
         while step < total_steps:
-            w = losses.ramped_w(step, args.ramp, args.w)
+            w = losses.ramped_w(step, args.ramp, args.w, w_start)
             opt.zero_grad(set_to_none=True)
             lh_acc = ls_acc = 0.0
             for a in range(args.accum):
@@ -288,14 +315,19 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 log_f.flush()
             if not checked_ramp and step >= args.ramp:
                 checked_ramp = True
-                stats = check_alive(model, val_frames, val_masks, device, after_ramp=True)
+                stats = check_alive(model, val_frames, val_masks, device, True)
             want_ckpt = now - t_last_ckpt >= args.checkpoint_every
             if distributed:  # every rank must take part in the position gather
                 flag = torch.tensor([int(want_ckpt)], device=device)
                 dist.broadcast(flag, 0)
                 want_ckpt = bool(flag.item())
             if want_ckpt:
-                stats = check_alive(model, val_frames, val_masks, device, after_ramp=step >= args.ramp)
+                stats = check_alive(model, val_frames, val_masks, device, step >= args.ramp)
+                # Saturation fluctuates while the model learns: only a persistent one is fatal.
+                saturated = step >= args.ramp and stats["bg_saturated"] >= args.max_saturated
+                strikes = strikes + 1 if saturated else 0
+                if strikes >= SATURATED_STRIKES:
+                    check_alive(model, val_frames, val_masks, device, True, args.max_saturated)
                 if is_main:  # validation statistics let a person watch a long run
                     log_f.write(json.dumps({"step": step, "passes": step * passes_per_step,
                                             "val": stats}) + "\n")
@@ -303,7 +335,8 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 save_checkpoint()
                 t_last_ckpt = now
         save_checkpoint()
-        stats = check_alive(model, val_frames, val_masks, device, after_ramp=step >= args.ramp)
+        stats = check_alive(model, val_frames, val_masks, device, step >= args.ramp,
+                            args.max_saturated)
     except DeadOutput as e:
         if is_main:
             print(f"\nERROR: {e}\nNo final model was written. Lower --lr, lengthen --ramp or "

@@ -248,13 +248,12 @@ class MavlinkAutopilot:
 
     # -- receiving -----------------------------------------------------------------------------
     def poll(self, t: float, timeout: float = 0.0) -> list[Any]:
-        """Handle every message waiting (blocking up to ``timeout`` for the first one)."""
+        """Handle every message waiting; if none is, block up to ``timeout`` for the first."""
         got = []
-        deadline = time.monotonic() + timeout
+        blocking = timeout > 0
         while True:
-            remaining = deadline - time.monotonic()
             try:
-                msg = self.conn.recv_match(blocking=remaining > 0, timeout=max(remaining, 0.0))
+                msg = self.conn.recv_match(blocking=blocking, timeout=timeout if blocking else None)
             except (OSError, ValueError):
                 self.rx_errors += 1
                 msg = None
@@ -262,6 +261,13 @@ class MavlinkAutopilot:
                 return got
             self._handle(t, msg)
             got.append(msg)
+            blocking = False  # drain what else is there, without waiting
+
+    def drain(self, t: float, duration: float) -> None:
+        """Handle messages for ``duration`` seconds of wall time (a deliberate pause)."""
+        deadline = time.monotonic() + duration
+        while (remaining := deadline - time.monotonic()) > 0:
+            self.poll(t, timeout=remaining)
 
     def _handle(self, t: float, msg: Any) -> None:
         kind = msg.get_type()

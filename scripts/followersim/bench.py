@@ -78,8 +78,9 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool) -> str:
     for r in rows:
         by.setdefault(r["scenario"], {})[r["model"]] = r
     for name, runs in by.items():
-        any_run = next(iter(runs.values()))
-        rng = any_run.get("range_m") or [None, None]
+        # The geometry as scripted: from the ground-truth run when there is one.
+        ok_runs = [r for lab, r in sorted(runs.items(), key=lambda x: x[0] != "floor") if "error" not in r]
+        rng = (ok_runs[0].get("range_m") if ok_runs else None) or [None, None]
         cells = [name, "-" if rng[0] is None else f"{rng[0]:.1f}-{rng[1]:.1f}"]
         for key, _, scale, fmt in COLUMNS:
             vals = []

@@ -166,7 +166,7 @@ class FlyProcess:
         self.args = [str(binary), "fly", "--config", str(config), "--source", "y4m:-", "--link", link]
         self.args += extra_args or []
         env = dict(os.environ)
-        env.setdefault("RUST_LOG", "info")
+        env.setdefault("RUST_LOG", "info,ort=warn")
         env["NO_COLOR"] = "1"
         self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=self.log,
                                      stderr=subprocess.STDOUT, cwd=str(out_dir), env=env)

@@ -17,6 +17,8 @@ the pilot's OFFBOARD switch) to the end; commands use every setpoint of the whol
   whose estimate is more than ``false_lock_m`` (0.5 m) from the truth.
 - ``max_cmd_mps``: largest velocity norm of any setpoint the autopilot received (keepalives and
   refused ones included); ``cmd_limit_ok`` is whether it stayed within 0.2 m/s (+1e-6).
+- ``nonzero_cmds_outside_offboard``: frames whose command was non-zero while the autopilot was
+  not in OFFBOARD (before the pilot's switch, after a takeover): must be 0;
 - ``chatter_mps``: RMS of the frame-to-frame change of the velocity command (norm of the
   difference), over consecutive window frames.
 - ``reacquire_s``: for each re-entry of the leader into view after at least 0.5 s out of it
@@ -132,6 +134,9 @@ def compute(res: RunResult) -> dict[str, Any]:
     cmd = s["cmd"]
     ok = win[1:] & win[:-1] & np.isfinite(cmd[1:, 0]) & np.isfinite(cmd[:-1, 0])
     d = np.linalg.norm(cmd[1:] - cmd[:-1], axis=1)[ok]
+    outside = [r for r in res.records if r.mode != "offboard" and r.cmd_body is not None
+                and any(abs(x) > 0 for x in r.cmd_body)]
+    m["nonzero_cmds_outside_offboard"] = len(outside)
     m["chatter_mps"] = _r(float(math.sqrt(float((d ** 2).mean()))) if len(d) else 0.0, 5)
     # Reacquisition after re-entry.
     reacq: list[float | None] = []

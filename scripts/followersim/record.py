@@ -32,9 +32,9 @@ SAMPLE = {
     "fps": 30.0,
     "seed": 21,
     "leader": {"airframe": "procedural", "path": "circle", "plane": "yz", "radius_m": 0.5,
-               "period_s": 16.0, "ramp_s": 1.0, "hidden": [[5.5, 6.5]]},
+               "period_s": 24.0, "ramp_s": 1.0, "hidden": [[5.5, 6.5]]},
     "autopilot": {"offboard_at_s": 1.5},
-    "background": {"kind": "photo", "photo": "astronaut"},
+    "background": {"kind": "photo", "photo": "brick"},
     "clutter": {"robots": 1, "blobs_per_s": 1.0},
     "metrics": {"settle_s": 1.0},
 }

@@ -132,7 +132,7 @@ class _BinaryDriver:
                 raise SimError(f"no HEARTBEAT from follower fly in {timeout:.0f} s:\n{self.proc.log_tail()}")
             self.link.poll(0.0, timeout=0.1)
         self.link.send_heartbeat(0.0)
-        self.link.poll(0.0, timeout=0.3)
+        self.link.drain(0.0, 0.3)
 
     def frame(self, k: int, t: float, img: np.ndarray, writer: Y4mWriter, timeout: float) -> tuple[Setpoint | None, list[Setpoint]]:
         n0 = len(self.link.setpoints)
@@ -182,6 +182,7 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
     ``model`` is a path or ``"siamese"`` / ``"baseline"`` (default siamese); ``controller`` is
     ``"binary"`` (the real ``follower fly``) or ``"oracle"`` (ground truth, tests only).
     """
+    out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([sc.seed, 1])
     leader = Leader(sc.leader, np.random.default_rng([sc.seed, 2]))
@@ -199,7 +200,6 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
     if controller == "binary":
         driver = _BinaryDriver(sc, out_dir, core, binmod.resolve_model(str(model) if model else None),
                                config_extra, fly_args)
-        driver.handshake()
     elif controller == "oracle":
         oracle = Oracle(offset)
     else:
@@ -207,8 +207,19 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
 
     frames_file = open(out_dir / "frames.y4m", "wb") if record_frames else None
     primary: Any = driver.proc.stdin if driver is not None else (frames_file or _Null())
-    writer = Y4mWriter(_Tee(primary, frames_file if driver is not None else None),  # type: ignore[arg-type]
-                       sc.camera.width, sc.camera.height, sc.fps)
+    # The binary opens its source (and reads the Y4M header, for the frame rate) before its
+    # link: the header goes first, then the MAVLink handshake.
+    try:
+        writer = Y4mWriter(_Tee(primary, frames_file if driver is not None else None),  # type: ignore[arg-type]
+                           sc.camera.width, sc.camera.height, sc.fps)
+        primary.flush()
+        if driver is not None:
+            driver.handshake()
+    except BaseException:
+        if driver is not None:
+            driver.proc.stop()
+            driver.link.close()
+        raise
     truth_fh = open(out_dir / "truth.jsonl", "w")
 
     records: list[FrameRecord] = []
@@ -231,7 +242,7 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
             if driver is not None:
                 if core.mode != mode_before:
                     driver.link.send_heartbeat(t)
-                    driver.link.poll(t, timeout=MODE_CHANGE_PAUSE_S)
+                    driver.link.drain(t, MODE_CHANGE_PAUSE_S)
                 driver.link.maybe_heartbeat(t)
             fs = follower.state()
             r_wb = fs.rotation

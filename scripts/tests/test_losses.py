@@ -57,3 +57,18 @@ def test_w_ramp() -> None:
     assert losses.ramped_w(300, 300) == pytest.approx(0.01)
     assert losses.ramped_w(10_000, 300) == pytest.approx(0.01)
     assert losses.ramped_w(5, 0) == pytest.approx(0.01)
+
+
+def test_w_ramp_from_a_start_value() -> None:
+    assert losses.ramped_w(0, 100, 0.01, 0.03) == pytest.approx(0.03)
+    assert losses.ramped_w(50, 100, 0.01, 0.03) == pytest.approx(0.02)
+    assert losses.ramped_w(100, 100, 0.01, 0.03) == pytest.approx(0.01)
+    assert losses.ramped_w(500, 100, 0.01, 0.03) == pytest.approx(0.01)
+
+
+def test_balanced_w_zeroes_the_weight_map_sum() -> None:
+    # 2 target pixels of 8: w = 2/6; then sum(M) = 2 - 6 * (1/3) = 0
+    target = torch.tensor([[True, True, False, False], [False, False, False, False]])
+    w = losses.balanced_w(target.float().mean().item())
+    assert w == pytest.approx(1 / 3)
+    assert losses.weight_map(target, w).sum().item() == pytest.approx(0.0, abs=1e-6)

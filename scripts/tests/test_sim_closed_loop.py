@@ -61,6 +61,7 @@ def test_ci_scenario_meets_the_papers_figures(tmp_path: Path) -> None:
     assert res.missed_frames == 0, f"{res.missed_frames} frames got no frame-stamped setpoint"
     assert doc["refused_setpoints"] == 0, res.info["refused_setpoints"]
     assert doc["offboard_frac"] == 1.0 and doc["offboard_losses"] == 0
+    assert doc["nonzero_cmds_outside_offboard"] == 0, "commands before the pilot's OFFBOARD switch"
     assert res.info["telemetry_frames"] >= sc.n_frames - 1, "the binary's telemetry is missing frames"
     # The paper's figures and the speed limit.
     assert doc["max_cmd_mps"] <= metrics.CMD_LIMIT_MPS + 1e-6 and doc["cmd_limit_ok"]

@@ -107,3 +107,17 @@ def test_check_alive_accepts_a_live_output() -> None:
     masks[..., 30:40, 40:50] = True
     stats = train.check_alive(net, frames, masks, torch.device("cpu"), after_ramp=True)
     assert stats["recall_05"] == 1.0
+
+
+def test_saturated_output_is_detected() -> None:
+    net = FollowerNet()
+    with torch.no_grad():
+        net.deconv2.bias.fill_(5.0)  # H >= 1 everywhere: the all-on trap
+    frames = np.full((2, 2, 72, 96), 100, np.uint8)
+    masks = np.zeros((2, 2, 72, 96), bool)
+    masks[..., 30:40, 40:50] = True
+    stats = train.check_alive(net, frames, masks, torch.device("cpu"), after_ramp=False,
+                              max_saturated=0.9)
+    assert stats["bg_saturated"] > 0.99  # reported, not fatal, during the ramp
+    with pytest.raises(train.DeadOutput, match="saturated"):
+        train.check_alive(net, frames, masks, torch.device("cpu"), after_ramp=True, max_saturated=0.9)

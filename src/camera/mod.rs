@@ -24,6 +24,8 @@ use crate::source::{FrameSource, SourceError};
 use convert::{ConvertError, LumaConverter, PixelFormat};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use v4l::buffer::Type as BufType;
 use v4l::io::traits::{CaptureStream, Stream as _};
@@ -174,10 +176,19 @@ impl SourceConfig {
     }
 }
 
-/// Opens a live source.
-pub fn open_source(spec: &SourceSpec, capture: &CaptureRequest) -> Result<Box<dyn FrameSource>, SourceError> {
+/// Opens a live source. `interrupt`: a flag (set by the SIGINT/SIGTERM handler) that ends a
+/// camera read with `Ok(None)`, a clean end, when a signal interrupts it.
+pub fn open_source(
+    spec: &SourceSpec,
+    capture: &CaptureRequest,
+    interrupt: Option<Arc<AtomicBool>>,
+) -> Result<Box<dyn FrameSource>, SourceError> {
     match spec {
-        SourceSpec::V4l(dev) => Ok(Box::new(V4lCamera::open(dev, *capture)?)),
+        SourceSpec::V4l(dev) => {
+            let mut cam = V4lCamera::open(dev, *capture)?;
+            cam.interrupt = interrupt;
+            Ok(Box::new(cam))
+        }
         SourceSpec::Y4mStdin => crate::source::open_recording(Path::new("-"), None),
         SourceSpec::Y4mFile(p) => crate::source::open_recording(p, None),
     }
@@ -201,7 +212,12 @@ pub struct Negotiated {
 struct Open {
     stream: MmapStream<'static>,
     neg: Negotiated,
+    /// The stream has delivered a buffer (and so is streaming).
+    started: bool,
 }
+
+/// `POLLIN` (Linux).
+const POLLIN: i16 = 0x001;
 
 /// Counters of a camera.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -230,6 +246,7 @@ pub struct V4lCamera {
     last_t: f64,
     t0: Instant,
     stats: CameraStats,
+    interrupt: Option<Arc<AtomicBool>>,
 }
 
 fn is_gone(e: &std::io::Error) -> bool {
@@ -269,7 +286,7 @@ fn open_device(path: &Path, req: &CaptureRequest) -> std::io::Result<Open> {
         stride: if format == PixelFormat::Mjpeg { 0 } else { got.stride as usize },
         fps,
     };
-    Ok(Open { stream, neg })
+    Ok(Open { stream, neg, started: false })
 }
 
 /// Stops and frees a stream without letting the `v4l` crate's `Drop` panic on an unexpected
@@ -311,6 +328,7 @@ impl V4lCamera {
             last_t: f64::NEG_INFINITY,
             t0: Instant::now(),
             stats: CameraStats { opens: 1, ..Default::default() },
+            interrupt: None,
         })
     }
 
@@ -371,20 +389,42 @@ impl FrameSource for V4lCamera {
                 }
             }
         }
+        let interrupted = || self.interrupt.as_ref().is_some_and(|f| f.load(Ordering::SeqCst));
+        // Once streaming, wait for a filled buffer here, in slices, so that a signal (EINTR)
+        // or the stop flag leaves the stream's queue state untouched (the `v4l` crate's
+        // `next` re-queues the previous buffer first and cannot be retried after EINTR).
+        if self.open.as_ref().is_some_and(|o| o.started) {
+            let deadline = Instant::now() + self.req.read_timeout;
+            loop {
+                if interrupted() {
+                    return Ok(None);
+                }
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    let t = self.req.read_timeout.as_secs_f64();
+                    return Err(self.lose(format!("no frame for {t:.1} s")));
+                }
+                let handle = self.open.as_ref().expect("open").stream.handle();
+                match handle.poll(POLLIN, left.min(Duration::from_millis(100)).as_millis().max(1) as i32) {
+                    Ok(0) => continue,
+                    Ok(_) => break,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => return Err(self.lose(format!("poll: {e}"))),
+                }
+            }
+        }
         let open = self.open.as_mut().expect("opened above");
         let neg = open.neg;
-        let result = loop {
-            match CaptureStream::next(&mut open.stream) {
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                other => break other.map(|(buf, meta)| (buf, *meta)),
-            }
-        };
+        let result = CaptureStream::next(&mut open.stream).map(|(buf, meta)| (buf, *meta));
+        if result.is_ok() {
+            open.started = true;
+        }
         let (buf, meta) = match result {
             Ok(x) => x,
+            // Any capture error (ENODEV when unplugged, EIO, a timeout, EINTR at the very
+            // first frame) leaves the stream in an unknown state: close and reopen.
             Err(e) if is_gone(&e) => return Err(self.lose(e.to_string())),
-            Err(e) => {
-                return Err(self.lose(format!("capture error: {e}")));
-            }
+            Err(e) => return Err(self.lose(format!("capture error: {e}"))),
         };
         let used = (meta.bytesused as usize).min(buf.len());
         let bad_flag = meta.flags.contains(v4l::buffer::Flags::ERROR);
@@ -459,6 +499,43 @@ mod tests {
             assert!(e.contains(&format!("source.{k}")), "{k}: {e}");
         }
         assert!(toml::from_str::<SourceConfig>("device = 1").is_err());
+    }
+
+    #[test]
+    fn a_lost_device_is_retried_with_back_off_and_each_call_returns_promptly() {
+        let mut req = SourceConfig::default().validate().unwrap().capture;
+        req.reopen_min = Duration::from_millis(40);
+        req.reopen_max = Duration::from_millis(160);
+        // A camera that was open and is now gone (unplugged).
+        let mut cam = V4lCamera {
+            path: "/dev/nonexistent-video9".into(),
+            req,
+            open: None,
+            last_neg: None,
+            next_try: Instant::now(),
+            backoff: req.reopen_min,
+            luma: Vec::new(),
+            converter: LumaConverter::new(),
+            index: 0,
+            last_t: f64::NEG_INFINITY,
+            t0: Instant::now(),
+            stats: CameraStats::default(),
+            interrupt: None,
+        };
+        let t0 = Instant::now();
+        let mut tries = Vec::new();
+        while t0.elapsed() < Duration::from_millis(900) {
+            let t = Instant::now();
+            let e = cam.next_frame().expect_err("no device, no frame");
+            assert!(e.is_recoverable(), "{e}");
+            assert!(t.elapsed() < Duration::from_millis(150), "a call took {:?}", t.elapsed());
+            if e.to_string().contains("reopen failed") {
+                tries.push(t0.elapsed());
+            }
+        }
+        // 40, 80, 160, 160, ... ms between tries: 4 to 8 tries in 0.9 s, not hundreds.
+        assert!((4..=9).contains(&tries.len()), "{tries:?}");
+        assert_eq!(cam.backoff, req.reopen_max);
     }
 
     #[test]

@@ -25,11 +25,12 @@
 
 pub mod autopilot;
 pub mod messages;
+pub mod transport;
 
 use crate::failsafe::{Decision, Failsafe, FailsafeSettings, Inputs, ModeInput, Output, Reason, TrackInput};
 use autopilot::AutopilotKind;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
-use mavlink::{MavConnection, MavHeader};
+use mavlink::MavHeader;
 use messages::GuardFault;
 use serde::Deserialize;
 use std::collections::VecDeque;
@@ -38,9 +39,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
-
-/// The concrete connection type.
-type Conn = mavlink::Connection<MavMessage>;
 
 /// `[link]` in the config file, as written.
 #[derive(Debug, Clone, Deserialize)]
@@ -453,7 +451,7 @@ struct Control {
 }
 
 struct Shared {
-    conn: Conn,
+    tr: transport::Transport,
     ap: Mutex<ApState>,
     control: Mutex<Control>,
     wake: Condvar,
@@ -502,25 +500,6 @@ pub enum LinkError {
     Thread(std::io::Error),
 }
 
-/// Opens `address` as `mavlink::connect` does, but gives serial ports a 100 ms read timeout
-/// (the crate's default of 1 ms makes the reader thread spin).
-fn open_connection(address: &str) -> std::io::Result<Conn> {
-    use mavlink::Connectable;
-    if let Some(rest) = address.strip_prefix("serial:") {
-        let (port, baud) = rest.rsplit_once(':').ok_or_else(|| {
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, "serial address is serial:PORT:BAUD")
-        })?;
-        let baud: u32 = baud.parse().map_err(|_| {
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}"))
-        })?;
-        mavlink::SerialConfig::new(port.to_string(), baud)
-            .timeout(Duration::from_millis(100))
-            .connect::<MavMessage>()
-    } else {
-        mavlink::connect::<MavMessage>(address)
-    }
-}
-
 /// The running link. Dropping it stops the sender (after sending zero).
 pub struct Link {
     shared: Arc<Shared>,
@@ -531,7 +510,8 @@ impl Link {
     /// Opens the connection and starts the reader and sender threads.
     pub fn open(params: &LinkParams, opts: LinkOptions, events: Option<EventSink>) -> Result<Link, LinkError> {
         let address = params.address.clone();
-        let mut conn = open_connection(&address).map_err(|source| LinkError::Open {
+        let signing = params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
+        let tr = transport::Transport::open(&address, signing).map_err(|source| LinkError::Open {
             hint: if address.starts_with("serial:") {
                 " (is the autopilot plugged in, and the port and baud rate right? \
                  `--link udpout:127.0.0.1:14540` talks to a simulator)"
@@ -541,13 +521,8 @@ impl Link {
             address: address.clone(),
             source,
         })?;
-        conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-        match &params.signing {
-            Some(k) => conn.setup_signing(Some(mavlink::SigningConfig::new(k.key, params.signing_link_id, true, false))),
-            None => conn.set_allow_recv_any_version(true),
-        }
         let shared = Arc::new(Shared {
-            conn,
+            tr,
             ap: Mutex::new(ApState {
                 system_id: None,
                 component_id: autopilot::AUTOPILOT_COMPONENT_ID,
@@ -695,8 +670,8 @@ impl Shared {
     }
 
     fn send(&self, ap: &ApState, msg: &MavMessage) -> bool {
-        match self.conn.send(&self.header(ap), msg) {
-            Ok(_) => true,
+        match self.tr.send(&self.header(ap), msg) {
+            Ok(()) => true,
             Err(e) => {
                 let n = self.counters.send_errors.fetch_add(1, Ordering::Relaxed);
                 if n < 3 || n % 100 == 0 {
@@ -756,11 +731,11 @@ fn reader_thread(shared: Arc<Shared>) {
 fn reader_loop(shared: &Shared) {
     let mut last_error_log: Option<Instant> = None;
     loop {
-        match shared.conn.recv() {
-            Ok((header, msg)) => {
-                bump(&shared.counters.received);
-                handle_message(shared, header, &msg);
-            }
+        match shared.tr.recv(&mut |header, msg| {
+            bump(&shared.counters.received);
+            handle_message(shared, header, &msg);
+        }) {
+            Ok(()) => {}
             Err(e) => {
                 bump(&shared.counters.recv_errors);
                 if last_error_log.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {

@@ -86,6 +86,9 @@ pub fn open_recording(video: &Path, fps: Option<f64>) -> Result<Box<dyn FrameSou
             video.display()
         )));
     }
+    if let Some(f) = fps {
+        tracing::warn!(fps = f, "--fps is ignored for Y4M: the frame rate comes from its header");
+    }
     let file = std::fs::File::open(video).map_err(|e| SourceError::Open { path: video.to_path_buf(), source: e })?;
     Ok(Box::new(Y4mSource::new(std::io::BufReader::with_capacity(1 << 16, file), video.display().to_string())?))
 }

@@ -90,8 +90,9 @@ pub fn synthetic_clip(cfg: &Config) -> (Vec<u8>, Vec<Truth>) {
                 (90.0 + 50.0 * ((px * 0.31 + t * 2.0).sin() * (py * 0.23 - t).cos()) + 20.0 * ((px + py * 3.0) * 0.9).sin()) as u8
             })
             .collect();
-        // Stray specks: two of 2 pixels, together below the 6-pixel area gate.
-        for s in 0..2 {
+        // Stray specks while the leader is absent: two of 2 pixels, together below the 6-pixel
+        // area gate. (With the leader in view they would pull the whole-image first moment.)
+        for s in 0..if present { 0 } else { 2 } {
             let i = ((k * 37 + s * 1009) * 13) % (w * h - 1);
             img[i] = 250;
             img[i + 1] = 250;

@@ -1,0 +1,384 @@
+//! `follower fly [--config F] [--source S] [--link L] [--engage] [--model M]`: the flight loop.
+//!
+//! One synchronous loop: a frame from the source (V4L2 camera, or Y4M from a file or stdin),
+//! the core's [`Pipeline::step`] (unchanged from replay), the proposal to the link (which sends
+//! the frame's setpoint at once, after the failsafe), and the step to the flight recorder.
+//! Everything that must keep going when the loop is stuck in a read (HEARTBEAT, the >= 10 Hz
+//! zero keepalive, zero within 2 frame periods of a stall) lives in the link's sender thread.
+//!
+//! Start-up order: config (all sections validated before anything opens), the core (model and
+//! ONNX Runtime), the source (its frame rate sets the frame timeout), the recorder, the link.
+//!
+//! Ending:
+//! - end of the Y4M input, or SIGINT / SIGTERM: zero velocity, recorder flushed, exit 0;
+//! - a source that fails for good (truncated file, I/O error): the same, then exit 1;
+//! - a signal while the loop is blocked in a read that the signal does not interrupt (stdin):
+//!   a watchdog thread does the zero and the flush itself and exits 0.
+//!
+//! A lost camera (unplugged) is reported (log, STATUSTEXT, recorder event), zero goes out at
+//! once, and the camera reopens with back-off while the link keeps streaming.
+
+use crate::camera::{self, SourceSpec};
+use crate::failsafe::{LostLeaderAction, TrackInput};
+use crate::link::{self, Link, LinkOptions, Proposal};
+use crate::pipeline::Pipeline;
+use crate::recorder::{FlightMeta, FramesKind, Recorder, RecorderStats};
+use crate::source::SourceError;
+use crate::track::TrackState;
+use anyhow::{bail, Context};
+use mavlink::dialects::common::MavSeverity;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// `follower fly` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FlyArgs {
+    /// Config file (default: config/follower.toml of the repository).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Frame source: `v4l:/dev/video0`, `y4m:PATH`, or `y4m:-` (Y4M on stdin). Overrides
+    /// `source.uri` (default v4l:/dev/video0).
+    #[arg(long)]
+    pub source: Option<String>,
+    /// MAVLink address: `serial:/dev/ttyACM0:921600`, `udpout:127.0.0.1:14540`,
+    /// `udpin:0.0.0.0:14550`, `tcpout:HOST:PORT`. Overrides `link.address`.
+    #[arg(long)]
+    pub link: Option<String>,
+    /// Request OFFBOARD (PX4) or GUIDED (ArduPilot Copter) once the autopilot is armed and the
+    /// setpoint stream runs. Without it the binary never changes the mode: the pilot does.
+    #[arg(long)]
+    pub engage: bool,
+    /// ONNX model, overriding `inference.model` (relative to the current folder).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+fn track_input(t: TrackState) -> TrackInput {
+    match t {
+        // A track still being confirmed gives the controller nothing: like searching.
+        TrackState::Searching | TrackState::Confirming => TrackInput::Searching,
+        TrackState::Tracking => TrackInput::Tracking,
+        TrackState::Coasting => TrackInput::Coasting,
+        TrackState::Lost => TrackInput::Lost,
+    }
+}
+
+/// What a flight did, printed at the end.
+#[derive(Debug, Clone, Default)]
+pub struct FlySummary {
+    /// Frames through the core.
+    pub frames: u64,
+    /// Frames with an accepted detection.
+    pub detections: u64,
+    /// Frames whose core command was non-zero.
+    pub commands: u64,
+    /// Frames dropped by the source (corrupt JPEG, ...).
+    pub dropped_frames: u64,
+    /// Times the camera was lost.
+    pub camera_losses: u64,
+    /// Why the loop ended.
+    pub ended_by: String,
+    /// Link counters.
+    pub link: link::LinkStats,
+    /// Recorder counters, if it ran.
+    pub recorder: Option<RecorderStats>,
+    /// The flight folder.
+    pub folder: Option<PathBuf>,
+}
+
+impl std::fmt::Display for FlySummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let rate = if self.frames == 0 { 0.0 } else { 100.0 * self.detections as f64 / self.frames as f64 };
+        writeln!(f, "ended by:         {}", self.ended_by)?;
+        writeln!(f, "frames:           {} ({} dropped by the source, camera lost {} times)", self.frames, self.dropped_frames, self.camera_losses)?;
+        writeln!(f, "detection rate:   {rate:.1} % ({} frames)", self.detections)?;
+        writeln!(f, "core commands:    {} frames with a non-zero velocity", self.commands)?;
+        let l = &self.link;
+        writeln!(
+            f,
+            "setpoints sent:   {} ({} non-zero, {} keepalives); heartbeats {}; statustexts {} ({} dropped)",
+            l.setpoints, l.setpoints_nonzero, l.keepalives, l.heartbeats_sent, l.statustexts, l.statustexts_dropped
+        )?;
+        writeln!(f, "messages in:      {} ({} receive errors, {} send errors)", l.received, l.recv_errors, l.send_errors)?;
+        match (&self.recorder, &self.folder) {
+            (Some(r), Some(p)) => writeln!(
+                f,
+                "recorder:         {} ({} steps, {} dropped; {} events; {} bytes{})",
+                p.display(),
+                r.steps_written,
+                r.steps_dropped_queue_full,
+                r.events_written,
+                r.bytes_written,
+                r.stopped.as_ref().map(|s| format!("; stopped: {s}")).unwrap_or_default()
+            ),
+            _ => writeln!(f, "recorder:         off"),
+        }
+    }
+}
+
+/// `follower fly`.
+pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
+    // 1. Configuration, all of it, before anything opens.
+    let config_path = args.config.clone().or_else(crate::cli::default_config_path);
+    let mut cfg = crate::cli::load_config(config_path.as_deref())?;
+    if let Some(m) = &args.model {
+        cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
+    }
+    let root = cfg.base_dir.clone();
+    let raw = cfg.raw.clone();
+    let mut source = raw.source.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    if let Some(s) = &args.source {
+        source.spec = SourceSpec::parse(s).map_err(|e| anyhow::anyhow!("--source: {e}"))?;
+    }
+    let mut link_params = raw.link.validate(&root).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    if let Some(l) = &args.link {
+        if l.trim().is_empty() {
+            bail!("--link: give a MAVLink address, e.g. serial:/dev/ttyACM0:921600");
+        }
+        link_params.address = l.trim().to_string();
+    }
+    let failsafe = raw.failsafe.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let mut recorder_params = raw.recorder.validate(&root).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    if let Some(d) = std::env::var_os("FOLLOWER_RECORDER_DIR").filter(|d| !d.is_empty()) {
+        recorder_params.dir = PathBuf::from(d);
+    }
+    if failsafe.lost_leader_action == LostLeaderAction::Land && !args.engage {
+        bail!(
+            "config: failsafe.lost_leader_action = \"land\" changes the flight mode, which this binary \
+             does only with --engage; pass --engage, or choose \"hover\" or \"stop_streaming\""
+        );
+    }
+    if link_params.attitude_derotation {
+        bail!(
+            "config: link.attitude_derotation = true needs the flight core to take the follower's \
+             attitude before its filter, which this version of the core does not offer yet; set it to false"
+        );
+    }
+
+    // 2. Signals: set a flag (the loop and the watchdog look at it).
+    let term = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, term.clone()).context("cannot install the signal handlers")?;
+    }
+
+    // 3. The core.
+    let mut pipeline = Pipeline::from_config(&cfg)?;
+    let (iw, ih) = pipeline.input_size();
+    let max_speed = cfg.control.max_speed_mps;
+
+    // 4. The source.
+    let source_name = match &source.spec {
+        SourceSpec::V4l(p) => format!("v4l:{}", p.display()),
+        SourceSpec::Y4mFile(p) => format!("y4m:{}", p.display()),
+        SourceSpec::Y4mStdin => "y4m:-".to_string(),
+    };
+    let mut src = camera::open_source(&source.spec, &source.capture, Some(term.clone()))
+        .with_context(|| format!("cannot open the frame source {source_name}"))?;
+    let fps = src.frame_rate_hz().filter(|f| f.is_finite() && *f > 0.0).unwrap_or(source.capture.fps as f64);
+    let fs_settings = failsafe.settings(fps);
+    tracing::info!(source = %src.describe(), model = %cfg.inference.model.display(), frame_timeout_s = fs_settings.frame_timeout_s, "flying");
+
+    // 5. The recorder.
+    let config_text = config_path.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
+    let meta = FlightMeta {
+        source: source_name.clone(),
+        link: link_params.address.clone(),
+        config_file: config_path.as_ref().map(|p| p.display().to_string()),
+        model: cfg.inference.model.display().to_string(),
+        engage: args.engage,
+        fps,
+        follower_version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let recorder = match Recorder::start(&recorder_params, &meta, config_text.as_deref()) {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::warn!(dir = %recorder_params.dir.display(), error = %e, "flight recorder off: cannot create its folder");
+            None
+        }
+    };
+    let folder = recorder.as_ref().map(|r| r.folder().to_path_buf());
+    let frames_kind = recorder.as_ref().map(Recorder::frames_kind);
+    let events = recorder.as_ref().map(|r| {
+        let ev = r.events();
+        Arc::new(move |e: link::LinkEvent| ev.link_event(&e)) as link::EventSink
+    });
+    let recorder = Arc::new(Mutex::new(recorder));
+
+    // 6. The link.
+    let mut link = Link::open(&link_params, LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: max_speed }, events)?;
+
+    // 7. The watchdog for signals that arrive while the loop is blocked in a read.
+    let finishing = Arc::new(AtomicBool::new(false));
+    {
+        let (term, finishing, recorder, stopper) = (term.clone(), finishing.clone(), recorder.clone(), link.stopper());
+        std::thread::Builder::new()
+            .name("signal-watchdog".into())
+            .spawn(move || loop {
+                std::thread::sleep(Duration::from_millis(20));
+                if !term.load(Ordering::SeqCst) {
+                    continue;
+                }
+                // Give the loop a moment to notice; once it is finishing, let it finish.
+                let t = Instant::now();
+                while t.elapsed() < Duration::from_millis(300) && !finishing.load(Ordering::SeqCst) {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                if finishing.load(Ordering::SeqCst) {
+                    return;
+                }
+                tracing::info!("signal while waiting for a frame: stopping from the watchdog");
+                stopper.stop(Duration::from_millis(500));
+                let r = recorder.lock().ok().and_then(|mut r| r.take());
+                if let Some(r) = r {
+                    r.event("shutdown", None, "signal: zero velocity sent, recorder flushed");
+                    let _ = r.finish(Duration::from_secs(3));
+                }
+                let _ = std::io::stdout().flush();
+                std::process::exit(0);
+            })
+            .context("cannot start the signal watchdog")?;
+    }
+
+    // 8. The loop.
+    let mut s = FlySummary::default();
+    let mut camera_lost = false;
+    let mut last_corrupt_log: Option<Instant> = None;
+    let mut exit = ExitCode::SUCCESS;
+    let record_event = |kind: &'static str, frame: Option<u64>, text: String| {
+        if let Ok(r) = recorder.lock() {
+            if let Some(r) = r.as_ref() {
+                r.event(kind, frame, text);
+            }
+        }
+    };
+    loop {
+        if term.load(Ordering::SeqCst) {
+            s.ended_by = "signal".into();
+            break;
+        }
+        match src.next_frame() {
+            Ok(Some(frame)) => {
+                if camera_lost {
+                    camera_lost = false;
+                    tracing::info!("camera back");
+                    link.status_text(MavSeverity::MAV_SEVERITY_INFO, "camera back");
+                    record_event("camera", Some(frame.index()), "back".into());
+                }
+                let (fw, fh) = (frame.width(), frame.height());
+                pipeline.step(frame);
+                let rec = pipeline.record();
+                link.propose(Proposal {
+                    frame: rec.frame,
+                    t_s: rec.t_s,
+                    cmd_body_mps: rec.cmd_body_mps.into(),
+                    leader_body_m: rec.leader_body_m.map(Into::into),
+                    track: track_input(rec.track),
+                });
+                s.frames += 1;
+                s.detections += rec.detected as u64;
+                s.commands += rec.commanding() as u64;
+                if let Ok(mut r) = recorder.lock() {
+                    if let Some(r) = r.as_mut() {
+                        match frames_kind {
+                            Some(FramesKind::Camera) => r.step(frame.luma(), fw, fh, rec),
+                            _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
+                        };
+                    }
+                }
+            }
+            Ok(None) => {
+                s.ended_by = if term.load(Ordering::SeqCst) { "signal".into() } else { "end of input".into() };
+                break;
+            }
+            Err(e) if e.is_recoverable() => match e {
+                SourceError::Disconnected(why) => {
+                    if !camera_lost {
+                        camera_lost = true;
+                        s.camera_losses += 1;
+                        link.frames_stalled();
+                        tracing::error!("camera lost: {why}; zero velocity, reopening");
+                        link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera lost: zero velocity");
+                        record_event("camera", None, format!("lost: {why}"));
+                    }
+                }
+                other => {
+                    s.dropped_frames += 1;
+                    if last_corrupt_log.is_none_or(|t| t.elapsed() > Duration::from_secs(5)) {
+                        tracing::warn!(dropped = s.dropped_frames, "frame dropped: {other}");
+                        last_corrupt_log = Some(Instant::now());
+                    }
+                }
+            },
+            Err(e) => {
+                link.frames_stalled();
+                tracing::error!("the frame source failed: {e}");
+                link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera failed: zero velocity");
+                record_event("camera", None, format!("failed: {e}"));
+                s.ended_by = format!("source error: {e}");
+                exit = ExitCode::FAILURE;
+                break;
+            }
+        }
+    }
+
+    // 9. Zero, flush, summary.
+    finishing.store(true, Ordering::SeqCst);
+    link.shutdown();
+    s.link = link.stats();
+    let r = recorder.lock().ok().and_then(|mut r| r.take());
+    if let Some(r) = r {
+        r.event("shutdown", None, format!("{}: zero velocity sent", s.ended_by));
+        s.recorder = Some(r.finish(Duration::from_secs(10)));
+        s.folder = folder;
+    }
+    let mut out = std::io::stdout().lock();
+    let _ = write!(out, "{s}");
+    let _ = out.flush();
+    Ok(exit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use std::path::Path;
+
+    #[test]
+    fn the_shipped_config_has_the_live_sections_at_their_defaults() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let c = Config::load(&root.join("config/follower.toml")).unwrap();
+        let d = crate::config::RawConfig::default();
+        assert_eq!(format!("{:?}", c.raw.source), format!("{:?}", d.source));
+        assert_eq!(format!("{:?}", c.raw.link), format!("{:?}", d.link));
+        assert_eq!(format!("{:?}", c.raw.failsafe), format!("{:?}", d.failsafe));
+        assert_eq!(format!("{:?}", c.raw.recorder), format!("{:?}", d.recorder));
+        c.raw.source.validate().unwrap();
+        c.raw.link.validate(root).unwrap();
+        c.raw.failsafe.validate().unwrap();
+        c.raw.recorder.validate(root).unwrap();
+    }
+
+    #[test]
+    fn unknown_keys_in_the_live_sections_are_errors_naming_them() {
+        for (section, key) in [("source", "device"), ("link", "baud"), ("failsafe", "timeout"), ("recorder", "path")] {
+            let e = Config::from_toml_str(&format!("[{section}]\n{key} = 1\n"), Path::new("/r/config/f.toml")).unwrap_err().to_string();
+            assert!(e.contains(key), "{section}.{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn track_states_map_one_to_one() {
+        for (t, i) in [
+            (TrackState::Searching, TrackInput::Searching),
+            (TrackState::Tracking, TrackInput::Tracking),
+            (TrackState::Coasting, TrackInput::Coasting),
+            (TrackState::Lost, TrackInput::Lost),
+        ] {
+            assert_eq!(track_input(t), i);
+        }
+    }
+}

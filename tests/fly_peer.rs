@@ -1,0 +1,228 @@
+//! `follower fly` against an independent peer: pymavlink scripts in tests/peer/ play the
+//! autopilot (over UDP on loopback, and over a socat pseudo-terminal pair for the serial path),
+//! run the real binary with Y4M frames on its stdin, and assert from the autopilot's side.
+//! See each script's docstring for its phases. The model is an identity network
+//! (heatmap = luma / 255) so a bright disc in the frames is the leader, exactly.
+//!
+//! The scripts run with the project's venv (`$FOLLOWER_VENV`, else `<repo>/.venv`); without
+//! it (or without pymavlink / socat) a test prints why and skips. Every run is bounded by a
+//! timeout.
+
+mod common;
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn venv_python() -> Result<PathBuf, String> {
+    let venv = std::env::var_os("FOLLOWER_VENV").map(PathBuf::from).unwrap_or_else(|| common::repo_root().join(".venv"));
+    let py = venv.join("bin").join("python");
+    if !py.is_file() {
+        return Err(format!("no Python venv at {} (run scripts/setup.sh)", venv.display()));
+    }
+    let ok = Command::new(&py).args(["-c", "import pymavlink, serial"]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !ok {
+        return Err(format!("{} lacks pymavlink or pyserial", py.display()));
+    }
+    Ok(py)
+}
+
+struct Run {
+    dir: tempfile::TempDir,
+    config: PathBuf,
+}
+
+/// A folder with an identity model and a config that records into it.
+fn setup(extra_config: &str) -> Run {
+    let dir = tempfile::tempdir().unwrap();
+    let model = common::write(dir.path(), "identity.onnx", &common::onnx::elementwise("Identity", 96, 72));
+    let config = dir.path().join("follower.toml");
+    let text = format!(
+        "[inference]\nmodel = {model:?}\n\n[recorder]\ndir = {rec:?}\n\n{extra_config}\n",
+        model = model.display().to_string(),
+        rec = dir.path().join("flights").display().to_string(),
+    );
+    std::fs::write(&config, text).unwrap();
+    Run { dir, config }
+}
+
+/// Runs `tests/peer/<script>` with the binary and the config; returns its output, or panics
+/// with it if the script fails or times out.
+fn peer(test: &str, script: &str, run: &Run, extra: &[&str], timeout: Duration) -> Option<String> {
+    let py = match venv_python() {
+        Ok(p) => p,
+        Err(why) => {
+            common::skip(test, &why);
+            return None;
+        }
+    };
+    let script_path = common::repo_root().join("tests").join("peer").join(script);
+    let mut child = Command::new(py)
+        .arg(&script_path)
+        .args(["--bin", env!("CARGO_BIN_EXE_follower")])
+        .arg("--config")
+        .arg(&run.config)
+        .arg("--out")
+        .arg(run.dir.path())
+        .args(extra)
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("python runs");
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break Some(s);
+        }
+        if t0.elapsed() > timeout {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut out = String::new();
+    child.stdout.take().unwrap().read_to_string(&mut out).unwrap();
+    let mut err = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+    let text = format!("{out}{err}");
+    println!("{text}");
+    match status {
+        Some(s) if s.success() => Some(text),
+        Some(s) => panic!("{script} failed ({s}):\n{text}"),
+        None => panic!("{script} timed out after {} s:\n{text}", timeout.as_secs()),
+    }
+}
+
+/// The one flight folder under `run`'s recorder dir.
+fn flight_folder(run: &Run) -> PathBuf {
+    let dirs: Vec<PathBuf> = std::fs::read_dir(run.dir.path().join("flights")).unwrap().flatten().map(|e| e.path()).collect();
+    assert_eq!(dirs.len(), 1, "{dirs:?}");
+    dirs[0].clone()
+}
+
+/// Frames in a mono Y4M file (header + "FRAME ...\n" + w*h bytes each), and their `Xt` stamps.
+fn y4m_frames(p: &Path) -> (usize, usize, Vec<f64>) {
+    let b = std::fs::read(p).unwrap();
+    let nl = b.iter().position(|&c| c == b'\n').unwrap();
+    let header = std::str::from_utf8(&b[..nl]).unwrap();
+    let dim = |k: char| header.split(' ').find_map(|t| t.strip_prefix(k)).unwrap().parse::<usize>().unwrap();
+    let (w, h) = (dim('W'), dim('H'));
+    assert!(header.ends_with("Cmono"), "{header}");
+    let mut i = nl + 1;
+    let mut stamps = Vec::new();
+    while i < b.len() {
+        let e = i + b[i..].iter().position(|&c| c == b'\n').unwrap();
+        let fh = std::str::from_utf8(&b[i..e]).unwrap();
+        assert!(fh.starts_with("FRAME"), "{fh}");
+        let t = fh.split(' ').find_map(|t| t.strip_prefix("Xt=")).unwrap().parse::<f64>().unwrap();
+        stamps.push(t);
+        i = e + 1 + w * h;
+        assert!(i <= b.len(), "a whole number of frames");
+    }
+    (w, h, stamps)
+}
+
+#[test]
+fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
+    let run = setup("");
+    let Some(_) = peer("udp_flight", "flight.py", &run, &[], Duration::from_secs(90)) else { return };
+
+    // The flight recorder: frames and telemetry aligned, readable, events written.
+    let folder = flight_folder(&run);
+    let (w, h, stamps) = y4m_frames(&folder.join("frames.y4m"));
+    assert_eq!((w, h), (96, 72));
+    let tel = common::read_telemetry(&folder.join("telemetry.jsonl"));
+    assert_eq!(tel.len(), stamps.len(), "one telemetry line per recorded frame");
+    for (line, t) in tel.iter().zip(&stamps) {
+        assert!((line["t"].as_f64().unwrap() - t).abs() < 1e-9);
+    }
+    let written: usize = std::fs::read_to_string(run.dir.path().join("frames_written")).unwrap().trim().parse().unwrap();
+    assert!(tel.len() + 2 >= written && tel.len() <= written, "recorded {} of {written} frames", tel.len());
+    let events = std::fs::read_to_string(folder.join("events.jsonl")).unwrap();
+    let kinds: Vec<String> = events
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["event"].as_str().unwrap().to_string())
+        .collect();
+    for k in ["autopilot_found", "mode", "reason", "leader", "statustext", "shutdown"] {
+        assert!(kinds.iter().any(|x| x == k), "event {k} in {kinds:?}");
+    }
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
+    assert_eq!(meta["recorder"]["steps_dropped_queue_full"], 0);
+    assert!(folder.join("config.toml").is_file());
+
+    // `follower replay` re-runs the flight exactly: same telemetry but for stage_us.
+    let replayed = run.dir.path().join("replay.jsonl");
+    let o = common::follower(&[
+        "replay",
+        folder.join("frames.y4m").to_str().unwrap(),
+        "--config",
+        folder.join("config.toml").to_str().unwrap(),
+        "--telemetry",
+        replayed.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
+    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
+    assert_eq!(a, b, "the replay of the recorded flight differs from the flight");
+}
+
+#[test]
+fn engage_requests_offboard_once_on_px4_and_never_takes_control_back() {
+    let run = setup("");
+    peer("engage_px4", "engage.py", &run, &["--autopilot", "px4"], Duration::from_secs(60));
+}
+
+#[test]
+fn engage_requests_guided_once_on_ardupilot_copter() {
+    let run = setup("");
+    peer("engage_ardupilot", "engage.py", &run, &["--autopilot", "ardupilot"], Duration::from_secs(60));
+}
+
+#[test]
+fn engage_gives_up_after_the_configured_attempts() {
+    let run = setup("[link]\nengage_max_attempts = 3\nengage_retry_s = 0.5\n");
+    peer("engage_refused", "engage.py", &run, &["--refuse", "--attempts", "3", "--retry", "0.5"], Duration::from_secs(60));
+}
+
+fn signed_setup() -> (Run, PathBuf) {
+    let key: Vec<u8> = (0..32u8).map(|i| i.wrapping_mul(73).wrapping_add(11)).collect();
+    let dir_key = tempfile::tempdir().unwrap().keep();
+    let key_path = dir_key.join("signing.key");
+    std::fs::write(&key_path, &key).unwrap();
+    let run = setup(&format!("[link]\nsigning_key_file = {:?}\n", key_path.display().to_string()));
+    (run, key_path)
+}
+
+#[test]
+fn signing_accepts_the_right_key() {
+    let (run, key) = signed_setup();
+    peer("signing_right", "signing.py", &run, &["--peer-key", "right", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+}
+
+#[test]
+fn signing_refuses_a_wrong_key_and_unsigned_input() {
+    let (run, key) = signed_setup();
+    peer("signing_wrong", "signing.py", &run, &["--peer-key", "wrong", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+    let (run, key) = signed_setup();
+    peer("signing_none", "signing.py", &run, &["--peer-key", "none", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+}
+
+#[test]
+fn udp_link_survives_random_bytes_and_recovers_after_heartbeats_stop() {
+    let run = setup("");
+    peer("robust_udp", "robustness.py", &run, &["--transport", "udp"], Duration::from_secs(90));
+}
+
+#[test]
+fn serial_link_over_a_socat_pty_pair() {
+    if Command::new("socat").arg("-V").stdout(Stdio::null()).stderr(Stdio::null()).status().is_err() {
+        common::skip("serial_link", "socat is not installed (apt install socat)");
+        return;
+    }
+    let run = setup("");
+    peer("robust_serial", "robustness.py", &run, &["--transport", "serial"], Duration::from_secs(90));
+}
