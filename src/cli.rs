@@ -32,6 +32,9 @@ pub enum Command {
     // -- `fly` (issue 4) goes here. --
     /// Fly: camera (or Y4M) in, velocity setpoints out to the autopilot over MAVLink.
     Fly(crate::fly::FlyArgs),
+    /// Preflight: config, ONNX Runtime, model, camera, serial port, autopilot heartbeat,
+    /// recorder space, clock; one PASS/FAIL/SKIP line each, exit 1 on any FAIL.
+    Check(crate::check::CheckArgs),
 }
 
 #[derive(Debug, Clone, Args)]
@@ -91,5 +94,6 @@ pub fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Replay(args) => crate::replay::run_cli(&args),
         Command::Fly(args) => crate::fly::run_cli(&args),
+        Command::Check(args) => crate::check::run_cli(&args),
     }
 }

@@ -7,7 +7,7 @@
 //! zero keepalive, zero within 2 frame periods of a stall) lives in the link's sender thread.
 //!
 //! Start-up order: config (all sections validated before anything opens), the core (model and
-//! ONNX Runtime), the source (its frame rate sets the frame timeout), the recorder, the link.
+//! ONNX Runtime), the source (its frame rate sets the frame timeout), the link, the recorder.
 //!
 //! Ending:
 //! - end of the Y4M input, or SIGINT / SIGTERM: zero velocity, recorder flushed, exit 0;
@@ -159,9 +159,11 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         );
     }
 
-    // 2. Signals: set a flag (the loop and the watchdog look at it).
+    // 2. Signals: the first SIGINT/SIGTERM sets a flag (the loop and the watchdog look at it);
+    //    a second one, while the first is being handled, exits at once (code 1).
     let term = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, term.clone()).context("cannot install the signal handlers")?;
         signal_hook::flag::register(sig, term.clone()).context("cannot install the signal handlers")?;
     }
 
@@ -177,12 +179,29 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         SourceSpec::Y4mStdin => "y4m:-".to_string(),
     };
     let mut src = camera::open_source(&source.spec, &source.capture, Some(term.clone()))
-        .with_context(|| format!("cannot open the frame source {source_name}"))?;
+        .map_err(|e| anyhow::anyhow!("cannot open the frame source {source_name}: {e}"))?;
     let fps = src.frame_rate_hz().filter(|f| f.is_finite() && *f > 0.0).unwrap_or(source.capture.fps as f64);
     let fs_settings = failsafe.settings(fps);
     tracing::info!(source = %src.describe(), model = %cfg.inference.model.display(), frame_timeout_s = fs_settings.frame_timeout_s, "flying");
 
-    // 5. The recorder.
+    // 5. The link (before the recorder, so that a link that does not open leaves no empty
+    //    flight folder behind; its first events wait for the recorder).
+    let sink: Arc<std::sync::OnceLock<crate::recorder::EventRecorder>> = Arc::new(std::sync::OnceLock::new());
+    let events: link::EventSink = {
+        let sink = sink.clone();
+        Arc::new(move |e: link::LinkEvent| {
+            if let Some(r) = sink.get() {
+                r.link_event(&e);
+            }
+        })
+    };
+    let mut link = Link::open(
+        &link_params,
+        LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: max_speed },
+        Some(events),
+    )?;
+
+    // 6. The recorder.
     let config_text = config_path.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
     let meta = FlightMeta {
         source: source_name.clone(),
@@ -202,14 +221,10 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     };
     let folder = recorder.as_ref().map(|r| r.folder().to_path_buf());
     let frames_kind = recorder.as_ref().map(Recorder::frames_kind);
-    let events = recorder.as_ref().map(|r| {
-        let ev = r.events();
-        Arc::new(move |e: link::LinkEvent| ev.link_event(&e)) as link::EventSink
-    });
+    if let Some(r) = &recorder {
+        let _ = sink.set(r.events());
+    }
     let recorder = Arc::new(Mutex::new(recorder));
-
-    // 6. The link.
-    let mut link = Link::open(&link_params, LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: max_speed }, events)?;
 
     // 7. The watchdog for signals that arrive while the loop is blocked in a read.
     let finishing = Arc::new(AtomicBool::new(false));
@@ -332,7 +347,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     let r = recorder.lock().ok().and_then(|mut r| r.take());
     if let Some(r) = r {
         r.event("shutdown", None, format!("{}: zero velocity sent", s.ended_by));
-        s.recorder = Some(r.finish(Duration::from_secs(10)));
+        s.recorder = Some(r.finish(Duration::from_secs(5)));
         s.folder = folder;
     }
     let mut out = std::io::stdout().lock();
@@ -371,9 +386,10 @@ mod tests {
     }
 
     #[test]
-    fn track_states_map_one_to_one() {
+    fn track_states_map_to_the_failsafe_inputs() {
         for (t, i) in [
             (TrackState::Searching, TrackInput::Searching),
+            (TrackState::Confirming, TrackInput::Searching),
             (TrackState::Tracking, TrackInput::Tracking),
             (TrackState::Coasting, TrackInput::Coasting),
             (TrackState::Lost, TrackInput::Lost),

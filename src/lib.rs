@@ -44,3 +44,7 @@ pub mod failsafe;
 pub mod fly;
 pub mod link;
 pub mod recorder;
+
+// On the drone (issue 6): the preflight check and systemd notifications.
+pub mod check;
+pub mod sdnotify;

@@ -35,8 +35,13 @@ struct Run {
 
 /// A folder with an identity model and a config that records into it.
 fn setup(extra_config: &str) -> Run {
+    setup_with(extra_config, |dir| common::write(dir, "identity.onnx", &common::onnx::elementwise("Identity", 96, 72)))
+}
+
+/// The same with the model `model(dir)` returns.
+fn setup_with(extra_config: &str, model: impl FnOnce(&Path) -> PathBuf) -> Run {
     let dir = tempfile::tempdir().unwrap();
-    let model = common::write(dir.path(), "identity.onnx", &common::onnx::elementwise("Identity", 96, 72));
+    let model = model(dir.path());
     let config = dir.path().join("follower.toml");
     let text = format!(
         "[inference]\nmodel = {model:?}\n\n[recorder]\ndir = {rec:?}\n\n{extra_config}\n",
@@ -225,4 +230,83 @@ fn serial_link_over_a_socat_pty_pair() {
     }
     let run = setup("");
     peer("robust_serial", "robustness.py", &run, &["--transport", "serial"], Duration::from_secs(90));
+}
+
+/// Prints the binary's log (and keeps its folder) if the test fails after the peer passed.
+struct KeepOnPanic(PathBuf, String);
+impl Drop for KeepOnPanic {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let copy = std::env::temp_dir().join(format!("fly-failed-{}", std::process::id()));
+            let _ = std::fs::create_dir_all(&copy);
+            for e in std::fs::read_dir(&self.0).into_iter().flatten().flatten() {
+                let _ = std::fs::copy(e.path(), copy.join(e.file_name()));
+            }
+            eprintln!("---- follower fly log ----\n{}\n(files copied to {})", self.1, copy.display());
+        }
+    }
+}
+
+/// The shipped model if there is one, else the identity network (on the replay clip it
+/// detects the bright leader and some clutter: plenty of non-zero commands to compare).
+fn clip_model(dir: &Path) -> PathBuf {
+    common::shipped_model().unwrap_or_else(|| common::write(dir, "identity.onnx", &common::onnx::elementwise("Identity", 96, 72)))
+}
+
+#[test]
+fn fly_sends_exactly_what_the_core_computes_on_the_replay_clip_and_records_it_for_replay() {
+    let clip = common::repo_root().join("tests/fixtures/replay_clip.y4m");
+    if !clip.is_file() {
+        common::skip("fly_replay_clip", "tests/fixtures/replay_clip.y4m is missing (made by the Python side)");
+        return;
+    }
+    let run = setup_with("", clip_model);
+    let Some(_) = peer("fly_replay_clip", "clip.py", &run, &["--clip", clip.to_str().unwrap()], Duration::from_secs(60)) else { return };
+    let log = std::fs::read_to_string(run.dir.path().join("fly.stderr")).unwrap_or_default();
+    let _keep = KeepOnPanic(run.dir.path().to_path_buf(), log);
+
+    // The flight's telemetry is the replay's, frame for frame.
+    let folder = flight_folder(&run);
+    let flown = std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap();
+    let replayed = run.dir.path().join("replay.jsonl");
+    let o = common::follower(&[
+        "replay",
+        clip.to_str().unwrap(),
+        "--config",
+        run.config.to_str().unwrap(),
+        "--telemetry",
+        replayed.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    assert_eq!(common::without_stage_times(&flown), common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap()));
+
+    // Every frame got one setpoint stamped with its time, carrying the core's command (in
+    // OFFBOARD with the leader tracked) or zero (otherwise): the failsafe only ever zeroes.
+    let tel = common::read_telemetry(&folder.join("telemetry.jsonl"));
+    let sps = common::read_telemetry(&run.dir.path().join("setpoints.jsonl"));
+    let mut nonzero = 0;
+    for line in &tel {
+        let stamp = (line["t"].as_f64().unwrap() * 1000.0).round() as u64;
+        // The last one with the frame's stamp: keepalives before the first frame are stamped
+        // with the link's uptime and may share a later frame's stamp, but arrive before it.
+        let Some(sp) = sps.iter().rev().find(|s| s["time_boot_ms"].as_u64() == Some(stamp)) else {
+            panic!("frame {} (t {stamp} ms) got no setpoint", line["frame"]);
+        };
+        let sent = [sp["vx"].as_f64().unwrap(), sp["vy"].as_f64().unwrap(), sp["vz"].as_f64().unwrap()];
+        let cmd = common::vec3(&line["cmd_body_mps"]).unwrap();
+        let track = line["track"].as_str().unwrap();
+        if matches!(track, "tracking" | "coasting") {
+            // f32 on the wire (and at the 0.2 m/s limit, the link scales back an f32 rounding
+            // that would exceed it by an ulp).
+            for (s, c) in sent.iter().zip(cmd) {
+                assert!((s - c).abs() <= 1e-6, "frame {}: sent {sent:?}, core {cmd:?}", line["frame"]);
+            }
+        } else {
+            assert_eq!(sent, [0.0; 3], "frame {} ({track}): sent {sent:?}", line["frame"]);
+        }
+        nonzero += (sent != [0.0; 3]) as usize;
+    }
+    assert!(nonzero > 10, "only {nonzero} non-zero setpoints");
+    println!("{} frames, {nonzero} non-zero setpoints, all equal to the core's commands", tel.len());
 }

@@ -8,7 +8,9 @@ each model (default ``siamese`` and ``baseline``), and also the ground-truth sta
 ("floor": what the airframe dynamics and the control law alone cost, with perfect perception),
 then prints the table side by side and writes ``DIR/bench.json`` and ``DIR/bench.md`` (the
 table for the README), with each run's results and plots under ``DIR/<scenario>/<model>/``.
-``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting).
+``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting);
+``--models`` with no names runs the floor alone. Exit code 0, or 1 if any run failed or any
+command exceeded 0.2 m/s, or 2 if the binary or a model is missing.
 
 This is the closed-loop version of the paper's claim that the temporal Siamese loss removes
 clutter detections; the paper's figures (30 cm track, 18 cm localisation) and the project's
@@ -72,7 +74,8 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool) -> str:
     def col_labels(key: str) -> list[str]:
         return models if key in PERCEPTION else labels
 
-    head = ["scenario", "range m"] + [f"{h} ({' / '.join(col_labels(k))})" for k, h, _, _ in COLUMNS]
+    cols = [c for c in COLUMNS if col_labels(c[0])]
+    head = ["scenario", "range m"] + [f"{h} ({' / '.join(col_labels(k))})" for k, h, _, _ in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by = {}
     for r in rows:
@@ -82,7 +85,7 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool) -> str:
         ok_runs = [r for lab, r in sorted(runs.items(), key=lambda x: x[0] != "floor") if "error" not in r]
         rng = (ok_runs[0].get("range_m") if ok_runs else None) or [None, None]
         cells = [name, "-" if rng[0] is None else f"{rng[0]:.1f}-{rng[1]:.1f}"]
-        for key, _, scale, fmt in COLUMNS:
+        for key, _, scale, fmt in cols:
             vals = []
             for lab in col_labels(key):
                 r = runs.get(lab)

@@ -41,11 +41,16 @@ def find_binary() -> Path | None:
     if env:
         p = Path(env)
         return p if p.is_file() and os.access(p, os.X_OK) else None
-    for sub in ("release", "debug"):
-        p = REPO / "target" / sub / "follower"
-        if p.is_file() and os.access(p, os.X_OK):
-            return p
-    return None
+    found = [REPO / "target" / sub / "follower" for sub in ("release", "debug")]
+    found = [p for p in found if p.is_file() and os.access(p, os.X_OK)]
+    if not found:
+        return None
+    if len(found) == 2 and found[0].stat().st_mtime + 60 < found[1].stat().st_mtime:
+        import sys
+
+        print(f"sim: note: {found[0]} is older than {found[1]}; using release (rebuild it with "
+              "cargo build --release if the sources changed)", file=sys.stderr)
+    return found[0]
 
 
 def resolve_model(model: str | None) -> Path:

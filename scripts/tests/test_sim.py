@@ -17,7 +17,7 @@ import pytest
 from followersim import autopilot as ap
 from followersim import scenario as scmod
 from followersim.dynamics import Follower
-from followersim.geometry import camera_from_body, euler_to_matrix, matrix_to_euler, rot_z
+from followersim.geometry import camera_from_body, euler_to_matrix, matrix_to_euler
 from followersim.leader import Leader, Waypoints, pyramid_points
 from followersim.scenario import AutopilotSpec, FollowerSpec, LeaderSpec, Scenario
 

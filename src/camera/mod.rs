@@ -256,21 +256,32 @@ fn is_gone(e: &std::io::Error) -> bool {
 
 fn open_device(path: &Path, req: &CaptureRequest) -> std::io::Result<Open> {
     let dev = Device::with_path(path)?;
-    let offered: Vec<[u8; 4]> = dev.enum_formats()?.iter().map(|d| d.fourcc.repr).collect();
-    let wanted = PixelFormat::PREFERENCE
-        .into_iter()
-        .find(|f| offered.contains(&f.fourcc()))
-        .ok_or_else(|| {
-            let names: Vec<String> = offered.iter().map(|c| String::from_utf8_lossy(c).into_owned()).collect();
-            std::io::Error::other(format!("the camera offers none of GREY, YUYV, MJPG (it offers {})", names.join(", ")))
-        })?;
-    let got = dev.set_format(&Format::new(req.width, req.height, FourCC::new(&wanted.fourcc())))?;
-    // The driver may answer with another format: handle what it returns.
-    let format = PixelFormat::from_fourcc(got.fourcc.repr).ok_or_else(|| {
+    // Ask for GREY, then YUYV, then MJPG: those the driver lists first (all three in that
+    // order if it lists nothing). The driver may answer with another format than asked:
+    // the first answer this binary can read is used, whatever was asked.
+    let offered: Vec<[u8; 4]> = dev.enum_formats().map(|v| v.iter().map(|d| d.fourcc.repr).collect()).unwrap_or_default();
+    let mut order: Vec<PixelFormat> = PixelFormat::PREFERENCE.into_iter().filter(|f| offered.contains(&f.fourcc())).collect();
+    if order.is_empty() {
+        order = PixelFormat::PREFERENCE.to_vec();
+    }
+    let mut answers = Vec::new();
+    let mut chosen = None;
+    for wanted in order {
+        let got = dev.set_format(&Format::new(req.width, req.height, FourCC::new(&wanted.fourcc())))?;
+        match PixelFormat::from_fourcc(got.fourcc.repr) {
+            Some(f) => {
+                chosen = Some((f, got));
+                break;
+            }
+            None => answers.push(String::from_utf8_lossy(&got.fourcc.repr).into_owned()),
+        }
+    }
+    let (format, got) = chosen.ok_or_else(|| {
+        let names: Vec<String> = offered.iter().map(|c| String::from_utf8_lossy(c).into_owned()).collect();
         std::io::Error::other(format!(
-            "asked for {}, the driver chose {} which this binary cannot read",
-            String::from_utf8_lossy(&wanted.fourcc()),
-            String::from_utf8_lossy(&got.fourcc.repr)
+            "the camera gives none of GREY, YUYV, MJPG (it lists {}; asked, it answered {})",
+            if names.is_empty() { "nothing".to_string() } else { names.join(", ") },
+            answers.join(", ")
         ))
     })?;
     let fps = match dev.set_params(&v4l::video::capture::Parameters::with_fps(req.fps)) {

@@ -1,25 +1,26 @@
-//! The MAVLink link to the autopilot: one connection (serial, UDP or TCP, any
-//! `mavlink::connect` address), a reader thread and a sender thread.
+//! The MAVLink link to the autopilot: one transport (serial, UDP or TCP, any
+//! `mavlink::connect` address; see [`transport`]), a reader thread and a sender thread.
 //!
 //! Design:
-//! - The **reader thread** blocks on the connection and keeps [`AutopilotView`] current: the
+//! - The **reader thread** blocks on the transport and keeps [`AutopilotView`] current: the
 //!   autopilot's system id (locked on to the first autopilot HEARTBEAT, or the configured one),
 //!   its kind (PX4 / ArduPilot Copter), armed, mode, the age of its newest HEARTBEAT, its
-//!   ATTITUDE and COMMAND_ACKs. The `mavlink` crate's receive loops swallow errors, so a lost
-//!   autopilot is detected here by heartbeat age, not by an error.
-//! - The **sender thread** owns the clock and everything that goes out: HEARTBEAT at 1 Hz, a
-//!   setpoint for every frame the flight core proposes ([`Link::propose`]), and, when frames
-//!   stop, zero velocity on its own at `keepalive_rate_hz` (>= 10 Hz). Before every setpoint it
-//!   asks the [`Failsafe`] what may go out, so the 2-frame-period zero and the 10 Hz stream
-//!   hold even while the frame loop is stuck in a camera read. It sends STATUSTEXT on every
-//!   change of reason (leader acquired, lost, camera stalled, autopilot found or lost, mode
-//!   left, ...), requests the control mode with `--engage` (once per run: it never takes
-//!   control back after the pilot leaves the mode), and asks for ATTITUDE when de-rotation is
-//!   on.
+//!   ATTITUDE and COMMAND_ACKs. Receive loops swallow errors, so a lost autopilot is detected
+//!   by heartbeat age (`failsafe.autopilot_timeout_s`, about 5 missed), not by an error.
+//! - **Setpoints**: [`Link::propose`] hands the core's command for a frame to the [`Failsafe`]
+//!   and sends the result at once, on the frame loop's thread, stamped with the frame's time
+//!   (`time_boot_ms`): one setpoint per frame, with the least latency. The **sender thread**
+//!   owns everything else that goes out: HEARTBEAT at 1 Hz; zero velocity on its own at
+//!   `keepalive_rate_hz` (>= 10 Hz) when frames stop, and at once when the frame that allowed
+//!   a non-zero command becomes older than 2 frame periods, so the stream and the zero hold
+//!   even while the frame loop is stuck in a camera read; STATUSTEXT on every change (leader
+//!   acquired or lost, camera stalled, autopilot found or lost, mode left, ...); the `--engage`
+//!   mode request (before the mode was ever confirmed only: it never takes control back after
+//!   the pilot leaves the mode); the ATTITUDE request when de-rotation is on.
 //! - The last check on every velocity ([`messages::check_velocity`]): finite and no faster than
 //!   the configured maximum, or zero goes out instead, with the reason logged and sent.
-//! - Signing (MAVLink 2): with a key file, outgoing messages are signed and unsigned or badly
-//!   signed input is dropped by the `mavlink` crate's reader.
+//! - Signing (MAVLink 2): with a key file, everything sent is signed and unsigned or badly
+//!   signed input is dropped.
 //! - Events (found, lost, mode changes, failsafe reasons, commands, STATUSTEXTs) go to an
 //!   [`EventSink`]; the flight recorder writes them as JSON lines.
 
@@ -486,12 +487,12 @@ pub struct LinkOptions {
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     /// The address does not parse or the transport does not open.
-    #[error("cannot open MAVLink link {address}: {source}{hint}")]
+    #[error("cannot open MAVLink link {address}: {error}{hint}")]
     Open {
         /// The address.
         address: String,
         /// Why.
-        source: std::io::Error,
+        error: std::io::Error,
         /// A hint.
         hint: &'static str,
     },
@@ -511,7 +512,7 @@ impl Link {
     pub fn open(params: &LinkParams, opts: LinkOptions, events: Option<EventSink>) -> Result<Link, LinkError> {
         let address = params.address.clone();
         let signing = params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
-        let tr = transport::Transport::open(&address, signing).map_err(|source| LinkError::Open {
+        let tr = transport::Transport::open(&address, signing).map_err(|error| LinkError::Open {
             hint: if address.starts_with("serial:") {
                 " (is the autopilot plugged in, and the port and baud rate right? \
                  `--link udpout:127.0.0.1:14540` talks to a simulator)"
@@ -519,7 +520,7 @@ impl Link {
                 ""
             },
             address: address.clone(),
-            source,
+            error,
         })?;
         let shared = Arc::new(Shared {
             tr,

@@ -313,19 +313,24 @@ def render(leader: Optional[tuple[float, float, float]], k: int) -> bytes:
 class Fly:
     """`follower fly` on Y4M stdin, with a feeder thread."""
 
-    def __init__(self, binary: str, config: str, link: str, out: Path, fps: int = 20,
-                 extra: Optional[list[str]] = None) -> None:
+    def __init__(self, binary: str, config: str, link: str, out: Path, fps: float = 20,
+                 extra: Optional[list[str]] = None, frames: Optional[list[bytes]] = None,
+                 stalled: bool = False) -> None:
+        """`frames`: feed these (luma planes) once, in order, then close the input; otherwise
+        render `scene` for ever. `stalled`: start with the feeder paused."""
         self.fps = fps
+        self.recorded = frames
         self.out = out
         self.stderr = open(out / "fly.stderr", "wb")
         self.stdout = open(out / "fly.stdout", "wb")
         env = dict(os.environ, RUST_LOG="info", NO_COLOR="1")
         self.proc = subprocess.Popen([binary, "fly", "--config", config, "--source", "y4m:-", "--link", link] + (extra or []),
                                      stdin=subprocess.PIPE, stdout=self.stdout, stderr=self.stderr, env=env)
-        self.proc.stdin.write(f"YUV4MPEG2 W{W} H{H} F{fps}:1 Ip A1:1 Cmono\n".encode())
+        num, den = (int(round(fps * 1000)), 1000) if fps != int(fps) else (int(fps), 1)
+        self.proc.stdin.write(f"YUV4MPEG2 W{W} H{H} F{num}:{den} Ip A1:1 Cmono\n".encode())
         self.proc.stdin.flush()
         self.scene: Callable[[float], Optional[tuple]] = lambda t: (0.0, 0.0, 3.0)
-        self.stalled = False
+        self.stalled = stalled
         self.frames_written = 0
         self.frame_times: list[float] = []  # monotonic time each frame was written
         self.closed = False
@@ -343,19 +348,29 @@ class Fly:
             next_t += 1.0 / self.fps
             if self.stalled:
                 continue
-            leader = self.scene(now() - self.t0)
-            key = (leader, self.frames_written % 4)
-            frame = self.cache.get(key)
-            if frame is None:
-                frame = render(leader, self.frames_written % 4)
-                if len(self.cache) < 64:
-                    self.cache[key] = frame
+            if self.recorded is not None:
+                if self.frames_written >= len(self.recorded):
+                    try:
+                        self.proc.stdin.close()
+                    except OSError:
+                        pass
+                    return
+                frame = self.recorded[self.frames_written]
+            else:
+                leader = self.scene(now() - self.t0)
+                key = (leader, self.frames_written % 4)
+                frame = self.cache.get(key)
+                if frame is None:
+                    frame = render(leader, self.frames_written % 4)
+                    if len(self.cache) < 64:
+                        self.cache[key] = frame
+            t_write = now()
             try:
                 self.proc.stdin.write(b"FRAME\n" + frame)
                 self.proc.stdin.flush()
             except (BrokenPipeError, OSError, ValueError):
                 return
-            self.frame_times.append(now())
+            self.frame_times.append(t_write)  # when the write began
             self.frames_written += 1
 
     def close_input(self) -> None:
@@ -426,3 +441,23 @@ def common_args():
     ap.add_argument("--out", required=True)
     ap.add_argument("--key", help="signing key file (32 raw bytes)")
     return ap
+
+
+def read_y4m_mono(path: Path) -> tuple[float, list[bytes]]:
+    """The frame rate and luma planes of a 96x72 Y4M file (mono or 4:2:0: the luma is taken)."""
+    b = path.read_bytes()
+    nl = b.index(b"\n")
+    header = b[:nl].decode().split(" ")
+    w = int(next(t[1:] for t in header if t.startswith("W")))
+    h = int(next(t[1:] for t in header if t.startswith("H")))
+    num, den = next(t[1:] for t in header if t.startswith("F")).split(":")
+    mono = any(t.startswith("Cmono") for t in header)
+    assert (w, h) == (W, H), (w, h)
+    plane = w * h
+    size = plane if mono else plane + 2 * ((w + 1) // 2) * ((h + 1) // 2)
+    frames, i = [], nl + 1
+    while i < len(b):
+        e = b.index(b"\n", i)
+        frames.append(b[e + 1 : e + 1 + plane])
+        i = e + 1 + size
+    return int(num) / int(den), frames
