@@ -37,7 +37,7 @@ if [ ! -e "$sysroot/.complete" ]; then
   mkdir -p "$apt_dir/lists/partial" "$apt_dir/cache/archives/partial" "$apt_dir/debs" "$sysroot"
   echo "deb [signed-by=/usr/share/keyrings/debian-archive-keyring.gpg] http://deb.debian.org/debian trixie main" > "$apt_dir/sources.list"
   # Everything apt keeps (lists, caches) goes under target/: the host's apt state is untouched.
-  o=(-o APT::Architecture=armhf -o APT::Architectures=armhf -o "Dir::State::Lists=$apt_dir/lists"
+  o=(-o APT::Sandbox::User=root -o APT::Architecture=armhf -o APT::Architectures=armhf -o "Dir::State::Lists=$apt_dir/lists"
      -o "Dir::Cache=$apt_dir/cache" -o "Dir::Etc::SourceList=$apt_dir/sources.list"
      -o Dir::Etc::SourceParts=/dev/null -o Dir::Etc::PreferencesParts=/dev/null
      -o Dir::State::Status=/dev/null -o Debug::NoLocking=1)
@@ -88,12 +88,16 @@ cat "$out/check.txt"
 [ "$rc" = 1 ] || { echo "armv7: check exited $rc, expected 1"; cat "$out/check.err"; exit 1; }
 grep -q '^PASS  onnxruntime  version 1\.2[1-9]' "$out/check.txt" || { echo "armv7: the sysroot's ONNX Runtime 1.21 was not the one loaded"; cat "$out/check.err"; exit 1; }
 grep -q '^PASS  model ' "$out/check.txt" || { echo "armv7: the model did not run under qemu"; cat "$out/check.err"; exit 1; }
-grep -q 'onnxruntime.*arm-linux-gnueabihf/libonnxruntime' "$out/check.txt" || { echo "armv7: ONNX Runtime did not come from the armhf sysroot"; exit 1; }
+grep -q 'onnxruntime.*armv7-sysroot/usr/lib/arm-linux-gnueabihf/libonnxruntime' "$out/check.txt" || { echo "armv7: ONNX Runtime did not come from the armhf sysroot"; exit 1; }
 
 echo "armv7: replay of the bundled clip under qemu-arm, and natively for comparison"
 t0=$(date +%s)
 scripts/qemu-armv7.sh "$bin" replay tests/fixtures/replay_clip.y4m --model "$model" --no-progress \
-  --telemetry "$out/replay_armv7.jsonl" > "$out/replay_armv7.txt"
+  --telemetry "$out/replay_armv7.jsonl" > "$out/replay_armv7.txt" 2> "$out/replay_armv7.err" \
+  || { grep -v '^Schema error\|^$' "$out/replay_armv7.err"; echo "armv7: replay FAILED under qemu-arm"; exit 1; }
+# Debian's armhf ONNX Runtime links the shared libonnx, whose operator schemas are registered
+# twice at load: several hundred harmless "Schema error" lines on stderr.
+echo "armv7: replay: $(grep -c '^Schema error' "$out/replay_armv7.err" || true) 'Schema error' lines from libonnx at load (harmless), $(tail -n +1 "$out/replay_armv7.txt" | grep -m1 'detection rate' || true)"
 echo "armv7: qemu replay took $(( $(date +%s) - t0 )) s (emulated: not a timing)"
 cargo build --release --quiet
 target/release/follower replay tests/fixtures/replay_clip.y4m --model "$model" --no-progress \

@@ -14,7 +14,8 @@
 #                                               recorder dir -> /var/lib/follower/flights
 #   /lib/systemd/system/follower.service        the hardened unit (config/follower.service)
 #   /lib/udev/rules.d/60-follower.rules         V4L2 devices as systemd units (dev-video0.device)
-#   /usr/share/doc/follower/                    README.md, copyright, changelog.Debian.gz
+#   /usr/share/doc/follower/                    README.md, copyright, changelog.gz
+#   /usr/share/man/man1/follower.1.gz           the manual page
 # and the maintainer scripts: postinst (system user `follower` in groups video and dialout,
 # daemon-reload, enable), prerm (stop on removal), postrm (daemon-reload; purge forgets the
 # unit's state; recorded flights are kept).
@@ -42,7 +43,7 @@ while [ $# -gt 0 ]; do
     --model) model_arg=$(realpath "$2"); shift 2 ;;
     --out) mkdir -p "$2"; out=$(realpath "$2"); shift 2 ;;
     amd64|armhf) arch=$1; shift ;;
-    -h|--help) sed -n '2,32p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,33p' "$0"; exit 0 ;;
     *) echo "build-deb: unknown argument $1 (want [--model F] [--out DIR] amd64|armhf)" >&2; exit 2 ;;
   esac
 done
@@ -183,8 +184,55 @@ maint="${DEB_MAINTAINER:-follower maintainers <follower@example.org>}"
   echo "  * Package built from the follower repository (scripts/build-deb.sh)."
   echo
   echo " -- $maint  $(date -u -R -d "@$SOURCE_DATE_EPOCH")"
-} | gzip -9n > "$doc/changelog.Debian.gz"
-chmod 0644 "$doc/changelog.Debian.gz"
+} | gzip -9n > "$doc/changelog.gz"
+chmod 0644 "$doc/changelog.gz"
+
+mkdir -p "$stage/usr/share/man/man1"
+sed "s/@VERSION@/$version/" <<'MAN' | gzip -9n > "$stage/usr/share/man/man1/follower.1.gz"
+.TH FOLLOWER 1 "" "follower @VERSION@" "User Commands"
+.SH NAME
+follower \- vision-based quadcopter formation control
+.SH SYNOPSIS
+.B follower check
+[\fB\-\-config\fR \fIFILE\fR] [\fB\-\-timeout\-s\fR \fISECONDS\fR]
+.br
+.B follower fly
+[\fB\-\-config\fR \fIFILE\fR] [\fB\-\-source\fR \fISOURCE\fR] [\fB\-\-link\fR \fIADDRESS\fR] [\fB\-\-engage\fR]
+.br
+.B follower replay
+\fIVIDEO\fR [\fB\-\-telemetry\fR \fIOUT.jsonl\fR] [\fB\-\-overlay\fR \fIOUT.y4m\fR]
+.SH DESCRIPTION
+One quadcopter follows another with a webcam: an ONNX segmentation network finds the
+leader in each frame, a Kalman filter tracks it, and MAVLink velocity setpoints keep the
+formation.
+.TP
+.B check
+Preflight: config, ONNX Runtime, model, camera, serial port, autopilot heartbeat,
+recorder space and clock, one PASS/FAIL/SKIP line each; exit status 1 on any FAIL.
+.TP
+.B fly
+The flight loop (what follower.service runs).
+.TP
+.B replay
+Runs a recorded video, such as a recorded flight, through the flight core.
+.PP
+Each command takes \fB\-\-help\fR.
+.SH FILES
+.TP
+.I /etc/follower/follower.toml
+The configuration; every key is documented in it.
+.TP
+.I /usr/share/follower/
+The segmentation model and its model card.
+.TP
+.I /var/lib/follower/flights/
+Recorded flights.
+.SH SEE ALSO
+.BR systemctl (1),
+.BR journalctl (1),
+.I /usr/share/doc/follower/README.md
+MAN
+chmod 0644 "$stage/usr/share/man/man1/follower.1.gz"
 
 # Dependencies from the binary itself.
 glibc=$("${tools}objdump" -T "$stage/usr/bin/follower" | grep -o 'GLIBC_[0-9][0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
@@ -204,14 +252,15 @@ case "$arch" in
 esac
 
 description="vision-based quadcopter formation control (follow a leader)"
-long=" One quadcopter follows another with a webcam: an ONNX segmentation CNN finds the
- leader, a Kalman filter tracks it, and MAVLink velocity setpoints (PX4 OFFBOARD or
- ArduPilot GUIDED) keep the formation. Runs headless as the systemd service
- follower.service; \`follower check\` is the preflight."
+long=" One quadcopter follows another with a webcam: an ONNX segmentation CNN finds
+ the leader, a Kalman filter tracks it, and MAVLink velocity setpoints (PX4
+ OFFBOARD or ArduPilot GUIDED) keep the formation. It runs headless as the
+ systemd service follower.service; \`follower check\` is the preflight."
 if [ "$standin" = 1 ]; then
   long="$long
  .
- THIS BUILD CARRIES A STAND-IN MODEL WITH RANDOM WEIGHTS (CI): NOT FOR FLIGHT."
+ THIS BUILD CARRIES A STAND-IN MODEL WITH RANDOM WEIGHTS (CI): NOT FOR
+ FLIGHT."
 fi
 
 cat > "$stage/DEBIAN/postinst" <<'EOF'
@@ -241,8 +290,6 @@ if [ "$1" = "configure" ] || [ "$1" = "abort-upgrade" ] || [ "$1" = "abort-decon
         else
             deb-systemd-helper update-state follower.service >/dev/null || true
         fi
-    elif [ -d /run/systemd/system ]; then
-        systemctl --system enable follower.service >/dev/null || true
     fi
     if [ -d /run/systemd/system ]; then
         systemctl --system daemon-reload >/dev/null || true
@@ -259,12 +306,8 @@ cat > "$stage/DEBIAN/prerm" <<'EOF'
 # follower prerm: stop the service when the package is removed (not on upgrade: a new
 # version starts on the next boot or `systemctl restart follower`).
 set -e
-if [ "$1" = "remove" ] && [ -d /run/systemd/system ]; then
-    if command -v deb-systemd-invoke >/dev/null; then
-        deb-systemd-invoke stop follower.service >/dev/null || true
-    else
-        systemctl --system stop follower.service >/dev/null || true
-    fi
+if [ "$1" = "remove" ] && [ -d /run/systemd/system ] && command -v deb-systemd-invoke >/dev/null; then
+    deb-systemd-invoke stop follower.service >/dev/null || true
 fi
 exit 0
 EOF

@@ -18,6 +18,8 @@ root=$(pwd)
 work="$root/target/deploy-check"
 mkdir -p "$work"
 t_all=$(date +%s)
+# One build stamp for every build below (the binary embeds it): no rebuild between steps.
+export SOURCE_DATE_EPOCH="${SOURCE_DATE_EPOCH:-$(git log -1 --format=%ct 2>/dev/null || date +%s)}"
 step() { echo; echo "== deploy-check: $*"; }
 fail() { echo "deploy-check: FAIL: $*" >&2; exit 1; }
 
@@ -53,7 +55,7 @@ for arch in armhf amd64; do
   dpkg-deb --contents "$deb" | tee "$work/contents-$arch.txt"
   for f in ./usr/bin/follower ./etc/follower/follower.toml ./lib/systemd/system/follower.service \
            ./lib/udev/rules.d/60-follower.rules ./usr/share/doc/follower/copyright \
-           ./usr/share/doc/follower/README.md ./usr/share/doc/follower/changelog.Debian.gz; do
+           ./usr/share/doc/follower/README.md ./usr/share/doc/follower/changelog.gz ./usr/share/man/man1/follower.1.gz; do
     awk '{print $6}' "$work/contents-$arch.txt" | grep -qx "$f" || fail "$arch: $f is not in the package"
   done
   awk '{print $6}' "$work/contents-$arch.txt" | grep -q '^\./usr/share/follower/.*\.onnx$' || fail "$arch: no model in /usr/share/follower"
@@ -84,7 +86,7 @@ for arch in armhf amd64; do
 
   if command -v lintian >/dev/null; then
     set +e
-    lintian --no-tag-display-limit \
+    lintian --tag-display-limit 0 \
       "$deb" > "$work/lintian-$arch.txt" 2>&1
     set -e
     cat "$work/lintian-$arch.txt"

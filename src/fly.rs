@@ -15,6 +15,11 @@
 //! - a signal while the loop is blocked in a read that the signal does not interrupt (stdin):
 //!   a watchdog thread does the zero and the flush itself and exits 0.
 //!
+//! Attitude de-rotation (`link.attitude_derotation`): each frame goes to the core with the
+//! follower's roll and pitch from the link's newest ATTITUDE if it is fresh
+//! (`link.attitude_max_age_s`), and without one otherwise (logged, and a recorder event, on
+//! every change); the recorder stores it with the frame, so a replay de-rotates the same way.
+//!
 //! A lost camera (unplugged) is reported (log, STATUSTEXT, recorder event), zero goes out at
 //! once, and the camera reopens with back-off while the link keeps streaming.
 
@@ -103,7 +108,11 @@ impl std::fmt::Display for FlySummary {
             "setpoints sent:   {} ({} non-zero, {} keepalives); heartbeats {}; statustexts {} ({} dropped)",
             l.setpoints, l.setpoints_nonzero, l.keepalives, l.heartbeats_sent, l.statustexts, l.statustexts_dropped
         )?;
-        writeln!(f, "messages in:      {} ({} receive errors, {} send errors)", l.received, l.recv_errors, l.send_errors)?;
+        writeln!(
+            f,
+            "messages in:      {} ({} receive errors, {} send errors; serial port lost {} times)",
+            l.received, l.recv_errors, l.send_errors, l.port_losses
+        )?;
         match (&self.recorder, &self.folder) {
             (Some(r), Some(p)) => writeln!(
                 f,
@@ -150,12 +159,6 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         bail!(
             "config: failsafe.lost_leader_action = \"land\" changes the flight mode, which this binary \
              does only with --engage; pass --engage, or choose \"hover\" or \"stop_streaming\""
-        );
-    }
-    if link_params.attitude_derotation {
-        bail!(
-            "config: link.attitude_derotation = true needs the flight core to take the follower's \
-             attitude before its filter, which this version of the core does not offer yet; set it to false"
         );
     }
 
@@ -261,6 +264,10 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     // 8. The loop.
     let mut s = FlySummary::default();
     let mut camera_lost = false;
+    // With `link.attitude_derotation`, whether the last frame had a fresh ATTITUDE (logged on
+    // every change).
+    let derotate = link_params.attitude_derotation;
+    let mut attitude_fresh: Option<bool> = None;
     let mut last_corrupt_log: Option<Instant> = None;
     let mut exit = ExitCode::SUCCESS;
     let record_event = |kind: &'static str, frame: Option<u64>, text: String| {
@@ -284,7 +291,25 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                     record_event("camera", Some(frame.index()), "back".into());
                 }
                 let (fw, fh) = (frame.width(), frame.height());
-                pipeline.step(frame);
+                // De-rotation uses only a fresh ATTITUDE (`link.attitude_max_age_s`): an old one
+                // would tilt the fix by an attitude the follower no longer has. Without one the
+                // fix stays in the body frame for this frame.
+                let attitude = if derotate { link.attitude().map(|a| [a.roll, a.pitch]) } else { None };
+                if derotate && attitude_fresh != Some(attitude.is_some()) {
+                    if attitude.is_some() {
+                        tracing::info!(frame = frame.index(), "ATTITUDE fresh: de-rotating the camera measurement");
+                        record_event("attitude", Some(frame.index()), "fresh: de-rotating".into());
+                    } else {
+                        tracing::warn!(
+                            frame = frame.index(),
+                            max_age_s = link_params.attitude_max_age_s,
+                            "no fresh ATTITUDE: the camera measurement is not de-rotated"
+                        );
+                        record_event("attitude", Some(frame.index()), "stale or missing: not de-rotating".into());
+                    }
+                    attitude_fresh = Some(attitude.is_some());
+                }
+                pipeline.step(frame.with_attitude(attitude));
                 let rec = pipeline.record();
                 link.propose(Proposal {
                     frame: rec.frame,

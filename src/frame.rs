@@ -4,6 +4,12 @@
 //! or frame index / frame rate for a recording). The core never reads the wall clock: `dt` for
 //! the filter comes from these timestamps, which keeps a replay bit-for-bit repeatable.
 //!
+//! A frame may also carry the follower's roll and pitch when it was taken
+//! ([`FrameRef::with_attitude`]): the core then de-rotates the camera measurement into the
+//! level, yaw-only body frame before its filter (see `crate::pipeline`). It travels with the
+//! frame, like the timestamp, so that the flight recorder can store it next to the frame and a
+//! replay feeds the core the same attitude the flight did.
+//!
 //! [`AreaResizer`] maps the whole frame (full field of view, no crop) onto the model's input
 //! grid by area averaging: each output pixel is the mean of the source area it covers, with
 //! fractional weights at the edges, so it works for any ratio, up or down. The weight tables are
@@ -20,6 +26,8 @@ pub struct FrameRef<'a> {
     t_s: f64,
     /// Frame number from the source (0-based, counts frames delivered).
     index: u64,
+    /// The follower's [roll, pitch] (rad) when the frame was taken, if known.
+    attitude_rad: Option<[f64; 2]>,
 }
 
 /// Why a frame was refused.
@@ -46,7 +54,12 @@ impl<'a> FrameRef<'a> {
         if !t_s.is_finite() {
             return Err(FrameError::Timestamp(t_s));
         }
-        Ok(Self { luma, width, height, t_s, index })
+        Ok(Self { luma, width, height, t_s, index, attitude_rad: None })
+    }
+    /// The same frame with the follower's [roll, pitch] (rad, the autopilot's ATTITUDE
+    /// convention) when it was taken; `None` for unknown. The core ignores a non-finite pair.
+    pub fn with_attitude(self, attitude_rad: Option<[f64; 2]>) -> Self {
+        Self { attitude_rad, ..self }
     }
     pub fn luma(&self) -> &'a [u8] {
         self.luma
@@ -62,6 +75,10 @@ impl<'a> FrameRef<'a> {
     }
     pub fn index(&self) -> u64 {
         self.index
+    }
+    /// The follower's [roll, pitch] (rad) when the frame was taken, if the source knows it.
+    pub fn attitude_rad(&self) -> Option<[f64; 2]> {
+        self.attitude_rad
     }
 }
 

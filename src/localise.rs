@@ -26,12 +26,32 @@
 //! that with zero angles forward = z_cam, right = x_cam, down = y_cam) and t is the camera's
 //! offset in the body frame.
 //!
+//! Attitude de-rotation (optional, `link.attitude_derotation`): a multicopter tilts to move,
+//! and the camera tilts with it, so a level leader straight ahead appears lower in the image
+//! when the follower pitches up (and higher when it pitches down to accelerate). Given the
+//! follower's roll and pitch, [`level_from_body`] turns a body-frame vector into the level
+//! frame that keeps the body's heading (x forward on the horizon, y right, z down). Yaw is left
+//! alone on purpose: the velocity setpoints go out in `MAV_FRAME_BODY_NED`, which the autopilot
+//! rotates by yaw only, so that level, yaw-only frame is the one the commands are meant in.
+//!
 //! The error of Z grows with range (dZ/Z = -1/2 dA/A, and the area of a distant blob is a few
 //! pixels), which [`CameraModel::measurement_cov`] expresses for the filter.
 
 use nalgebra::{Matrix3, Vector3};
 
 use crate::config::{CameraConfig, LeaderConfig, TrackConfig};
+
+/// The rotation from the body frame (FRD) to the level, yaw-only frame, for roll and pitch in
+/// rad (the autopilot's ATTITUDE convention: Z-Y-X Euler angles, roll about x, pitch about y,
+/// positive pitch = nose up): R = R_y(pitch) R_x(roll), p_level = R p_body, and a covariance
+/// turns into R C R^T.
+pub fn level_from_body(roll_rad: f64, pitch_rad: f64) -> Matrix3<f64> {
+    let (sr, cr) = roll_rad.sin_cos();
+    let (sp, cp) = pitch_rad.sin_cos();
+    let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, cr, -sr, 0.0, sr, cr);
+    let ry = Matrix3::new(cp, 0.0, sp, 0.0, 1.0, 0.0, -sp, 0.0, cp);
+    ry * rx
+}
 
 /// Intrinsics and mounting, fixed at start-up.
 #[derive(Debug, Clone)]
@@ -169,6 +189,27 @@ mod tests {
         let p = m.to_body(&Vector3::new(0.0, 0.0, 2.0));
         assert!((p.x - (0.1 + 2.0 * 20f64.to_radians().cos())).abs() < 1e-12);
         assert!((p.z - (0.05 - 2.0 * 20f64.to_radians().sin())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn level_from_body_undoes_roll_and_pitch() {
+        // A point straight ahead on the horizon, seen from a body pitched up by 0.2 rad,
+        // appears below the body x axis (z > 0 in FRD); de-rotation puts it back.
+        let pitch: f64 = 0.2;
+        let p = level_from_body(0.0, pitch) * Vector3::new(pitch.cos() * 3.0, 0.0, pitch.sin() * 3.0);
+        assert!((p - Vector3::new(3.0, 0.0, 0.0)).norm() < 1e-12, "{p}");
+        // Roll right by 0.3 rad: a point to the right on the horizon appears above body y.
+        let roll: f64 = 0.3;
+        let p = level_from_body(roll, 0.0) * Vector3::new(0.0, roll.cos() * 2.0, -roll.sin() * 2.0);
+        assert!((p - Vector3::new(0.0, 2.0, 0.0)).norm() < 1e-12, "{p}");
+        // Z-Y-X Euler angles with yaw zero: nalgebra's roll-pitch-yaw rotation agrees.
+        let (roll, pitch) = (0.25, -0.4);
+        let r = level_from_body(roll, pitch);
+        let euler = *nalgebra::Rotation3::from_euler_angles(roll, pitch, 0.0).matrix();
+        assert!((r - euler).norm() < 1e-12, "{r} vs {euler}");
+        // A rotation: orthonormal, determinant 1; zero attitude is the identity.
+        assert!((r * r.transpose() - Matrix3::identity()).norm() < 1e-12 && (r.determinant() - 1.0).abs() < 1e-12);
+        assert_eq!(level_from_body(0.0, 0.0), Matrix3::identity());
     }
 
     #[test]

@@ -9,6 +9,15 @@
 //!
 //! Replay (`follower replay`) and flight (`follower fly`) call the same `step`; the time in
 //! the record is the frame's, so a replay is deterministic apart from `stage_us`.
+//!
+//! Attitude de-rotation: when the frame carries the follower's roll and pitch
+//! ([`FrameRef::with_attitude`]; `follower fly` attaches the autopilot's fresh ATTITUDE when
+//! `link.attitude_derotation` is on, and a replay the attitude recorded with the frame), the
+//! camera measurement and its covariance are rotated into the level, yaw-only body frame
+//! ([`crate::localise::level_from_body`]) before the filter, so the track, the setpoint and the
+//! command are in that frame (x forward on the horizon, y right, z down). Yaw is left alone:
+//! the autopilot rotates `MAV_FRAME_BODY_NED` setpoints by yaw only. Without an attitude the
+//! frame is the body frame, as before.
 
 use std::time::Instant;
 
@@ -17,7 +26,7 @@ use nalgebra::Vector3;
 use crate::config::Config;
 use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
-use crate::localise::CameraModel;
+use crate::localise::{level_from_body, CameraModel};
 use crate::measure::{self, Blob, Measurement};
 use crate::segment::{OrtSegmenter, SegmentError, Segmenter};
 use crate::track::{FixOutcome, TrackState, Tracker};
@@ -94,6 +103,9 @@ pub struct StepRecord {
     pub t_s: f64,
     /// Frame index from the source.
     pub frame: u64,
+    /// The follower's [roll, pitch] (rad) from the frame, by which the fix was de-rotated;
+    /// `None` when the frame carried none (or a non-finite one): the fix stays in the body frame.
+    pub attitude_rad: Option<[f64; 2]>,
     /// A fix from this frame was accepted by the filter (or started a track).
     pub detected: bool,
     /// Set when the frame was refused (command zero).
@@ -104,7 +116,7 @@ pub struct StepRecord {
     pub blob: Blob,
     /// Raw fix, camera frame (x right, y down, z forward), m.
     pub leader_cam_m: Option<Vector3<f64>>,
-    /// Raw fix, body frame FRD, m.
+    /// Raw fix, body frame FRD (the level, yaw-only frame when `attitude_rad` is set), m.
     pub leader_meas_body_m: Option<Vector3<f64>>,
     /// Squared Mahalanobis distance of the fix, when it reached the filter's gate.
     pub mahalanobis_sq: Option<f64>,
@@ -225,6 +237,7 @@ impl Pipeline {
         let r = &mut self.record;
         r.t_s = t_s;
         r.frame = frame;
+        r.attitude_rad = None;
         r.detected = false;
         r.refusal = None;
         r.rejection = None;
@@ -265,6 +278,8 @@ impl Pipeline {
         let t0 = Instant::now();
         let t = frame.t_s();
         self.begin(t, frame.index());
+        let attitude = frame.attitude_rad().filter(|a| a.iter().all(|v| v.is_finite()));
+        self.record.attitude_rad = attitude;
 
         self.resizer.resize(&frame, &mut self.input);
         let t1 = Instant::now();
@@ -306,12 +321,17 @@ impl Pipeline {
         let mut body_fix = None;
         if let Some((c, a)) = fix {
             if let Some(f) = self.camera.fix(c, a) {
+                // Into the level, yaw-only frame when the frame carries the follower's attitude
+                // (a 3x3 on the stack: nothing allocated).
+                let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+                let body_m = level.map_or(f.body_m, |r| r * f.body_m);
                 self.record.leader_cam_m = Some(f.cam_m);
-                self.record.leader_meas_body_m = Some(f.body_m);
+                self.record.leader_meas_body_m = Some(body_m);
                 if f.cam_m.z < self.track_cfg.min_range_m || f.cam_m.z > self.track_cfg.max_range_m {
                     self.record.rejection = Some(Rejection::RangeOutOfBounds);
                 } else {
-                    body_fix = Some((f.body_m, self.camera.measurement_cov(&f.cam_m, &self.track_cfg)));
+                    let cov = self.camera.measurement_cov(&f.cam_m, &self.track_cfg);
+                    body_fix = Some((body_m, level.map_or(cov, |r| r * cov * r.transpose())));
                 }
             }
         }
@@ -340,5 +360,94 @@ impl Pipeline {
     /// Forgets the track (for a source restart).
     pub fn reset_track(&mut self) {
         self.tracker.reset();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    /// heatmap = luma / 255: a bright disc in the frame is the leader, exactly.
+    struct Identity(usize, usize);
+    impl Segmenter for Identity {
+        fn input_size(&self) -> (usize, usize) {
+            (self.0, self.1)
+        }
+        fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {
+            heatmap.copy_from_slice(input);
+            Ok(())
+        }
+    }
+
+    fn pipeline() -> Pipeline {
+        let cfg = Config::defaults(Path::new("/"));
+        let (w, h) = (cfg.inference.input_width, cfg.inference.input_height);
+        Pipeline::with_segmenter(&cfg, Box::new(Identity(w, h))).unwrap()
+    }
+
+    /// A dark frame with the leader, at `body` (body frame FRD, m), drawn as a disc of the
+    /// pixels its effective area covers at its depth.
+    fn frame_with_leader(p: &Pipeline, body: &Vector3<f64>) -> Vec<u8> {
+        let cam = p.camera();
+        let (w, h) = (cam.width, cam.height);
+        let c = cam.body_from_camera.transpose() * (body - cam.offset_body_m);
+        let [u, v] = cam.project(&c);
+        let r2 = cam.fx * cam.fy * cam.leader_area_m2 / (c.z * c.z) / std::f64::consts::PI;
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                if (x - u).powi(2) + (y - v).powi(2) <= r2 {
+                    240
+                } else {
+                    60
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_pitched_camera_sees_a_level_leader_lower_and_de_rotation_gives_the_level_position_back() {
+        // The leader 3 m ahead, a little right, level with the follower; the follower pitched
+        // up 0.15 rad and rolled right 0.1 rad (as when braking in a turn).
+        let (roll, pitch) = (0.1, 0.15);
+        let level = Vector3::new(3.0, 0.2, 0.0);
+        let body = level_from_body(roll, pitch).transpose() * level;
+        assert!(body.z > 0.4, "pitched up, the level leader is below the body x axis: {body}");
+
+        let mut p = pipeline();
+        let (w, h) = p.input_size();
+        let luma = frame_with_leader(&p, &body);
+
+        // Without an attitude: lower in the image, and the fix says "below" (z > 0, FRD).
+        let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap()).clone();
+        let [_, cy] = r.blob.centroid_px.unwrap();
+        assert!(cy > h as f64 / 2.0 + 5.0, "centroid row {cy} of {h}");
+        let raw = r.leader_meas_body_m.unwrap();
+        assert!(raw.z > 0.35, "{raw}");
+        assert_eq!(r.attitude_rad, None);
+
+        // With it: the level position (depth from area is good to a few per cent; the bearing,
+        // hence the height, to a fraction of a pixel).
+        let mut p = pipeline();
+        let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap().with_attitude(Some([roll, pitch]))).clone();
+        assert_eq!(r.attitude_rad, Some([roll, pitch]));
+        let m = r.leader_meas_body_m.unwrap();
+        assert!((m - level).norm() < 0.15 && m.z.abs() < 0.03, "de-rotated {m}, level {level}");
+        // Same camera-frame fix either way: only the frame it is expressed in changed.
+        assert_eq!(r.leader_cam_m, Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac).unwrap()));
+        assert!(r.detected, "the level fix reached the filter");
+    }
+
+    #[test]
+    fn a_non_finite_attitude_is_ignored() {
+        let mut p = pipeline();
+        let (w, h) = p.input_size();
+        let luma = frame_with_leader(&p, &Vector3::new(3.0, 0.0, 0.3));
+        let plain = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap()).leader_meas_body_m;
+        let mut p = pipeline();
+        let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap().with_attitude(Some([f64::NAN, 0.1])));
+        assert_eq!(r.attitude_rad, None);
+        assert_eq!(r.leader_meas_body_m, plain);
     }
 }

@@ -2,7 +2,10 @@
 //!
 //! A flight folder (`<recorder.dir>/flight-YYYYMMDD-HHMMSS[-N]/`, UTC) holds:
 //! - `frames.y4m`: the frames, `C mono`, at the source's nominal rate, one Y4M frame per step;
-//!   each frame header carries its source timestamp and index as `FRAME Xt=<s> Xi=<index>`.
+//!   each frame header carries its source timestamp and index as `FRAME Xt=<s> Xi=<index>`,
+//!   and, when the core de-rotated that frame's fix, the follower's roll and pitch as
+//!   `Xr=<rad> Xp=<rad>` (all in Rust's shortest round-trip formatting, so the Y4M source reads
+//!   back the exact values and `follower replay` re-runs the flight exactly).
 //!   By default (`frames = "model_input"`) these are the model-input frames (the core's
 //!   resized input, luma rounded back to 8 bits); `frames = "camera"` records the full
 //!   camera frames instead (larger, and bit-exact for a replay even when the core resizes).
@@ -166,7 +169,7 @@ pub struct RecorderStats {
 }
 
 enum Item {
-    Step { frame: Vec<u8>, width: usize, height: usize, t_s: f64, index: u64, telemetry: Vec<u8> },
+    Step { frame: Vec<u8>, width: usize, height: usize, t_s: f64, index: u64, attitude: Option<[f64; 2]>, telemetry: Vec<u8> },
     Event(Vec<u8>),
     Stop,
 }
@@ -356,7 +359,7 @@ impl Recorder {
             return false;
         }
         let telemetry = self.telemetry_buf.clone();
-        let item = Item::Step { frame, width, height, t_s: record.t_s, index: record.frame, telemetry };
+        let item = Item::Step { frame, width, height, t_s: record.t_s, index: record.frame, attitude: record.attitude_rad, telemetry };
         match self.tx.try_send(item) {
             Ok(()) => true,
             Err(TrySendError::Full(Item::Step { frame, .. })) | Err(TrySendError::Disconnected(Item::Step { frame, .. })) => {
@@ -551,7 +554,7 @@ impl WriterState {
 
     fn write(&mut self, item: Item) {
         match item {
-            Item::Step { frame, width, height, t_s, index, telemetry } => {
+            Item::Step { frame, width, height, t_s, index, attitude, telemetry } => {
                 let header = match self.files.y4m_header {
                     None => {
                         let (n, d) = fps_ratio(self.fps);
@@ -566,7 +569,10 @@ impl WriterState {
                     }
                     Some(_) => None,
                 };
-                let fh = format!("FRAME Xt={t_s} Xi={index}\n");
+                let fh = match attitude {
+                    Some([roll, pitch]) => format!("FRAME Xt={t_s} Xi={index} Xr={roll} Xp={pitch}\n"),
+                    None => format!("FRAME Xt={t_s} Xi={index}\n"),
+                };
                 let n = header.as_ref().map_or(0, String::len) + fh.len() + frame.len() + telemetry.len();
                 if frame.len() == width * height && self.charge(n) {
                     if let Some(h) = header {
@@ -775,7 +781,8 @@ mod tests {
         };
         let h = std::thread::spawn(move || w.run());
         for k in 0..5 {
-            tx.send(Item::Step { frame: vec![0; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, telemetry: b"{}\n".to_vec() }).unwrap();
+            tx.send(Item::Step { frame: vec![0; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, attitude: None, telemetry: b"{}\n".to_vec() })
+                .unwrap();
             std::thread::sleep(Duration::from_millis(20));
         }
         tx.send(Item::Stop).unwrap();

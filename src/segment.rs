@@ -150,7 +150,24 @@ fn venv_library(root: &Path) -> Option<PathBuf> {
     found.pop()
 }
 
-/// The system's `libonnxruntime.so.1` in the usual library folders.
+/// The newest `libonnxruntime.so.1.*` in `dir` by version (Debian's `libonnxruntime1.21` ships
+/// only `libonnxruntime.so.1.21` and `.so.1.21.0`: no `libonnxruntime.so.1`).
+fn versioned_library(dir: &Path) -> Option<PathBuf> {
+    let mut found: Vec<(Vec<u32>, PathBuf)> = std::fs::read_dir(dir)
+        .ok()?
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let v: Vec<u32> = name.strip_prefix("libonnxruntime.so.1.")?.split('.').map(|p| p.parse().ok()).collect::<Option<_>>()?;
+            e.path().is_file().then(|| (v, e.path()))
+        })
+        .collect();
+    found.sort();
+    found.pop().map(|(_, p)| p)
+}
+
+/// The system's `libonnxruntime.so.1`, else its newest `libonnxruntime.so.1.*`, in the usual
+/// library folders.
 fn system_library() -> Option<PathBuf> {
     let dirs = [
         "/usr/local/lib",
@@ -164,7 +181,7 @@ fn system_library() -> Option<PathBuf> {
     ];
     let mut extra: Vec<PathBuf> = std::env::var_os("LD_LIBRARY_PATH").map(|v| std::env::split_paths(&v).collect()).unwrap_or_default();
     extra.extend(dirs.iter().map(PathBuf::from));
-    extra.into_iter().map(|d| d.join("libonnxruntime.so.1")).find(|p| p.is_file())
+    extra.into_iter().find_map(|d| Some(d.join("libonnxruntime.so.1")).filter(|p| p.is_file()).or_else(|| versioned_library(&d)))
 }
 
 struct Runtime {
@@ -364,6 +381,17 @@ mod tests {
         assert_eq!(find_onnxruntime_with(None, Some(env.clone()), &roots).unwrap(), (env.clone(), LibrarySource::Env));
         assert_eq!(find_onnxruntime_with(None, None, &roots).unwrap(), (newer, LibrarySource::Venv));
         assert_eq!(find_onnxruntime_with(None, Some(PathBuf::new()), &roots).unwrap().1, LibrarySource::Venv);
+    }
+
+    #[test]
+    fn debian_versioned_names_are_found_newest_first() {
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(versioned_library(d.path()), None);
+        for n in ["libonnxruntime.so.1.9.0", "libonnxruntime.so.1.21", "libonnxruntime.so.1.21.0", "libonnxruntime.so.1.21.0.dbg-x", "libonnxruntime_providers_shared.so"] {
+            touch(&d.path().join(n));
+        }
+        assert_eq!(versioned_library(d.path()), Some(d.path().join("libonnxruntime.so.1.21.0")));
+        assert_eq!(versioned_library(&d.path().join("missing")), None);
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! No heap allocation per frame in steady state: a counting global allocator watches
 //! `Pipeline::step` on the real ONNX Runtime path (Table I network), for frames at the model
-//! size and at another size (the area resize), after a few warm-up frames.
+//! size and at another size (the area resize), after a few warm-up frames, and with and
+//! without an attitude to de-rotate by.
 //!
 //! It counts Rust allocations on the calling thread (ONNX Runtime's own C++ allocator is not
 //! the global allocator, and with one intra-op thread it plans its memory once on the first run).
@@ -116,7 +117,9 @@ fn every_branch_of_the_chain_allocates_nothing() {
     let mut seen = Vec::with_capacity(frames.len());
     let (_, n) = count(|| {
         for (k, f) in frames.iter().enumerate().skip(1) {
-            let r = pipe.step(FrameRef::new(f, 96, 72, k as f64 / 24.0, k as u64).unwrap());
+            // Every other frame carries an attitude: the de-rotation branch is counted too.
+            let attitude = (k % 2 == 0).then_some([0.05, 0.12]);
+            let r = pipe.step(FrameRef::new(f, 96, 72, k as f64 / 24.0, k as u64).unwrap().with_attitude(attitude));
             seen.push(r.track);
             commands += r.commanding() as usize;
         }

@@ -232,6 +232,25 @@ fn serial_link_over_a_socat_pty_pair() {
     peer("robust_serial", "robustness.py", &run, &["--transport", "serial"], Duration::from_secs(90));
 }
 
+#[test]
+fn serial_port_unplugged_and_replugged_on_the_same_path_resumes_heartbeat_and_setpoints() {
+    if Command::new("socat").arg("-V").stdout(Stdio::null()).stderr(Stdio::null()).status().is_err() {
+        common::skip("serial_unplug", "socat is not installed (apt install socat)");
+        return;
+    }
+    let run = setup("");
+    let Some(_) = peer("serial_unplug", "serial_unplug.py", &run, &[], Duration::from_secs(90)) else { return };
+    // The flight recorder has both events, in order.
+    let events = std::fs::read_to_string(flight_folder(&run).join("events.jsonl")).unwrap();
+    let kinds: Vec<String> = events
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["event"].as_str().unwrap().to_string())
+        .collect();
+    let lost = kinds.iter().position(|k| k == "port_lost").unwrap_or_else(|| panic!("no port_lost event in {kinds:?}"));
+    let back = kinds.iter().position(|k| k == "port_back").unwrap_or_else(|| panic!("no port_back event in {kinds:?}"));
+    assert!(lost < back, "{kinds:?}");
+}
+
 /// Prints the binary's log (and keeps its folder) if the test fails after the peer passed.
 struct KeepOnPanic(PathBuf, String);
 impl Drop for KeepOnPanic {

@@ -160,11 +160,56 @@ class Rendered:
 NEAR_Z = 0.05
 
 
+def inset_convex(hull: np.ndarray, d: float) -> np.ndarray | None:
+    """Move every edge of a convex polygon [K, 2] inward by ``d`` pixels; None if it vanishes.
+
+    cv2.fillConvexPoly also fills the pixels its edges pass through, so a filled polygon is
+    about one pixel wider and taller than the centre-inside rule gives (a 10 x 10 px square
+    fills 11 x 11); insetting by half a pixel first removes that bias (added for the simulator,
+    which needs the airframe at its physical size: see ``render(..., edge_inset_px=)``).
+    The inset polygon is the intersection of the shifted edge half-planes: edges that shrink
+    to nothing are dropped until every remaining edge keeps its direction.
+    """
+    p = hull.reshape(-1, 2).astype(np.float64)
+    if len(p) < 3:
+        return None
+    area2 = float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+    if area2 == 0:
+        return None
+    if area2 < 0:
+        p = p[::-1]
+    e = np.roll(p, -1, axis=0) - p  # edge i: p[i] -> p[i+1], counter-clockwise
+    ln = np.linalg.norm(e, axis=1)
+    keep = ln > 1e-9
+    p, e, ln = p[keep], e[keep], ln[keep]
+    u = e / ln[:, None]  # edge directions
+    n = np.stack([-u[:, 1], u[:, 0]], axis=1)  # inward normals
+    c = np.sum(n * p, axis=1) + d  # shifted lines: n . x = c
+    while len(n) >= 3:
+        # Vertex i: where line i-1 meets line i.
+        n0, c0 = np.roll(n, 1, axis=0), np.roll(c, 1)
+        det = n0[:, 0] * n[:, 1] - n0[:, 1] * n[:, 0]
+        if np.any(np.abs(det) < 1e-12):
+            return None
+        q = np.stack([(c0 * n[:, 1] - c * n0[:, 1]) / det, (n0[:, 0] * c - n[:, 0] * c0) / det], axis=1)
+        # Edge i runs from vertex i to vertex i+1; it vanished if that runs backwards.
+        along = np.sum((np.roll(q, -1, axis=0) - q) * u, axis=1)
+        bad = along <= 1e-9
+        if not bad.any():
+            return q.astype(np.float32)
+        k = int(np.argmin(along))
+        n, c, u = np.delete(n, k, axis=0), np.delete(c, k), np.delete(u, k, axis=0)
+    return None
+
+
 def render(pose: Pose, cam: Camera, af: Airframe | None = None, supersample: int = 4,
-           parts: list[Part] | None = None) -> Rendered:
+           parts: list[Part] | None = None, edge_inset_px: float = 0.0) -> Rendered:
     """Render the airframe at ``pose`` into an image of ``cam``'s size.
 
     Parts that reach behind the near plane are skipped (the leader is never that close).
+    ``edge_inset_px`` (default 0: unchanged) insets each part's outline by that many
+    supersampled pixels before filling; 0.5 cancels cv2's inclusive edges (see
+    :func:`inset_convex`), so the coverage matches the physical silhouette.
     """
     af = af or Airframe()
     parts = parts if parts is not None else build_parts(af)
@@ -184,6 +229,10 @@ def render(pose: Pose, cam: Camera, af: Airframe | None = None, supersample: int
             continue
         uv = hi.project(pc)
         hull = cv2.convexHull(uv.astype(np.float32))
+        if edge_inset_px > 0:
+            hull = inset_convex(hull, edge_inset_px)
+            if hull is None:
+                continue
         x0, y0 = np.floor(hull.reshape(-1, 2).min(0)).astype(int)
         x1, y1 = np.ceil(hull.reshape(-1, 2).max(0)).astype(int) + 1
         x0, y0 = max(x0, 0), max(y0, 0)

@@ -19,8 +19,10 @@ Module map (each module's docstring says more):
                  cut-outs or the procedural renderer), sensor noise;
 - ``y4m``        a minimal Y4M (mono) writer;
 - ``binary``     finding, configuring and launching ``follower fly``;
-- ``oracle``     an in-process stand-in controller that uses ground truth (for testing the
-                 simulator itself without the binary; never used for reported figures);
+- ``oracle``     an in-process stand-in controller that uses ground truth: the "floor" of the
+                 benchmark (airframe and control law alone) and the simulator's own tests;
+- ``ideal``      exact segmentation for the real binary (flat background, dark leader, a
+                 threshold "model"): what range from area, the filter and the control cost;
 - ``runner``     the lockstep loop that wires all of it together;
 - ``metrics``    per-scenario figures (track error, localisation error, detection rate, false
                  locks, chatter, reacquisition time);

@@ -1,11 +1,13 @@
 """``scripts/bench_sim``: every scenario with the Siamese model and the w_s = 0 baseline.
 
     scripts/bench_sim [--out DIR] [--scenarios PATH ...] [--models NAME_OR_PATH ...]
-                      [--no-floor] [--quick] [--no-plots]
+                      [--no-ideal] [--no-floor] [--quick] [--no-plots]
 
 For each scenario (default: every ``scripts/scenarios/*.toml``) it runs the real binary with
-each model (default ``siamese`` and ``baseline``), and also the ground-truth stand-in controller
-("floor": what the airframe dynamics and the control law alone cost, with perfect perception),
+each model (default ``siamese`` and ``baseline``), the real binary with exact segmentation
+("ideal", see ``followersim.ideal``: what range from area, the filter and the control law cost),
+and the ground-truth stand-in controller ("floor": what the airframe dynamics and the control
+law alone cost, with perfect perception),
 then prints the table side by side and writes ``DIR/bench.json`` and ``DIR/bench.md`` (the
 table for the README), with each run's results and plots under ``DIR/<scenario>/<model>/``.
 ``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting);
@@ -30,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from . import binary as binmod
+from . import ideal
 from . import scenario as scmod
 from .__main__ import write_outputs
 from .metrics import GOAL, PAPER
@@ -67,8 +70,9 @@ def scenario_files(paths: list[str]) -> list[Path]:
     return out
 
 
-def table(rows: list[dict[str, Any]], models: list[str], floor: bool) -> str:
-    """Markdown table: one line per scenario, each figure as model1 / model2 (/ floor)."""
+def table(rows: list[dict[str, Any]], models: list[str], floor: bool, ideal: bool = False) -> str:
+    """Markdown table: one line per scenario, each figure as model1 / model2 (/ ideal / floor)."""
+    models = models + (["ideal"] if ideal else [])
     labels = models + (["floor"] if floor else [])
 
     def col_labels(key: str) -> list[str]:
@@ -104,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="*", default=[], help="scenario files or folders (default: all)")
     ap.add_argument("--models", nargs="*", default=["siamese", "baseline"])
     ap.add_argument("--no-floor", action="store_true", help="skip the ground-truth controller runs")
+    ap.add_argument("--no-ideal", action="store_true", help="skip the ideal-perception runs")
     ap.add_argument("--quick", action="store_true", help="cap each scenario at 20 s (smoke run)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
@@ -120,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         models.append((m if m in binmod.MODELS else p.stem, p))
     files = scenario_files(a.scenarios)
+    ideal_model = ideal.write_threshold_model(out / "ideal_threshold.onnx")
     rows: list[dict[str, Any]] = []
     t0 = time.monotonic()
     for f in files:
@@ -130,13 +136,15 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if a.quick and sc.duration_s > 20:
             sc = dataclasses.replace(sc, duration_s=20.0)
-        runs = [(label, "binary", path) for label, path in models]
+        runs = [(label, "binary", path, sc) for label, path in models]
+        if not a.no_ideal:
+            runs.append(("ideal", "binary", ideal_model, ideal.ideal_scenario(sc)))
         if not a.no_floor:
-            runs.append(("floor", "oracle", None))
-        for label, ctl, path in runs:
+            runs.append(("floor", "oracle", None, sc))
+        for label, ctl, path, run_sc in runs:
             d = out / sc.name / label
             try:
-                res = run(sc, d, model=path, controller=ctl, progress=sys.stderr.isatty())
+                res = run(run_sc, d, model=path, controller=ctl, progress=sys.stderr.isatty())
                 doc = write_outputs(res, d, plots=not a.no_plots)
             except SimError as e:
                 print(f"bench_sim: {sc.name} / {label}: {e}", file=sys.stderr)
@@ -154,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"false-lock {_fmt(row['false_lock_frac'], 100, '{:4.1f}')}%  "
                   f"max cmd {row['max_cmd_mps']:.3f}  ({row['wall_s']:.0f} s)", flush=True)
     labels = [m for m, _ in models]
-    md = table(rows, labels, not a.no_floor)
+    md = table(rows, labels, not a.no_floor, not a.no_ideal)
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=binmod.REPO, capture_output=True,
                                 text=True, timeout=10).stdout.strip()
@@ -165,8 +173,11 @@ def main(argv: list[str] | None = None) -> int:
             "paper": PAPER, "goal": GOAL}
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    note = (f"Each cell: {' / '.join(labels + ([] if a.no_floor else ['floor']))}; floor = ground-truth "
-            "controller (perfect perception: what the airframe and the control law alone cost). "
+    shown = labels + ([] if a.no_ideal else ["ideal"]) + ([] if a.no_floor else ["floor"])
+    note = (f"Each cell: {' / '.join(shown)}. ideal = the real binary with exact segmentation (flat "
+            "background, uniformly dark leader, a threshold 'model': what range from area, the filter "
+            "and the control law cost); floor = ground-truth controller (what the airframe and the "
+            "control law alone cost). "
             f"Paper: track {PAPER['track_error_mean_m'] * 100:.0f} cm, localisation "
             f"{PAPER['localization_error_mean_m'] * 100:.0f} cm; goal: {GOAL['track_error_mean_m'] * 100:.0f} cm, "
             f"{GOAL['localization_error_mean_m'] * 100:.0f} cm.")

@@ -73,6 +73,9 @@ class LeaderSpec:
     prop_opacity: float = 0.45
     body_gray: float = 0.18
     arm_gray: float = 0.75
+    motor_gray: float = 0.10
+    prop_gray: float = 0.08
+    gear_gray: float = 0.35
 
 
 @dataclass(frozen=True)
@@ -276,7 +279,8 @@ def _check(s: Scenario) -> None:
     for i, (a, b) in enumerate(ld.hidden):
         need(0 <= a < b, f"leader.hidden[{i}]", "must be [start_s, end_s] with 0 <= start < end",
              [a, b])
-    need(0 <= ld.prop_opacity <= 1, "leader.prop_opacity", "must be in [0, 1]", ld.prop_opacity)
+    for key in ("prop_opacity", "body_gray", "arm_gray", "motor_gray", "prop_gray", "gear_gray"):
+        need(0 <= getattr(ld, key) <= 1, f"leader.{key}", "must be in [0, 1]", getattr(ld, key))
     f = s.follower
     need(f.tau_s > 0, "follower.tau_s", "must be > 0", f.tau_s)
     need(f.max_accel_mps2 > 0, "follower.max_accel_mps2", "must be > 0", f.max_accel_mps2)

@@ -338,26 +338,31 @@ class LeaderImage:
 
 
 class ProceduralLeader:
-    """The project's procedural airframe (followerml.render), drawn supersampled.
+    """The project's procedural airframe (followerml.render), drawn at its physical size.
 
-    ``SUPERSAMPLE`` = 4 at 320 x 240: cv2's polygon fill counts every pixel an edge touches, so a
-    coarse raster inflates thin parts (measured, silhouette area of the level airframe at 3 m:
-    +25 % at 320 x 240 without supersampling, +6 % with 4x, against the converged value). The
-    camera must see the airframe at its physical size, or range from area is biased.
+    cv2's polygon fill also fills every pixel an edge passes through, which inflates thin parts
+    on a coarse raster (measured, silhouette area of the level airframe at 3 m, against the
+    converged value: +25 % at 320 x 240, +6 % even at 4x supersampling). The camera must see
+    the airframe at its physical size, or range from area is biased, so the leader is drawn
+    with ``edge_inset_px = 0.5`` (render's correction; within 0.5 % of the converged area at 2x
+    supersampling).
     """
 
-    SUPERSAMPLE = 4
+    SUPERSAMPLE = 2
+    EDGE_INSET_PX = 0.5
 
     def __init__(self, sc: Scenario, cam: Camera) -> None:
         ld = sc.leader
         self.af = fml_render.Airframe(prop_opacity=ld.prop_opacity, body_gray=ld.body_gray,
-                                      arm_gray=ld.arm_gray)
+                                      arm_gray=ld.arm_gray, motor_gray=ld.motor_gray,
+                                      prop_gray=ld.prop_gray, gear_gray=ld.gear_gray)
         self.parts = fml_render.build_parts(self.af)
         self.cam = cam
 
     def draw(self, p_cam: np.ndarray, euler: tuple[float, float, float], k: int) -> LeaderImage | None:
         r = fml_render.render(fml_render.Pose(tuple(float(x) for x in p_cam), *euler), self.cam, self.af,
-                              supersample=self.SUPERSAMPLE, parts=self.parts)
+                              supersample=self.SUPERSAMPLE, parts=self.parts,
+                              edge_inset_px=self.EDGE_INSET_PX)
         return LeaderImage(r.gray, r.alpha, r.mask)
 
 

@@ -515,3 +515,49 @@ def test_bundled_sample_flight_fixture() -> None:
             assert 1.0 <= x["leader_cam_m"][2] <= 4.0
     vis = [x["visible"] for x in lines]
     assert any(vis) and not all(vis)
+
+
+def test_simulated_airframe_has_its_physical_area() -> None:
+    """The camera must show the leader at its physical size, or range from area is biased:
+    the simulator's silhouette (2x supersampled, half-pixel inset) matches a 16x finer render
+    to within 2 %, where cv2's plain fill at 320 x 240 is about 25 % too large."""
+    import cv2
+
+    from followerml import render as fml_render
+    from followerml.camera import Camera
+    from followersim.scene import ProceduralLeader
+
+    sc = _flat_scene()
+    work = Camera(320, 240)
+    z = 2.5
+    pl = ProceduralLeader(sc, work)
+    li = pl.draw(np.array([0.0, 0.0, z]), (0.0, 0.0, 0.1), 0)
+    cam = Camera()
+    small = cv2.resize(li.mask, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    sim_m2 = float(small.sum()) * (z / cam.fx) * (z / cam.fy)
+    fine = Camera(1280, 960)
+    ref = fml_render.render(fml_render.Pose((0.0, 0.0, z), yaw=0.1), fine, pl.af, supersample=4, edge_inset_px=0.5)
+    ref_m2 = float(ref.mask.sum()) * (z / fine.fx) * (z / fine.fy)
+    assert sim_m2 == pytest.approx(ref_m2, rel=0.02)
+    plain = fml_render.render(fml_render.Pose((0.0, 0.0, z), yaw=0.1), work, pl.af, supersample=1)
+    plain_m2 = float(plain.mask.sum()) * (z / work.fx) * (z / work.fy)
+    assert plain_m2 > 1.1 * ref_m2, "cv2's inclusive fill no longer inflates: revisit EDGE_INSET_PX"
+
+
+def test_inset_convex_removes_cv2_fill_bias() -> None:
+    import cv2
+
+    from followerml.render import inset_convex
+
+    sq = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 20.0], [10.0, 20.0]], np.float32)
+    q = inset_convex(sq, 0.5)
+    assert np.allclose(sorted(map(tuple, q)), [(10.5, 10.5), (10.5, 19.5), (19.5, 10.5), (19.5, 19.5)])
+    img = np.zeros((40, 40), np.uint8)
+    cv2.fillConvexPoly(img, np.round((q - 0.5) * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+    assert img.sum() == 100  # the square's exact area
+    assert inset_convex(np.array([[0, 0], [10, 0], [10, 0.6], [0, 0.6]], np.float32), 0.5) is None
+    # A 24-gon (short edges collapse first) keeps its shape, shrunk.
+    a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    poly = np.stack([30 + 8 * np.cos(a), 30 + 0.8 * np.sin(a)], 1).astype(np.float32)
+    q = inset_convex(poly, 0.3)
+    assert q is not None and q[:, 0].max() < 38 and q[:, 1].max() < 30.8

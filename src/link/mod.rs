@@ -19,6 +19,14 @@
 //!   the pilot leaves the mode); the ATTITUDE request when de-rotation is on.
 //! - The last check on every velocity ([`messages::check_velocity`]): finite and no faster than
 //!   the configured maximum, or zero goes out instead, with the reason logged and sent.
+//! - A serial port that vanishes (unplugged, ENXIO/EIO/ENODEV, its path gone) is reopened by
+//!   the reader thread with back-off ([`transport::SerialTransport`]). While it is gone nothing
+//!   can be sent: the sender's setpoints, HEARTBEATs and STATUSTEXTs wait (the texts stay
+//!   queued), the autopilot counts as lost, and the `--engage` stream timer restarts. The loss
+//!   and the return are logged, recorded as events and sent as STATUSTEXT; on reopen the
+//!   HEARTBEAT and the setpoint stream resume at once, zero until a new HEARTBEAT from the
+//!   autopilot says again whether it is armed and in the control mode (one from before the
+//!   loss does not count: the pilot may have changed the mode meanwhile).
 //! - Signing (MAVLink 2): with a key file, everything sent is signed and unsigned or badly
 //!   signed input is dropped.
 //! - Events (found, lost, mode changes, failsafe reasons, commands, STATUSTEXTs) go to an
@@ -260,7 +268,9 @@ pub struct Proposal {
     pub track: TrackInput,
 }
 
-/// The follower's attitude from ATTITUDE (rad).
+/// The follower's attitude from ATTITUDE (rad). With `attitude_derotation` on, `follower fly`
+/// hands the fresh roll and pitch to the flight core with each frame, which de-rotates the
+/// camera measurement itself (`crate::localise::level_from_body`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Attitude {
     /// Roll (rad).
@@ -269,25 +279,6 @@ pub struct Attitude {
     pub pitch: f64,
     /// Yaw (rad).
     pub yaw: f64,
-}
-
-/// Rotation helper for the optional attitude de-rotation: turns a vector measured
-/// in the follower's body frame (FRD) into the level frame that shares the body's heading
-/// (x forward on the horizon, y right, z down), given the follower's roll and pitch (rad, the
-/// autopilot's ATTITUDE convention: roll about x, pitch about y, Z-Y-X Euler angles).
-///
-/// With R = Ry(pitch) * Rx(roll) the body-to-level rotation, p_level = R p_body.
-pub fn derotate_roll_pitch(p_body: [f64; 3], roll: f64, pitch: f64) -> [f64; 3] {
-    let (sr, cr) = roll.sin_cos();
-    let (sp, cp) = pitch.sin_cos();
-    let [x, y, z] = p_body;
-    // Rx(roll) first.
-    let y1 = cr * y - sr * z;
-    let z1 = sr * y + cr * z;
-    // Then Ry(pitch).
-    let x2 = cp * x + sp * z1;
-    let z2 = -sp * x + cp * z1;
-    [x2, y1, z2]
 }
 
 /// The autopilot as the link sees it.
@@ -352,6 +343,8 @@ pub struct LinkStats {
     pub send_errors: u64,
     /// Receive errors returned by the connection.
     pub recv_errors: u64,
+    /// Times the serial port was lost (and then reopened with back-off).
+    pub port_losses: u64,
 }
 
 #[derive(Default)]
@@ -365,6 +358,7 @@ struct Counters {
     received: AtomicU64,
     send_errors: AtomicU64,
     recv_errors: AtomicU64,
+    port_losses: AtomicU64,
 }
 
 impl Counters {
@@ -380,6 +374,7 @@ impl Counters {
             received: l(&self.received),
             send_errors: l(&self.send_errors),
             recv_errors: l(&self.recv_errors),
+            port_losses: l(&self.port_losses),
         }
     }
 }
@@ -400,6 +395,20 @@ struct ApState {
     heartbeats: u64,
     attitude: Option<(Attitude, Instant)>,
     last_ack: Option<(u32, u32, u64)>,
+    /// The serial port was lost and no HEARTBEAT has arrived since: the autopilot counts as
+    /// lost whatever the age of the one before.
+    port_lost: bool,
+}
+
+impl ApState {
+    /// The HEARTBEAT age the failsafe and the found / lost logic use (see `port_lost`).
+    fn usable_heartbeat_age_s(&self, v: &AutopilotView) -> Option<f64> {
+        if self.port_lost {
+            v.heartbeat_age_s.map(|_| f64::INFINITY)
+        } else {
+            v.heartbeat_age_s
+        }
+    }
 }
 
 /// Why a setpoint is what it is.
@@ -460,6 +469,9 @@ struct Shared {
     stop: AtomicBool,
     /// Set by the sender once its last zero setpoints have gone out.
     stopped: AtomicBool,
+    /// Set by the reader when the serial port is back: the sender sends its HEARTBEAT and a
+    /// setpoint at once instead of waiting for their periods.
+    resume: AtomicBool,
     counters: Counters,
     t0: Instant,
     params: LinkParams,
@@ -535,6 +547,7 @@ impl Link {
                 heartbeats: 0,
                 attitude: None,
                 last_ack: None,
+                port_lost: false,
             }),
             control: Mutex::new(Control {
                 failsafe: Failsafe::new(opts.failsafe),
@@ -551,6 +564,7 @@ impl Link {
             texts: Mutex::new(VecDeque::new()),
             stop: AtomicBool::new(false),
             stopped: AtomicBool::new(false),
+            resume: AtomicBool::new(false),
             counters: Counters::default(),
             t0: Instant::now(),
             params: params.clone(),
@@ -610,7 +624,8 @@ impl Link {
         view(&self.shared, Instant::now())
     }
 
-    /// The newest ATTITUDE if it is fresh enough to use.
+    /// The newest ATTITUDE if it is fresh enough to use (no older than
+    /// `link.attitude_max_age_s`); `None` otherwise.
     pub fn attitude(&self) -> Option<Attitude> {
         let v = self.autopilot();
         v.attitude.and_then(|(a, age)| (age <= self.shared.params.attitude_max_age_s).then_some(a))
@@ -673,6 +688,8 @@ impl Shared {
     fn send(&self, ap: &ApState, msg: &MavMessage) -> bool {
         match self.tr.send(&self.header(ap), msg) {
             Ok(()) => true,
+            // Reported once by the reader (`port_lost`), not once per message.
+            Err(transport::SendError::PortDown) => false,
             Err(e) => {
                 let n = self.counters.send_errors.fetch_add(1, Ordering::Relaxed);
                 if n < 3 || n % 100 == 0 {
@@ -736,7 +753,9 @@ fn reader_loop(shared: &Shared) {
             bump(&shared.counters.received);
             handle_message(shared, header, &msg);
         }) {
-            Ok(()) => {}
+            Ok(None) => {}
+            Ok(Some(transport::PortChange::Lost(why))) => port_lost(shared, why),
+            Ok(Some(transport::PortChange::Back)) => port_back(shared),
             Err(e) => {
                 bump(&shared.counters.recv_errors);
                 if last_error_log.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
@@ -747,6 +766,39 @@ fn reader_loop(shared: &Shared) {
             }
         }
     }
+}
+
+/// The serial port went away: the autopilot counts as lost until a HEARTBEAT arrives through
+/// the reopened port; the texts wait in the queue until then.
+fn port_lost(shared: &Shared, why: String) {
+    bump(&shared.counters.port_losses);
+    lock(&shared.ap).port_lost = true;
+    let frame = {
+        let mut c = lock(&shared.control);
+        // A gap in the stream: PX4 wants a fresh second of it before OFFBOARD.
+        c.stream_since = None;
+        c.proposal.map(|(p, _)| p.frame)
+    };
+    let text = format!("MAVLink port lost: {why}; reopening");
+    tracing::error!("{text}");
+    shared.event(frame, "port_lost", text);
+    queue_text(shared, MavSeverity::MAV_SEVERITY_CRITICAL, "MAVLink port lost: zero until back".into());
+}
+
+/// The serial port is open again: HEARTBEAT and setpoints resume at once (zero until the
+/// autopilot's next HEARTBEAT).
+fn port_back(shared: &Shared) {
+    let frame = {
+        let mut c = lock(&shared.control);
+        // Due now: the keepalive sends at its next turn.
+        c.last_setpoint = None;
+        c.proposal.map(|(p, _)| p.frame)
+    };
+    tracing::info!(port = %shared.params.address, "MAVLink port back");
+    shared.event(frame, "port_back", "MAVLink port back".into());
+    queue_text(shared, MavSeverity::MAV_SEVERITY_NOTICE, "MAVLink port back".into());
+    shared.resume.store(true, Ordering::SeqCst);
+    shared.wake.notify_all();
 }
 
 fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
@@ -769,6 +821,7 @@ fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
             ap.custom_mode = hb.custom_mode;
             ap.last_heartbeat = Some(Instant::now());
             ap.heartbeats += 1;
+            ap.port_lost = false;
         }
         MavMessage::ATTITUDE(a) if ap.system_id == Some(sysid) && header.component_id == ap.component_id => {
             let att = Attitude { roll: a.roll as f64, pitch: a.pitch as f64, yaw: a.yaw as f64 };
@@ -838,7 +891,7 @@ fn decide_and_send(sh: &Shared, c: &mut Control, now: Instant, new_frame: bool) 
             now_s: now.saturating_duration_since(sh.t0).as_secs_f64(),
             frame_age_s: frame_age,
             track,
-            heartbeat_age_s: v.heartbeat_age_s,
+            heartbeat_age_s: ap.usable_heartbeat_age_s(&v),
             armed: v.armed,
             mode: v.mode,
         });
@@ -878,12 +931,13 @@ fn decide_and_send(sh: &Shared, c: &mut Control, now: Instant, new_frame: bool) 
         queue_text(sh, reason.severity(), reason.text().to_string());
         c.last_reason = Some(reason);
     }
-    let alive = v.heartbeat_age_s.is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
+    let alive = ap.usable_heartbeat_age_s(&v).is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
     match out {
         Some(vel) => {
             let target = ap.system_id.unwrap_or(params.system_id);
             let msg = messages::velocity_setpoint(stamp_ms(sh, c, now, new_frame), target, ap.component_id, vel, yaw);
-            if sh.send(&ap, &msg) {
+            let sent = sh.send(&ap, &msg);
+            if sent {
                 bump(&sh.counters.setpoints);
                 if vel != [0.0; 3] {
                     bump(&sh.counters.setpoints_nonzero);
@@ -892,7 +946,8 @@ fn decide_and_send(sh: &Shared, c: &mut Control, now: Instant, new_frame: bool) 
                     bump(&sh.counters.keepalives);
                 }
             }
-            if alive {
+            // A setpoint that did not go out is a gap in the stream.
+            if alive && sent {
                 c.stream_since.get_or_insert(now);
             } else {
                 c.stream_since = None;
@@ -919,6 +974,10 @@ struct SenderState {
 }
 
 fn send_texts(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64>) {
+    if sh.tr.is_down() {
+        // Nothing can go out: the texts wait in the queue for the port to come back.
+        return;
+    }
     let now = Instant::now();
     let rate = sh.params.statustext_max_per_s;
     st.tokens = (st.tokens + now.duration_since(st.last_refill).as_secs_f64() * rate).min(rate.max(1.0));
@@ -957,8 +1016,12 @@ fn sender_thread(sh: Arc<Shared>) {
         let now = Instant::now();
         let ap = *lock(&sh.ap);
         let v = view_of(&ap, now);
-        let alive = v.heartbeat_age_s.is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
+        let alive = ap.usable_heartbeat_age_s(&v).is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
 
+        if sh.resume.swap(false, Ordering::SeqCst) {
+            // The serial port is back: HEARTBEAT now (the setpoint is due already).
+            next_heartbeat = now;
+        }
         if now >= next_heartbeat {
             if sh.send(&ap, &messages::heartbeat()) {
                 bump(&sh.counters.heartbeats_sent);
@@ -981,7 +1044,11 @@ fn sender_thread(sh: Arc<Shared>) {
                 queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, text);
                 st.attitude_last_request = None;
             } else {
-                let text = format!("autopilot lost: no heartbeat for {:.1} s", v.heartbeat_age_s.unwrap_or(0.0));
+                let text = if ap.port_lost {
+                    "autopilot lost: MAVLink port gone".to_string()
+                } else {
+                    format!("autopilot lost: no heartbeat for {:.1} s", v.heartbeat_age_s.unwrap_or(0.0))
+                };
                 tracing::warn!("{text}");
                 sh.event(frame, "autopilot_lost", text);
                 st.last_mode = None;
@@ -1166,24 +1233,5 @@ mod tests {
         assert!(load_signing_key(&bad).is_err());
         let c = LinkConfig { signing_key_file: "hex.key".into(), ..Default::default() };
         assert_eq!(c.validate(dir.path()).unwrap().signing.unwrap().key, [10u8; 32]);
-    }
-
-    #[test]
-    fn derotation_undoes_roll_and_pitch() {
-        // A point straight ahead on the horizon, seen from a body pitched up by 0.2 rad,
-        // appears below the body x axis (z > 0 in FRD); de-rotation puts it back.
-        let pitch: f64 = 0.2;
-        let p_body = [pitch.cos() * 3.0, 0.0, pitch.sin() * 3.0];
-        let p = derotate_roll_pitch(p_body, 0.0, pitch);
-        assert!((p[0] - 3.0).abs() < 1e-12 && p[1].abs() < 1e-12 && p[2].abs() < 1e-12, "{p:?}");
-        // Roll right by 0.3 rad: a point to the right on the horizon appears below body y.
-        let roll: f64 = 0.3;
-        let p_body = [0.0, roll.cos() * 2.0, -roll.sin() * 2.0];
-        let p = derotate_roll_pitch(p_body, roll, 0.0);
-        assert!(p[0].abs() < 1e-12 && (p[1] - 2.0).abs() < 1e-12 && p[2].abs() < 1e-12, "{p:?}");
-        // Norm preserved.
-        let q = derotate_roll_pitch([1.0, 2.0, 3.0], 0.4, -0.7);
-        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
-        assert!((n - 14f64.sqrt()).abs() < 1e-12);
     }
 }

@@ -1,8 +1,18 @@
 //! The byte transports under the link.
 //!
-//! - Serial and TCP: the `mavlink` crate's connection (a byte stream; its frame decoder
-//!   resynchronises after garbage). Serial ports get a 100 ms read timeout instead of the
-//!   crate's 1 ms, which would make the reader thread spin.
+//! - TCP: the `mavlink` crate's connection (a byte stream; its frame decoder resynchronises
+//!   after garbage).
+//! - Serial: here ([`SerialTransport`]), on the `serialport` crate with the crate's frame
+//!   decoder and encoder, because a serial port can go away and come back: a USB cable pulled
+//!   and plugged again, or the far end of a pseudo-terminal closed and reopened on the same
+//!   path. (The crate's serial connection retries every read error inside `recv`, so a vanished
+//!   port would spin there for ever.) A read that fails (EOF, hang-up, EIO, ENXIO, ENODEV, ...),
+//!   a write that fails other than by a timeout, or the path vanishing or naming another device
+//!   (checked every [`SERIAL_PATH_CHECK`]) closes the port; [`Transport::recv`] then reopens it
+//!   with back-off ([`SERIAL_REOPEN_MIN`] doubling to [`SERIAL_REOPEN_MAX`], returning within
+//!   100 ms each call meanwhile) and reports both changes ([`PortChange`]). While it is gone,
+//!   [`Transport::send`] sends nothing and says so ([`SendError::PortDown`]). Reads time out
+//!   every 100 ms, so the reader thread never spins and notices changes promptly.
 //! - UDP (`udpin:`, `udpout:`, `udpbcast:`): datagram-aware, here. The crate reads UDP as one
 //!   byte stream, so a datagram of garbage that looks like the start of a long frame makes
 //!   the decoder wait for up to 280 bytes of the next datagrams, which at 1 Hz of HEARTBEAT
@@ -16,12 +26,24 @@
 //! address; `udpbcast:ADDR:PORT` is `udpout` with broadcast allowed.
 
 use mavlink::dialects::common::MavMessage;
+use mavlink::error::MessageReadError;
 use mavlink::{MavConnection, MavHeader, MavlinkReader, MavlinkVersion, SigningConfig, SigningData};
-use std::io;
+use std::io::{self, Write};
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
-use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::Mutex;
-use std::time::Duration;
+use std::os::unix::fs::MetadataExt;
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// First delay before reopening a lost serial port; it doubles after each failed try.
+pub const SERIAL_REOPEN_MIN: Duration = Duration::from_millis(250);
+/// Longest delay between reopen tries: short, because a flight link that is back should carry
+/// setpoints again at once (PX4 leaves OFFBOARD after about 1 s without them anyway).
+pub const SERIAL_REOPEN_MAX: Duration = Duration::from_secs(1);
+/// How often the reader checks that the port's path still names the device it opened.
+pub const SERIAL_PATH_CHECK: Duration = Duration::from_millis(500);
+/// The serial read (and write) timeout: the reader returns at least this often.
+const SERIAL_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// The `mavlink` crate's connection type.
 type Conn = mavlink::Connection<MavMessage>;
@@ -46,12 +68,241 @@ pub struct UdpTransport {
     verify: Option<SigningData>,
 }
 
-/// Serial/TCP through the crate, or UDP here.
+/// A serial port that may vanish and come back on the same path (see the module docs).
+pub struct SerialTransport {
+    path: String,
+    baud: u32,
+    /// The reading half, used by the reader thread only; `None` while the port is gone.
+    reader: Mutex<Option<MavlinkReader<serialport::TTYPort>>>,
+    /// The writing half (a clone of the same descriptor); `None` while the port is gone.
+    writer: Mutex<Option<serialport::TTYPort>>,
+    /// Set while the port is gone (read without a lock by `send` and the sender thread).
+    down: AtomicBool,
+    /// Why a write found the port gone, for the reader to report.
+    write_failure: Mutex<Option<String>>,
+    state: Mutex<SerialState>,
+    seq: AtomicU8,
+    sign: Option<SigningData>,
+    verify: Option<SigningData>,
+}
+
+/// The reader's bookkeeping of a serial port.
+struct SerialState {
+    /// The device number the path named when the port was opened.
+    rdev: Option<u64>,
+    last_path_check: Instant,
+    next_try: Instant,
+    backoff: Duration,
+    /// The last reopen error, to log only changes.
+    last_error: Option<String>,
+}
+
+/// A change of a serial port, reported by [`Transport::recv`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PortChange {
+    /// The port went away (why); it is being reopened.
+    Lost(String),
+    /// The port is open again.
+    Back,
+}
+
+/// Why a message was not sent.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SendError {
+    /// The serial port is gone (reported once, by the reader, as [`PortChange::Lost`]).
+    PortDown,
+    /// Any other failure.
+    Failed(String),
+}
+
+impl std::fmt::Display for SendError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SendError::PortDown => f.write_str("the serial port is gone"),
+            SendError::Failed(e) => f.write_str(e),
+        }
+    }
+}
+
+/// TCP through the crate, serial and UDP here.
 pub enum Transport {
     /// The crate's connection.
     Stream(Box<Conn>),
+    /// A serial port that may vanish and come back.
+    Serial(Box<SerialTransport>),
     /// Datagram-aware UDP.
     Udp(Box<UdpTransport>),
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A read or write error that only means "nothing yet" on a port that is still there.
+fn is_idle(e: &io::Error) -> bool {
+    matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted)
+}
+
+/// Signing data for sending (`sign_outgoing`) or for checking input.
+fn signing_data(signing: &Option<Signing>, sign_outgoing: bool) -> Option<SigningData> {
+    signing.as_ref().map(|s| SigningData::from_config(SigningConfig::new(s.key, s.link_id, sign_outgoing, false)))
+}
+
+/// One message as MAVLink 2 bytes, with the transport's own sequence number, signed when
+/// `sign` is set.
+fn encode(header: &MavHeader, msg: &MavMessage, seq: &AtomicU8, sign: Option<&SigningData>) -> Result<Vec<u8>, String> {
+    let header = MavHeader { sequence: seq.fetch_add(1, Ordering::Relaxed), ..*header };
+    let mut buf = Vec::with_capacity(300);
+    mavlink::write_versioned_msg_signed(&mut buf, MavlinkVersion::V2, header, msg, sign).map_err(|e| e.to_string())?;
+    Ok(buf)
+}
+
+fn open_port(path: &str, baud: u32) -> io::Result<(MavlinkReader<serialport::TTYPort>, serialport::TTYPort, Option<u64>)> {
+    use serialport::{DataBits, FlowControl, Parity, StopBits};
+    let read = serialport::new(path, baud)
+        .data_bits(DataBits::Eight)
+        .parity(Parity::None)
+        .stop_bits(StopBits::One)
+        .flow_control(FlowControl::None)
+        .timeout(SERIAL_TIMEOUT)
+        .open_native()?;
+    let write = read.try_clone_native()?;
+    let rdev = std::fs::metadata(path).ok().map(|m| m.rdev());
+    Ok((MavlinkReader::new(read), write, rdev))
+}
+
+impl SerialTransport {
+    /// Opens the port now (an error if it cannot: at start-up that is the operator's to fix).
+    pub fn open(path: &str, baud: u32, signing: Option<Signing>) -> io::Result<SerialTransport> {
+        let (reader, writer, rdev) = open_port(path, baud)?;
+        let now = Instant::now();
+        Ok(SerialTransport {
+            path: path.to_string(),
+            baud,
+            reader: Mutex::new(Some(reader)),
+            writer: Mutex::new(Some(writer)),
+            down: AtomicBool::new(false),
+            write_failure: Mutex::new(None),
+            state: Mutex::new(SerialState { rdev, last_path_check: now, next_try: now, backoff: SERIAL_REOPEN_MIN, last_error: None }),
+            seq: AtomicU8::new(0),
+            sign: signing_data(&signing, true),
+            verify: signing_data(&signing, false),
+        })
+    }
+
+    /// Whether the port is gone now.
+    pub fn is_down(&self) -> bool {
+        self.down.load(Ordering::SeqCst)
+    }
+
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        let mut w = lock(&self.writer);
+        let Some(port) = w.as_mut() else { return Err(SendError::PortDown) };
+        let buf = encode(header, msg, &self.seq, self.sign.as_ref()).map_err(SendError::Failed)?;
+        match port.write_all(&buf) {
+            Ok(()) => Ok(()),
+            // A full output buffer (nobody reading): the port is still there.
+            Err(e) if is_idle(&e) => Err(SendError::Failed(e.to_string())),
+            Err(e) => {
+                // The port is gone: close the writing half now (nothing more goes out), and
+                // leave the rest, and the report, to the reader.
+                *w = None;
+                self.down.store(true, Ordering::SeqCst);
+                lock(&self.write_failure).get_or_insert_with(|| format!("write failed: {e}"));
+                Err(SendError::Failed(format!("write failed: {e}")))
+            }
+        }
+    }
+
+    /// Closes both halves and schedules the first reopen.
+    fn lose(&self, reader: &mut Option<MavlinkReader<serialport::TTYPort>>, why: String) -> PortChange {
+        *reader = None;
+        *lock(&self.writer) = None;
+        self.down.store(true, Ordering::SeqCst);
+        lock(&self.write_failure).take();
+        let mut st = lock(&self.state);
+        st.backoff = SERIAL_REOPEN_MIN;
+        st.next_try = Instant::now() + SERIAL_REOPEN_MIN;
+        st.last_error = None;
+        PortChange::Lost(format!("{}: {why}", self.path))
+    }
+
+    /// Why the path no longer names the device that was opened, if it does not.
+    fn path_changed(&self) -> Option<String> {
+        let mut st = lock(&self.state);
+        if st.last_path_check.elapsed() < SERIAL_PATH_CHECK {
+            return None;
+        }
+        st.last_path_check = Instant::now();
+        match std::fs::metadata(&self.path) {
+            Err(e) => Some(format!("the path is gone ({e})")),
+            Ok(m) if st.rdev.is_some_and(|r| r != m.rdev()) => Some("the path now names another device".into()),
+            Ok(_) => None,
+        }
+    }
+
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        let mut rd = lock(&self.reader);
+        if rd.is_none() {
+            let now = Instant::now();
+            let next_try = lock(&self.state).next_try;
+            if now < next_try {
+                drop(rd);
+                std::thread::sleep((next_try - now).min(SERIAL_TIMEOUT));
+                return Ok(None);
+            }
+            return match open_port(&self.path, self.baud) {
+                Ok((reader, writer, rdev)) => {
+                    *rd = Some(reader);
+                    *lock(&self.writer) = Some(writer);
+                    let mut st = lock(&self.state);
+                    st.rdev = rdev;
+                    st.last_path_check = Instant::now();
+                    st.backoff = SERIAL_REOPEN_MIN;
+                    st.last_error = None;
+                    self.down.store(false, Ordering::SeqCst);
+                    Ok(Some(PortChange::Back))
+                }
+                Err(e) => {
+                    let mut st = lock(&self.state);
+                    st.backoff = (st.backoff * 2).min(SERIAL_REOPEN_MAX);
+                    st.next_try = Instant::now() + st.backoff;
+                    let e = e.to_string();
+                    if st.last_error.as_ref() != Some(&e) {
+                        tracing::info!(port = %self.path, error = %e, next_try_s = st.backoff.as_secs_f64(), "serial port not back yet");
+                        st.last_error = Some(e);
+                    }
+                    Ok(None)
+                }
+            };
+        }
+        if let Some(why) = lock(&self.write_failure).take() {
+            return Ok(Some(self.lose(&mut rd, why)));
+        }
+        if let Some(why) = self.path_changed() {
+            return Ok(Some(self.lose(&mut rd, why)));
+        }
+        let reader = rd.as_mut().expect("checked above");
+        let r = match &self.verify {
+            Some(v) => reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, Some(v)),
+            None => reader.read_any_message_signed::<MavMessage>(None),
+        };
+        match r {
+            Ok((h, m)) => {
+                drop(rd);
+                f(h, m);
+                Ok(None)
+            }
+            Err(MessageReadError::Io(e)) if is_idle(&e) => Ok(None),
+            // EOF (a hung-up terminal reads 0 bytes), POLLHUP, EIO, ENXIO, ENODEV...: gone.
+            Err(MessageReadError::Io(e)) => {
+                let why = if e.kind() == io::ErrorKind::UnexpectedEof { "end of file (hang-up)".to_string() } else { format!("read failed: {e}") };
+                Ok(Some(self.lose(&mut rd, why)))
+            }
+            // A frame that passed its checksum but does not decode: skip it.
+            Err(MessageReadError::Parse(_)) => Ok(None),
+        }
+    }
 }
 
 fn resolve(addr: &str) -> io::Result<SocketAddr> {
@@ -78,33 +329,25 @@ impl Transport {
                 if proto == "udpbcast" {
                     sock.set_broadcast(true)?;
                 }
-                let data = |sign_outgoing| {
-                    signing.as_ref().map(|s| SigningData::from_config(SigningConfig::new(s.key, s.link_id, sign_outgoing, false)))
-                };
                 Ok(Transport::Udp(Box::new(UdpTransport {
                     sock,
                     dest: Mutex::new(dest),
                     learn_dest: learn,
                     seq: AtomicU8::new(0),
-                    sign: data(true),
-                    verify: data(false),
+                    sign: signing_data(&signing, true),
+                    verify: signing_data(&signing, false),
                 })))
             }
-            "serial" | "tcpin" | "tcpout" | "file" => {
-                let mut conn = if proto == "serial" {
-                    use mavlink::Connectable;
-                    let (port, baud) = rest.rsplit_once(':').ok_or_else(|| {
-                        io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD")
-                    })?;
-                    let baud: u32 = baud
-                        .parse()
-                        .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
-                    mavlink::SerialConfig::new(port.to_string(), baud)
-                        .timeout(Duration::from_millis(100))
-                        .connect::<MavMessage>()?
-                } else {
-                    mavlink::connect::<MavMessage>(address)?
-                };
+            "serial" => {
+                let (port, baud) = rest
+                    .rsplit_once(':')
+                    .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD"))?;
+                let baud: u32 =
+                    baud.parse().map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
+                Ok(Transport::Serial(Box::new(SerialTransport::open(port, baud, signing)?)))
+            }
+            "tcpin" | "tcpout" | "file" => {
+                let mut conn = mavlink::connect::<MavMessage>(address)?;
                 conn.set_protocol_version(MavlinkVersion::V2);
                 match signing {
                     Some(s) => conn.setup_signing(Some(SigningConfig::new(s.key, s.link_id, true, false))),
@@ -120,38 +363,43 @@ impl Transport {
     }
 
     /// Sends one message (MAVLink 2, signed when signing is on).
-    pub fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), String> {
+    pub fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
         match self {
-            Transport::Stream(c) => c.send(header, msg).map(|_| ()).map_err(|e| e.to_string()),
+            Transport::Stream(c) => c.send(header, msg).map(|_| ()).map_err(|e| SendError::Failed(e.to_string())),
+            Transport::Serial(s) => s.send(header, msg),
             Transport::Udp(u) => {
-                let Some(dest) = *u.dest.lock().unwrap_or_else(|e| e.into_inner()) else {
+                let Some(dest) = *lock(&u.dest) else {
                     // udpin before the first datagram: nobody to talk to yet.
                     return Ok(());
                 };
-                let header = MavHeader { sequence: u.seq.fetch_add(1, Ordering::Relaxed), ..*header };
-                let mut buf = Vec::with_capacity(300);
-                mavlink::write_versioned_msg_signed(&mut buf, MavlinkVersion::V2, header, msg, u.sign.as_ref())
-                    .map_err(|e| e.to_string())?;
-                u.sock.send_to(&buf, dest).map(|_| ()).map_err(|e| e.to_string())
+                let buf = encode(header, msg, &u.seq, u.sign.as_ref()).map_err(SendError::Failed)?;
+                u.sock.send_to(&buf, dest).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
             }
         }
     }
 
-    /// Blocks for the next message(s) and hands each to `f`. Returns an error for a transport
-    /// failure (the caller backs off and calls again).
-    pub fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<(), String> {
+    /// Whether the transport is a serial port that is gone now (nothing can be sent).
+    pub fn is_down(&self) -> bool {
+        matches!(self, Transport::Serial(s) if s.is_down())
+    }
+
+    /// Blocks for the next message(s) (100 ms at most on a serial port) and hands each to `f`.
+    /// Returns a serial port's loss or return when one happens, and an error for another
+    /// transport failure (the caller backs off and calls again).
+    pub fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
         match self {
             Transport::Stream(c) => {
                 let (h, m) = c.recv().map_err(|e| e.to_string())?;
                 f(h, m);
-                Ok(())
+                Ok(None)
             }
+            Transport::Serial(s) => s.recv(f),
             Transport::Udp(u) => {
                 let mut buf = [0u8; 65536];
                 let (n, from) = match u.sock.recv_from(&mut buf) {
                     Ok(x) => x,
                     // ICMP port unreachable from an earlier send: not an error of this read.
-                    Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(()),
+                    Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(None),
                     Err(e) => return Err(e.to_string()),
                 };
                 let mut reader = MavlinkReader::new(&buf[..n]);
@@ -171,9 +419,9 @@ impl Transport {
                     }
                 }
                 if any && u.learn_dest {
-                    *u.dest.lock().unwrap_or_else(|e| e.into_inner()) = Some(from);
+                    *lock(&u.dest) = Some(from);
                 }
-                Ok(())
+                Ok(None)
             }
         }
     }
@@ -232,6 +480,84 @@ mod tests {
         let mut got = 0;
         t.recv(&mut |_, _| got += 1).unwrap();
         assert_eq!(got, 0, "unsigned input refused");
+    }
+
+    /// A `socat` pseudo-terminal pair in `dir`: `a.pty` and `b.pty`, or `None` without socat.
+    fn socat(dir: &std::path::Path) -> Option<std::process::Child> {
+        let child = std::process::Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", dir.join("a.pty").display()))
+            .arg(format!("pty,raw,echo=0,link={}", dir.join("b.pty").display()))
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .ok()?;
+        let t = Instant::now();
+        while !(dir.join("a.pty").exists() && dir.join("b.pty").exists()) {
+            assert!(t.elapsed() < Duration::from_secs(5), "socat made no pty pair");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Some(child)
+    }
+
+    /// SIGTERM (socat then removes its links, as when a USB device node goes away) and wait.
+    fn terminate(mut child: std::process::Child) {
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+        let _ = child.wait();
+    }
+
+    /// Reads from the peer's end until a HEARTBEAT from `sysid` arrives, or panics.
+    fn peer_reads_heartbeat(peer: &std::path::Path, sysid: u32) {
+        let f = std::fs::OpenOptions::new().read(true).write(true).open(peer).unwrap();
+        let mut r = MavlinkReader::new(f);
+        // The pty is raw (socat's option) and the binary writes one message at a time.
+        let (h, m) = r.read_any_message::<MavMessage>().unwrap();
+        assert_eq!(h.system_id, sysid);
+        assert!(matches!(m, MavMessage::HEARTBEAT(_)), "{m:?}");
+    }
+
+    #[test]
+    fn a_serial_port_that_vanishes_is_reported_reopened_and_used_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let Some(pair) = socat(dir.path()) else {
+            eprintln!("SKIPPED serial reopen: socat is not installed");
+            return;
+        };
+        let a = dir.path().join("a.pty");
+        let t = Transport::open(&format!("serial:{}:115200", a.display()), None).unwrap();
+        assert!(!t.is_down());
+        t.send(&header(), &messages::heartbeat()).unwrap();
+        peer_reads_heartbeat(&dir.path().join("b.pty"), 1);
+
+        // The far end goes away: the next read reports it, sends stop at once.
+        terminate(pair);
+        let mut got = None;
+        let t0 = Instant::now();
+        while got.is_none() && t0.elapsed() < Duration::from_secs(3) {
+            got = t.recv(&mut |_, _| {}).unwrap();
+        }
+        assert!(matches!(&got, Some(PortChange::Lost(_))), "{got:?}");
+        assert!(t.is_down());
+        assert_eq!(t.send(&header(), &messages::heartbeat()), Err(SendError::PortDown));
+        // While the path is gone each call returns promptly (back-off, no spinning).
+        let t1 = Instant::now();
+        for _ in 0..5 {
+            assert_eq!(t.recv(&mut |_, _| {}).unwrap(), None);
+        }
+        assert!(t1.elapsed() < Duration::from_secs(2), "{:?}", t1.elapsed());
+
+        // A new pair on the same paths: reopened within the back-off, and used.
+        let pair = socat(dir.path()).unwrap();
+        let t2 = Instant::now();
+        let mut back = false;
+        while !back && t2.elapsed() < Duration::from_secs(5) {
+            back = t.recv(&mut |_, _| {}).unwrap() == Some(PortChange::Back);
+        }
+        assert!(back, "not reopened");
+        assert!(t2.elapsed() <= SERIAL_REOPEN_MAX + Duration::from_millis(500), "{:?}", t2.elapsed());
+        assert!(!t.is_down());
+        let h = MavHeader { system_id: 2, ..header() };
+        t.send(&h, &messages::heartbeat()).unwrap();
+        peer_reads_heartbeat(&dir.path().join("b.pty"), 2);
+        terminate(pair);
     }
 
     #[test]

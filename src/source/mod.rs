@@ -5,8 +5,9 @@
 //! frame buffer and lends it out, so reading a frame allocates nothing in steady state.
 //!
 //! Contract of [`FrameSource::next_frame`]:
-//! - `Ok(Some(frame))`: the next frame; its timestamp is the source's (V4L2 time, or
-//!   index / frame rate for a recording), in seconds, non-decreasing.
+//! - `Ok(Some(frame))`: the next frame; its timestamp is the source's (V4L2 time, or for a
+//!   recording the flight recorder's `Xt` stamp if the frame has one, else index / frame rate),
+//!   in seconds, non-decreasing.
 //! - `Ok(None)`: the source ended cleanly (end of file at a frame boundary).
 //! - `Err(e)`: the frame could not be read. [`SourceError::is_recoverable`] says whether the
 //!   caller may call again (a corrupt frame was dropped, a device may come back) or must stop

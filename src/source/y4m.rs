@@ -1,5 +1,15 @@
 //! Y4M (YUV4MPEG2) source, through the `y4m` crate: mono or 4:2:0 (any 8-bit colour space),
-//! the luma plane is taken. Timestamps are frame index / frame rate from the header.
+//! the luma plane is taken.
+//!
+//! Timestamps: frame index / frame rate from the header, unless the frame header carries the
+//! flight recorder's parameters (`crate::recorder`): `FRAME Xt=<s> Xi=<index>` gives the
+//! frame's own timestamp and index (a camera flight's frames are not evenly spaced, and the
+//! recorder may have dropped some), and `Xr=<rad> Xp=<rad>` the follower's roll and pitch,
+//! which the frame carries to the core ([`FrameRef::with_attitude`]). So a replay of a recorded
+//! flight sees what the flight saw. A malformed value, or a timestamp that goes backwards, is
+//! a corrupt file (not recoverable). Other frame parameters are ignored. (The crate copies a
+//! frame's parameters into a small buffer of its own: the one allocation per frame here, and
+//! only for frames that have parameters.)
 //!
 //! The crate reports both a clean end and a truncated frame as `EOF`; a byte counter under it
 //! tells them apart (no byte of the next frame read = clean end).
@@ -34,9 +44,49 @@ pub struct Y4mSource<R: Read> {
     height: usize,
     frame_bytes: u64,
     fps: f64,
+    /// Frames read so far.
     index: u64,
+    /// The previous frame's timestamp (they must not go backwards).
+    last_t: f64,
     name: String,
     done: bool,
+}
+
+/// What a frame header may say (the flight recorder's `X` parameters).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct FrameParams {
+    t_s: Option<f64>,
+    index: Option<u64>,
+    attitude_rad: Option<[f64; 2]>,
+}
+
+/// Parses the parameters after `FRAME` (space-separated; unknown ones are ignored).
+fn frame_params(raw: Option<&[u8]>) -> Result<FrameParams, String> {
+    let mut p = FrameParams::default();
+    let Some(raw) = raw else { return Ok(p) };
+    let text = std::str::from_utf8(raw).map_err(|_| "frame parameters are not UTF-8".to_string())?;
+    let finite = |k: &str, v: &str| match v.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        _ => Err(format!("frame parameter {k}={v} is not a finite number")),
+    };
+    let (mut roll, mut pitch) = (None, None);
+    for tok in text.split(' ').filter(|t| !t.is_empty()) {
+        if let Some(v) = tok.strip_prefix("Xt=") {
+            p.t_s = Some(finite("Xt", v)?);
+        } else if let Some(v) = tok.strip_prefix("Xi=") {
+            p.index = Some(v.parse().map_err(|_| format!("frame parameter Xi={v} is not a frame index"))?);
+        } else if let Some(v) = tok.strip_prefix("Xr=") {
+            roll = Some(finite("Xr", v)?);
+        } else if let Some(v) = tok.strip_prefix("Xp=") {
+            pitch = Some(finite("Xp", v)?);
+        }
+    }
+    p.attitude_rad = match (roll, pitch) {
+        (Some(r), Some(q)) => Some([r, q]),
+        (None, None) => None,
+        _ => return Err("frame parameters Xr (roll) and Xp (pitch) come together".into()),
+    };
+    Ok(p)
 }
 
 impl<R: Read> Y4mSource<R> {
@@ -68,7 +118,19 @@ impl<R: Read> Y4mSource<R> {
             _ => 2 * width.div_ceil(2) * height.div_ceil(2),
         };
         let frame_bytes = (6 + width * height + chroma) as u64;
-        Ok(Self { decoder, count, luma: vec![0; width * height], width, height, frame_bytes, fps, index: 0, name, done: false })
+        Ok(Self {
+            decoder,
+            count,
+            luma: vec![0; width * height],
+            width,
+            height,
+            frame_bytes,
+            fps,
+            index: 0,
+            last_t: f64::NEG_INFINITY,
+            name,
+            done: false,
+        })
     }
 
     pub fn size(&self) -> (usize, usize) {
@@ -82,9 +144,10 @@ impl<R: Read> FrameSource for Y4mSource<R> {
             return Ok(None);
         }
         let before = self.count.load(Ordering::Relaxed);
-        match self.decoder.read_frame() {
+        let params = match self.decoder.read_frame() {
             Ok(frame) => {
                 self.luma.copy_from_slice(frame.get_y_plane());
+                frame_params(frame.get_raw_params())
             }
             Err(e) => {
                 self.done = true;
@@ -98,13 +161,22 @@ impl<R: Read> FrameSource for Y4mSource<R> {
                     }
                 };
             }
-        }
-        let t = self.index as f64 / self.fps;
-        let f = FrameRef::new(&self.luma, self.width, self.height, t, self.index).map_err(|e| SourceError::Corrupt {
-            frame: self.index,
-            detail: e.to_string(),
-            recoverable: false,
+        };
+        let corrupt = |frame, detail: String| SourceError::Corrupt { frame, detail, recoverable: false };
+        let p = params.map_err(|e| {
+            self.done = true;
+            corrupt(self.index, format!("{e} in {}", self.name))
         })?;
+        let index = p.index.unwrap_or(self.index);
+        let t = p.t_s.unwrap_or(index as f64 / self.fps);
+        if t < self.last_t {
+            self.done = true;
+            return Err(corrupt(self.index, format!("its timestamp {t} s is before the previous frame's {} s in {}", self.last_t, self.name)));
+        }
+        self.last_t = t;
+        let f = FrameRef::new(&self.luma, self.width, self.height, t, index)
+            .map_err(|e| corrupt(self.index, e.to_string()))?
+            .with_attitude(p.attitude_rad);
         self.index += 1;
         Ok(Some(f))
     }
@@ -169,6 +241,63 @@ mod tests {
         let (frames, err) = read_all(bytes);
         assert_eq!(frames.len(), 2);
         assert!(matches!(err, Some(SourceError::Truncated { frame: 2, .. })));
+    }
+
+    /// A mono clip whose frame headers carry `params[k]` (after `FRAME `).
+    fn clip_with_params(w: usize, h: usize, params: &[&str]) -> Vec<u8> {
+        let mut v = format!("YUV4MPEG2 W{w} H{h} F20:1 Ip A1:1 Cmono\n").into_bytes();
+        for (k, p) in params.iter().enumerate() {
+            v.extend_from_slice(if p.is_empty() { "FRAME\n".to_string() } else { format!("FRAME {p}\n") }.as_bytes());
+            v.extend(std::iter::repeat_n(k as u8, w * h));
+        }
+        v
+    }
+
+    #[test]
+    fn recorder_timestamps_indices_and_attitude_are_used_when_present() {
+        // Irregular stamps (a camera's), a gap in the indices (a dropped step), an attitude on
+        // one frame, an unknown parameter, and a frame without parameters (index / rate).
+        let bytes = clip_with_params(
+            4,
+            2,
+            &["Xt=0.0123 Xi=3", "Xt=0.0871 Xi=4 Ip", "", "Xt=0.2 Xi=7 Xr=0.05 Xp=-0.125", "Xi=20"],
+        );
+        let mut s = Y4mSource::new(std::io::Cursor::new(bytes), "test".into()).unwrap();
+        let mut got = vec![];
+        while let Some(f) = s.next_frame().unwrap() {
+            got.push((f.index(), f.t_s(), f.attitude_rad(), f.luma()[0]));
+        }
+        assert_eq!(
+            got,
+            vec![
+                (3, 0.0123, None, 0),
+                (4, 0.0871, None, 1),
+                (2, 2.0 / 20.0, None, 2),
+                (7, 0.2, Some([0.05, -0.125]), 3),
+                (20, 1.0, None, 4),
+            ]
+        );
+    }
+
+    #[test]
+    fn bad_recorder_parameters_are_corrupt_files() {
+        for (params, what) in [
+            (["Xt=0.1", "Xt=0.05"], "before the previous frame"),
+            (["Xt=0.1", "Xt=nan"], "not a finite number"),
+            (["Xt=0.1", "Xt=abc"], "not a finite number"),
+            (["Xi=1", "Xi=-2"], "not a frame index"),
+            (["Xt=0.1", "Xt=0.2 Xr=0.1"], "come together"),
+        ] {
+            let (frames, err) = read_all(clip_with_params(4, 2, &params));
+            assert_eq!(frames.len(), 1, "{params:?}");
+            match err {
+                Some(e @ SourceError::Corrupt { frame: 1, .. }) => {
+                    assert!(!e.is_recoverable());
+                    assert!(e.to_string().contains(what), "{params:?}: {e}");
+                }
+                other => panic!("{params:?}: {other:?}"),
+            }
+        }
     }
 
     #[test]
