@@ -66,7 +66,10 @@ echo "armv7: needs $glibc on the board; NEEDED: $(arm-linux-gnueabihf-readelf -d
 echo "armv7: library unit tests under qemu-arm"
 t0=$(date +%s)
 mkdir -p "$out"
-if ! cargo test --release --target "$triple" --lib --quiet > "$out/unit.txt" 2>&1; then
+# qemu-user lacks the TCGETS2 ioctl, so serial ports never open under emulation (a qemu limit,
+# not the code's): tests with "serial_port" in their name are skipped here and run natively.
+# The runner also sets FOLLOWER_QEMU=1 for tests that want to detect emulation themselves.
+if ! cargo test --release --target "$triple" --lib --quiet -- --skip serial_port > "$out/unit.txt" 2>&1; then
   tail -40 "$out/unit.txt"; echo "armv7: unit tests FAILED under qemu-arm"; exit 1
 fi
 echo "armv7: unit tests passed in $(( $(date +%s) - t0 )) s: $(grep '^test result' "$out/unit.txt" | tail -1)"

@@ -15,4 +15,6 @@ sysroot="$root/target/armv7-sysroot"
 ort=$(ls "$sysroot"/usr/lib/arm-linux-gnueabihf/libonnxruntime.so.1.* | sort -V | tail -1)
 export ORT_DYLIB_PATH="$ort"
 export QEMU_LD_PREFIX="$sysroot"
+# For tests that cannot run under emulation (serial ports: qemu-user has no TCGETS2).
+export FOLLOWER_QEMU=1
 exec qemu-arm -L "$sysroot" "$@"

@@ -184,6 +184,9 @@ pub struct RawInference {
     pub input_height: u32,
     /// ONNX Runtime intra-op threads; 1 runs all compute on the calling thread (default 1).
     pub intra_threads: u32,
+    /// CPUs the thread running the flight core is pinned to (`sched_setaffinity`), e.g. `[4]`
+    /// for a big core of a big.LITTLE board; empty (default) leaves it to the scheduler.
+    pub cpu_affinity: Vec<u32>,
 }
 
 impl Default for RawInference {
@@ -196,6 +199,7 @@ impl Default for RawInference {
             input_width: 96,
             input_height: 72,
             intra_threads: 1,
+            cpu_affinity: Vec::new(),
         }
     }
 }
@@ -346,6 +350,8 @@ pub struct InferenceConfig {
     pub input_width: usize,
     pub input_height: usize,
     pub intra_threads: usize,
+    /// CPUs to pin the flight core's thread to (see `crate::affinity`); empty: not pinned.
+    pub cpu_affinity: Vec<usize>,
 }
 
 #[derive(Debug, Clone)]
@@ -463,6 +469,8 @@ impl RawConfig {
             input_width: i.input_width as usize,
             input_height: i.input_height as usize,
             intra_threads: i.intra_threads as usize,
+            cpu_affinity: crate::affinity::validate_cpu_list(&i.cpu_affinity)
+                .map_err(|m| ConfigError::invalid("inference.cpu_affinity", m))?,
         };
 
         let m = &self.measure;
@@ -601,6 +609,9 @@ mod tests {
         assert!(err("[measure]\nthreshold = 0\n").contains("measure.threshold"));
         assert!(err("[measure]\nmin_area_px = 5000\n").contains("measure.min_area_px"));
         assert!(err("[inference]\nintra_threads = 0\n").contains("inference.intra_threads"));
+        assert!(err("[inference]\ncpu_affinity = [4, 4]\n").contains("inference.cpu_affinity"));
+        assert!(err("[inference]\ncpu_affinity = [5000]\n").contains("inference.cpu_affinity"));
+        assert!(err("[inference]\ncpu_affinity = [-1]\n").contains("cpu_affinity"));
     }
 
     #[test]

@@ -20,6 +20,13 @@
 //! (`link.attitude_max_age_s`), and without one otherwise (logged, and a recorder event, on
 //! every change); the recorder stores it with the frame, so a replay de-rotates the same way.
 //!
+//! systemd (`Type=notify`, `WatchdogSec=`; see `crate::sdnotify`, no-ops outside systemd):
+//! `READY=1` once the model is loaded and the source, link and recorder are open; `WATCHDOG=1`
+//! (rate-limited to half of `WatchdogSec=`) from the top of every turn of the frame loop, and
+//! also from the signal-watchdog thread while the loop's last turn is recent enough for a
+//! healthy loop (a camera read may block up to `source.read_timeout_s`), so a hung loop stops
+//! the pings and gets restarted; `STOPPING=1` when shutting down.
+//!
 //! A lost camera (unplugged) is reported (log, STATUSTEXT, recorder event), zero goes out at
 //! once, and the camera reopens with back-off while the link keeps streaming.
 
@@ -35,7 +42,7 @@ use mavlink::dialects::common::MavSeverity;
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -60,6 +67,29 @@ pub struct FlyArgs {
     /// ONNX model, overriding `inference.model` (relative to the current folder).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// When the frame loop last began a turn, for the systemd watchdog: pings sent from another
+/// thread must stop when the loop stops turning, or a hung loop would never be restarted.
+struct LoopPulse {
+    base: Instant,
+    /// Milliseconds since `base` of the last turn; `u64::MAX` before the first.
+    last_ms: AtomicU64,
+}
+
+impl LoopPulse {
+    fn new() -> LoopPulse {
+        LoopPulse { base: Instant::now(), last_ms: AtomicU64::new(u64::MAX) }
+    }
+    /// The loop begins a turn.
+    fn beat(&self) {
+        self.last_ms.store(self.base.elapsed().as_millis() as u64, Ordering::SeqCst);
+    }
+    /// Whether the loop has turned within `bound`.
+    fn alive_within(&self, bound: Duration) -> bool {
+        let last = self.last_ms.load(Ordering::SeqCst);
+        last != u64::MAX && (self.base.elapsed().as_millis() as u64).saturating_sub(last) <= bound.as_millis() as u64
+    }
 }
 
 fn track_input(t: TrackState) -> TrackInput {
@@ -108,11 +138,8 @@ impl std::fmt::Display for FlySummary {
             "setpoints sent:   {} ({} non-zero, {} keepalives); heartbeats {}; statustexts {} ({} dropped)",
             l.setpoints, l.setpoints_nonzero, l.keepalives, l.heartbeats_sent, l.statustexts, l.statustexts_dropped
         )?;
-        writeln!(
-            f,
-            "messages in:      {} ({} receive errors, {} send errors; serial port lost {} times)",
-            l.received, l.recv_errors, l.send_errors, l.port_losses
-        )?;
+        let port = if l.port_losses > 0 { format!("; serial port lost {} times", l.port_losses) } else { String::new() };
+        writeln!(f, "messages in:      {} ({} receive errors, {} send errors{port})", l.received, l.recv_errors, l.send_errors)?;
         match (&self.recorder, &self.folder) {
             (Some(r), Some(p)) => writeln!(
                 f,
@@ -138,6 +165,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
     }
     let root = cfg.base_dir.clone();
+    crate::affinity::check_allowed(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let raw = cfg.raw.clone();
     let mut source = raw.source.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
     if let Some(s) = &args.source {
@@ -229,14 +257,29 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     }
     let recorder = Arc::new(Mutex::new(recorder));
 
-    // 7. The watchdog for signals that arrive while the loop is blocked in a read.
+    // 7. The watchdog for signals that arrive while the loop is blocked in a read. It also keeps
+    //    systemd's watchdog fed while the loop is blocked in a read for longer than half of
+    //    `WatchdogSec=` (a camera read may take up to `source.read_timeout_s`), but only while
+    //    the loop's last turn is within what a healthy turn can take: the longest camera read,
+    //    plus a margin; a Y4M read has no such bound (a paused simulator), so there only the
+    //    turns themselves count.
     let finishing = Arc::new(AtomicBool::new(false));
+    let pulse = Arc::new(LoopPulse::new());
+    let turn_bound = match &source.spec {
+        SourceSpec::V4l(_) => source.capture.read_timeout,
+        _ => Duration::ZERO,
+    } + Duration::from_millis(500);
     {
         let (term, finishing, recorder, stopper) = (term.clone(), finishing.clone(), recorder.clone(), link.stopper());
+        let pulse = pulse.clone();
+        let mut sd_watchdog = crate::sdnotify::Watchdog::from_env();
         std::thread::Builder::new()
             .name("signal-watchdog".into())
             .spawn(move || loop {
                 std::thread::sleep(Duration::from_millis(20));
+                if sd_watchdog.enabled() && pulse.alive_within(turn_bound) {
+                    sd_watchdog.tick();
+                }
                 if !term.load(Ordering::SeqCst) {
                     continue;
                 }
@@ -249,6 +292,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                     return;
                 }
                 tracing::info!("signal while waiting for a frame: stopping from the watchdog");
+                let _ = crate::sdnotify::stopping();
                 stopper.stop(Duration::from_millis(500));
                 let r = recorder.lock().ok().and_then(|mut r| r.take());
                 if let Some(r) = r {
@@ -261,7 +305,23 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
             .context("cannot start the signal watchdog")?;
     }
 
-    // 8. The loop.
+    // 8. Ready (systemd: the unit leaves "activating"), then the loop.
+    match crate::sdnotify::ready() {
+        Ok(true) => {
+            tracing::info!("sd_notify: READY=1");
+            let _ = crate::sdnotify::status(&format!("flying: {source_name}, link {}", link_params.address));
+        }
+        Ok(false) => {}
+        Err(e) => tracing::warn!(error = %e, "sd_notify: READY=1 failed"),
+    }
+    let mut sd_watchdog = crate::sdnotify::Watchdog::from_env();
+    // The flight core's thread to its CPUs (`inference.cpu_affinity`, checked at start), now
+    // that the link's, the recorder's and the watchdog's threads exist: a thread inherits the
+    // mask of its creator, and those stay free to run anywhere.
+    if !cfg.inference.cpu_affinity.is_empty() {
+        crate::affinity::pin_current_thread(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+        tracing::info!(cpus = %crate::affinity::format_cpus(&cfg.inference.cpu_affinity), "pipeline thread pinned");
+    }
     let mut s = FlySummary::default();
     let mut camera_lost = false;
     // With `link.attitude_derotation`, whether the last frame had a fresh ATTITUDE (logged on
@@ -278,6 +338,8 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         }
     };
     loop {
+        pulse.beat();
+        sd_watchdog.tick();
         if term.load(Ordering::SeqCst) {
             s.ended_by = "signal".into();
             break;
@@ -367,6 +429,9 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
 
     // 9. Zero, flush, summary.
     finishing.store(true, Ordering::SeqCst);
+    if let Err(e) = crate::sdnotify::stopping() {
+        tracing::warn!(error = %e, "sd_notify: STOPPING=1 failed");
+    }
     link.shutdown();
     s.link = link.stats();
     let r = recorder.lock().ok().and_then(|mut r| r.take());
@@ -408,6 +473,19 @@ mod tests {
             let e = Config::from_toml_str(&format!("[{section}]\n{key} = 1\n"), Path::new("/r/config/f.toml")).unwrap_err().to_string();
             assert!(e.contains(key), "{section}.{key}: {e}");
         }
+    }
+
+    #[test]
+    fn the_loop_pulse_is_alive_only_after_a_recent_turn() {
+        let p = LoopPulse::new();
+        assert!(!p.alive_within(Duration::from_secs(10)), "no turn yet");
+        p.beat();
+        assert!(p.alive_within(Duration::from_millis(200)));
+        std::thread::sleep(Duration::from_millis(120));
+        assert!(!p.alive_within(Duration::from_millis(50)), "a loop stuck longer than the bound is not alive");
+        assert!(p.alive_within(Duration::from_millis(1000)));
+        p.beat();
+        assert!(p.alive_within(Duration::from_millis(50)));
     }
 
     #[test]

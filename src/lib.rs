@@ -48,3 +48,6 @@ pub mod recorder;
 // On the drone (issue 6): the preflight check and systemd notifications.
 pub mod check;
 pub mod sdnotify;
+
+// Speed and hardening (issue 7): CPU affinity of the pipeline thread.
+pub mod affinity;

@@ -130,6 +130,22 @@ fn y4m_frames(p: &Path) -> (usize, usize, Vec<f64>) {
     (w, h, stamps)
 }
 
+/// The frame headers (`FRAME ...`) of a mono Y4M file.
+fn y4m_frame_headers(p: &Path) -> Vec<String> {
+    let b = std::fs::read(p).unwrap();
+    let nl = b.iter().position(|&c| c == b'\n').unwrap();
+    let header = std::str::from_utf8(&b[..nl]).unwrap();
+    let dim = |k: char| header.split(' ').find_map(|t| t.strip_prefix(k)).unwrap().parse::<usize>().unwrap();
+    let (w, h) = (dim('W'), dim('H'));
+    let (mut i, mut out) = (nl + 1, Vec::new());
+    while i < b.len() {
+        let e = i + b[i..].iter().position(|&c| c == b'\n').unwrap();
+        out.push(String::from_utf8(b[i..e].to_vec()).unwrap());
+        i = e + 1 + w * h;
+    }
+    out
+}
+
 #[test]
 fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
     let run = setup("");
@@ -249,6 +265,39 @@ fn serial_port_unplugged_and_replugged_on_the_same_path_resumes_heartbeat_and_se
     let lost = kinds.iter().position(|k| k == "port_lost").unwrap_or_else(|| panic!("no port_lost event in {kinds:?}"));
     let back = kinds.iter().position(|k| k == "port_back").unwrap_or_else(|| panic!("no port_back event in {kinds:?}"));
     assert!(lost < back, "{kinds:?}");
+}
+
+#[test]
+fn attitude_derotation_uses_only_fresh_attitude_and_the_flight_replays_exactly() {
+    let run = setup("[link]\nattitude_derotation = true\n");
+    let Some(_) = peer("attitude", "attitude.py", &run, &[], Duration::from_secs(90)) else { return };
+
+    // The recorder stored the attitude with the frames that were de-rotated, and only those.
+    let folder = flight_folder(&run);
+    let headers = y4m_frame_headers(&folder.join("frames.y4m"));
+    let tilted = headers.iter().filter(|h| h.contains(" Xr=0 Xp=0.15")).count();
+    let level = headers.iter().filter(|h| !h.contains(" Xr=")).count();
+    assert!(tilted >= 20 && level >= 20, "{tilted} frames with the attitude, {level} without, of {}", headers.len());
+    let first_tilted = headers.iter().position(|h| h.contains(" Xr=")).unwrap();
+    let last_tilted = headers.iter().rposition(|h| h.contains(" Xr=")).unwrap();
+    assert!(headers[last_tilted + 1..].iter().all(|h| !h.contains(" Xr=")), "the attitude came back after it went stale");
+    assert!(headers[first_tilted..=last_tilted].iter().all(|h| h.contains(" Xr=")), "gaps while ATTITUDE streamed");
+
+    // `follower replay` of the recorded frames de-rotates the same frames the same way.
+    let replayed = run.dir.path().join("replay.jsonl");
+    let o = common::follower(&[
+        "replay",
+        folder.join("frames.y4m").to_str().unwrap(),
+        "--config",
+        folder.join("config.toml").to_str().unwrap(),
+        "--telemetry",
+        replayed.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
+    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
+    assert_eq!(a, b, "the replay of the de-rotated flight differs from the flight");
 }
 
 /// Prints the binary's log (and keeps its folder) if the test fails after the peer passed.

@@ -36,6 +36,9 @@ MODELS = {
 }
 
 
+_NOTED_STALE = False
+
+
 def find_binary() -> Path | None:
     env = os.environ.get("FOLLOWER_BIN")
     if env:
@@ -45,9 +48,11 @@ def find_binary() -> Path | None:
     found = [p for p in found if p.is_file() and os.access(p, os.X_OK)]
     if not found:
         return None
-    if len(found) == 2 and found[0].stat().st_mtime + 60 < found[1].stat().st_mtime:
+    global _NOTED_STALE
+    if len(found) == 2 and found[0].stat().st_mtime + 60 < found[1].stat().st_mtime and not _NOTED_STALE:
         import sys
 
+        _NOTED_STALE = True
         print(f"sim: note: {found[0]} is older than {found[1]}; using release (rebuild it with "
               "cargo build --release if the sources changed)", file=sys.stderr)
     return found[0]

@@ -33,6 +33,8 @@
 //!   [`EventSink`]; the flight recorder writes them as JSON lines.
 
 pub mod autopilot;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod messages;
 pub mod transport;
 
@@ -802,14 +804,19 @@ fn port_back(shared: &Shared) {
 }
 
 fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
+    apply_message(&mut lock(&shared.ap), shared.params.autopilot_system_id, header, msg, Instant::now());
+}
+
+/// What one message from the autopilot changes in the link's view of it (`wanted_sysid`:
+/// `link.autopilot_system_id`). Pure apart from `now`; the fuzzing harness calls it too.
+fn apply_message(ap: &mut ApState, wanted_sysid: Option<u8>, header: MavHeader, msg: &MavMessage, now: Instant) {
     let Ok(sysid) = u8::try_from(header.system_id) else { return };
-    let mut ap = lock(&shared.ap);
     match msg {
         MavMessage::HEARTBEAT(hb) => {
             if !autopilot::is_autopilot_heartbeat(header.component_id, hb) {
                 return;
             }
-            let wanted = shared.params.autopilot_system_id.or(ap.system_id);
+            let wanted = wanted_sysid.or(ap.system_id);
             if wanted.is_some_and(|w| w != sysid) {
                 return;
             }
@@ -819,14 +826,14 @@ fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
             ap.armed = autopilot::is_armed(hb);
             ap.mode = autopilot::mode_of(hb);
             ap.custom_mode = hb.custom_mode;
-            ap.last_heartbeat = Some(Instant::now());
+            ap.last_heartbeat = Some(now);
             ap.heartbeats += 1;
             ap.port_lost = false;
         }
         MavMessage::ATTITUDE(a) if ap.system_id == Some(sysid) && header.component_id == ap.component_id => {
             let att = Attitude { roll: a.roll as f64, pitch: a.pitch as f64, yaw: a.yaw as f64 };
             if att.roll.is_finite() && att.pitch.is_finite() {
-                ap.attitude = Some((att, Instant::now()));
+                ap.attitude = Some((att, now));
             }
         }
         MavMessage::COMMAND_ACK(a) if ap.system_id == Some(sysid) => {

@@ -305,6 +305,28 @@ impl SerialTransport {
     }
 }
 
+/// Decodes one UDP datagram on its own (a MAVLink frame never spans datagrams) and hands each
+/// message to `f`; with `verify`, only MAVLink 2 frames correctly signed with its key pass.
+/// Returns whether any message did. Shared with the fuzzing harness (`link::fuzzing`).
+pub(crate) fn decode_datagram(datagram: &[u8], verify: Option<&SigningData>, f: &mut dyn FnMut(MavHeader, MavMessage)) -> bool {
+    let mut reader = MavlinkReader::new(datagram);
+    let mut any = false;
+    loop {
+        let r = match verify {
+            Some(v) => reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, Some(v)),
+            None => reader.read_any_message_signed::<MavMessage>(None),
+        };
+        match r {
+            Ok((h, m)) => {
+                any = true;
+                f(h, m);
+            }
+            // End of this datagram (or an unparsable rest of it).
+            Err(_) => return any,
+        }
+    }
+}
+
 fn resolve(addr: &str) -> io::Result<SocketAddr> {
     addr.to_socket_addrs()?
         .next()
@@ -402,22 +424,7 @@ impl Transport {
                     Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(None),
                     Err(e) => return Err(e.to_string()),
                 };
-                let mut reader = MavlinkReader::new(&buf[..n]);
-                let mut any = false;
-                loop {
-                    let r = match &u.verify {
-                        Some(v) => reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, Some(v)),
-                        None => reader.read_any_message_signed::<MavMessage>(None),
-                    };
-                    match r {
-                        Ok((h, m)) => {
-                            any = true;
-                            f(h, m);
-                        }
-                        // End of this datagram (or an unparsable rest of it).
-                        Err(_) => break,
-                    }
-                }
+                let any = decode_datagram(&buf[..n], u.verify.as_ref(), f);
                 if any && u.learn_dest {
                     *lock(&u.dest) = Some(from);
                 }
