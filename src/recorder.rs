@@ -465,9 +465,15 @@ impl LineFile {
             }
         }
     }
-    fn sync(&mut self) -> std::io::Result<()> {
-        self.flush()?;
-        self.file.sync_data()
+    /// Forgets what is buffered (its units will not be written).
+    fn discard(&mut self) {
+        self.buf.clear();
+    }
+    /// Cuts the file back to `len` bytes (a length it had after an earlier flush).
+    fn cut_to(&mut self, len: u64) {
+        let _ = self.file.set_len(len);
+        let _ = self.file.seek(SeekFrom::End(0));
+        self.good_len = len;
     }
 }
 
@@ -488,6 +494,18 @@ struct WriterState {
     folder: PathBuf,
     meta: serde_json::Value,
     stats: RecorderStats,
+}
+
+/// Replaces `path` with `data` through a temporary file and a rename, so that a write that
+/// fails (a full disk) leaves the old file whole instead of an empty or cut one. Best effort:
+/// on failure the old file stays and the temporary one is removed.
+fn write_replacing(path: &Path, data: &[u8]) -> bool {
+    let tmp = path.with_extension("json.tmp");
+    let ok = std::fs::write(&tmp, data).is_ok() && std::fs::rename(&tmp, path).is_ok();
+    if !ok {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    ok
 }
 
 /// The Y4M frame-rate ratio for a frame rate.
@@ -525,7 +543,7 @@ impl WriterState {
         let mut meta = self.meta.clone();
         meta["ended_unix_s"] = serde_json::json!(unix_now());
         meta["recorder"] = serde_json::to_value(&self.stats).unwrap_or_default();
-        let _ = std::fs::write(self.folder.join("flight.json"), serde_json::to_string_pretty(&meta).unwrap_or_default() + "\n");
+        write_replacing(&self.folder.join("flight.json"), (serde_json::to_string_pretty(&meta).unwrap_or_default() + "\n").as_bytes());
         tracing::info!(folder = %self.folder.display(), steps = self.stats.steps_written, dropped = self.stats.steps_dropped_queue_full, "flight recorder closed");
         self.stats
     }
@@ -608,15 +626,33 @@ impl WriterState {
         }
     }
 
+    /// Writes the buffers out. A step goes to frames.y4m and telemetry.jsonl together (their
+    /// buffers always hold the same steps), so a write error on either cuts both back to the
+    /// last step both hold: after a full disk the two files still line up for a replay.
     fn flush_all(&mut self) {
-        let r = [self.files.y4m.flush(), self.files.telemetry.flush(), self.files.events.flush()];
-        if let Some(e) = r.into_iter().find_map(Result::err) {
+        let y4m_before = self.files.y4m.good_len;
+        let steps = match self.files.y4m.flush() {
+            Ok(()) => match self.files.telemetry.flush() {
+                Ok(()) => Ok(()),
+                Err(e) => {
+                    self.files.y4m.cut_to(y4m_before);
+                    Err(e)
+                }
+            },
+            Err(e) => {
+                self.files.telemetry.discard();
+                Err(e)
+            }
+        };
+        let events = self.files.events.flush();
+        if let Some(e) = [steps, events].into_iter().find_map(Result::err) {
             self.stop(format!("write error: {e}"));
         }
     }
 
     fn sync_all(&mut self) {
-        let r = [self.files.y4m.sync(), self.files.telemetry.sync(), self.files.events.sync()];
+        self.flush_all();
+        let r = [self.files.y4m.file.sync_data(), self.files.telemetry.file.sync_data(), self.files.events.file.sync_data()];
         if let Some(e) = r.into_iter().find_map(Result::err) {
             self.stop(format!("write error: {e}"));
         }
@@ -789,6 +825,66 @@ mod tests {
         let stats = h.join().unwrap();
         assert!(stats.stopped.as_deref().unwrap_or("").contains("write error"), "{stats:?}");
         assert!(shared.stopped.load(Ordering::Relaxed));
+    }
+
+    /// A writer whose frames or telemetry file is /dev/full (ENOSPC on every write), the other
+    /// a real file: `full_y4m` says which.
+    fn half_full_writer(dir: &Path, full_y4m: bool) -> Option<WriterState> {
+        let full = OpenOptions::new().append(true).open("/dev/full").ok()?;
+        let real = |name: &str| LineFile::new(File::create(dir.join(name)).unwrap());
+        let (y4m, telemetry) = if full_y4m {
+            (LineFile::new(full), real("telemetry.jsonl"))
+        } else {
+            (real("frames.y4m"), LineFile::new(full))
+        };
+        let (_tx, rx) = sync_channel(1);
+        Some(WriterState {
+            rx,
+            files: Files { y4m, telemetry, events: real("events.jsonl"), y4m_header: None },
+            shared: Arc::new(Shared::default()),
+            budget: u64::MAX,
+            fps: 20.0,
+            flush_interval: Duration::from_secs(1),
+            folder: dir.to_path_buf(),
+            meta: serde_json::json!({}),
+            stats: RecorderStats::default(),
+        })
+    }
+
+    fn step_item(k: u64) -> Item {
+        Item::Step { frame: vec![k as u8; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, attitude: None, telemetry: b"{}\n".to_vec() }
+    }
+
+    /// Issue 7 (fault injection, disk full): frames.y4m failed to write while telemetry.jsonl
+    /// still did, leaving 132 frames against 142 telemetry lines. Now a failed write of either
+    /// cuts both back to the steps both hold.
+    #[test]
+    fn issue7_a_write_error_on_either_file_keeps_frames_and_telemetry_aligned() {
+        for full_y4m in [true, false] {
+            let dir = tempfile::tempdir().unwrap();
+            let Some(mut w) = half_full_writer(dir.path(), full_y4m) else { return };
+            for k in 0..3 {
+                w.write(step_item(k));
+            }
+            w.flush_all();
+            assert!(w.stats.stopped.as_deref().unwrap_or("").contains("write error"), "{:?}", w.stats);
+            let real = if full_y4m { "telemetry.jsonl" } else { "frames.y4m" };
+            assert_eq!(std::fs::metadata(dir.path().join(real)).unwrap().len(), 0, "{real} holds steps the other file lacks");
+            assert!(w.files.y4m.buf.is_empty() && w.files.telemetry.buf.is_empty());
+        }
+    }
+
+    #[test]
+    fn issue7_flight_json_is_replaced_whole_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("flight.json");
+        assert!(write_replacing(&p, b"{\"a\": 1}\n"));
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "{\"a\": 1}\n");
+        // A folder that cannot take the temporary file: the old file stays whole.
+        let ro = dir.path().join("gone");
+        assert!(!write_replacing(&ro.join("flight.json"), b"{}"));
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "{\"a\": 1}\n");
+        assert!(!dir.path().join("flight.json.tmp").exists());
     }
 
     #[test]

@@ -186,7 +186,12 @@ fn pos(key: &str, v: f64) -> Result<f64, String> {
 /// Reads a signing key file: 32 raw bytes, or 64 hexadecimal digits (surrounding white space
 /// ignored).
 pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    // At most a little more than the longest key: a path to a device or a huge file (a wrong
+    // `signing_key_file = "/dev/zero"`) must not hang the start or fill the memory.
+    let mut bytes = Vec::with_capacity(128);
+    std::fs::File::open(path)
+        .and_then(|f| std::io::Read::read_to_end(&mut std::io::Read::take(f, 4096), &mut bytes))
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     if bytes.len() == 32 {
         let mut k = [0u8; 32];
         k.copy_from_slice(&bytes);
@@ -201,9 +206,10 @@ pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
         return Ok(k);
     }
     Err(format!(
-        "{} is not a signing key: want 32 raw bytes or 64 hexadecimal digits, found {} bytes",
+        "{} is not a signing key: want 32 raw bytes or 64 hexadecimal digits, found {} bytes{}",
         path.display(),
-        bytes.len()
+        bytes.len(),
+        if bytes.len() >= 4096 { " or more" } else { "" }
     ))
 }
 
@@ -1240,5 +1246,16 @@ mod tests {
         assert!(load_signing_key(&bad).is_err());
         let c = LinkConfig { signing_key_file: "hex.key".into(), ..Default::default() };
         assert_eq!(c.validate(dir.path()).unwrap().signing.unwrap().key, [10u8; 32]);
+    }
+
+    /// Issue 7 (hardening): a key file that never ends (a device) or is huge is refused at once.
+    #[test]
+    fn issue7_an_endless_or_huge_key_file_is_refused_without_reading_it_all() {
+        let e = load_signing_key(Path::new("/dev/zero")).unwrap_err();
+        assert!(e.contains("not a signing key") && e.contains("4096 bytes"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.key");
+        std::fs::write(&big, vec![b'a'; 1 << 20]).unwrap();
+        assert!(load_signing_key(&big).unwrap_err().contains("4096 bytes"));
     }
 }

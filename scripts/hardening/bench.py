@@ -1,0 +1,424 @@
+"""``scripts/bench``: the speed figures of issue 7, side by side, in one run, on the same clip.
+
+What is measured (each on ``tests/fixtures/replay_clip.y4m``, one thread unless said):
+
+- (a) bare ONNX Runtime inference, from Rust (``OrtSegmenter::segment``, one call per frame);
+- (b) the frame-to-MAVLink-bytes step of ``follower fly``: the next frame from the Y4M source
+  (the clip held in memory), ``Pipeline::step``, and ``Link::propose`` (failsafe, MAVLink 2
+  ``SET_POSITION_TARGET_LOCAL_NED`` encoding, the UDP write to a stand-in autopilot on
+  loopback). Both are ``examples/bench_step.rs``, interleaved batch by batch. Latency p50 / p99
+  is per frame, from before the frame is read to after its setpoint bytes are written (wall
+  time; the same figure in thread CPU time is shown too, since a loaded machine preempts);
+- (c) the authors' style stack in Python: the same ONNX network through OpenCV's DNN module
+  (``cv2.dnn.readNetFromONNX``, ``cv2.setNumThreads(1)``), ``cv2.resize`` (INTER_AREA),
+  numpy threshold / centroid / area, range from area, a small numpy constant-velocity Kalman
+  filter with a Mahalanobis gate, the saturated velocity law, and the setpoint encoded with
+  pymavlink and written to a UDP socket: the same work as (b), frame for frame;
+- the Rust pair (a, b) and the Python stack run alternately, three times each, and the figures
+  are the medians of the three runs: a machine whose load changes slows both alike;
+- 1 and 2 ONNX Runtime intra-op threads (a and b);
+- multiply-adds: counted from the ONNX graph (Conv: output elements x C_in/group x k x k;
+  ConvTranspose: input elements x C_out/group x k x k), divided by the median inference time,
+  against the core's FP32 peak: clock (``/proc/cpuinfo``) x SIMD lanes (16 with AVX-512, 8 with
+  AVX2) x 2 FMA units, an assumption stated in the output (AMX and VNNI, integer or bf16 only,
+  are not counted); a single-thread numpy SGEMM is shown as a measured reference;
+- peak RSS of ``follower fly`` on the clip (looped five times on its stdin, recorder on, the
+  link ``udpout`` to a loopback port nobody listens on), from ``wait4``'s ``ru_maxrss``.
+
+The last line is ``pipeline/inference=R1 opencv_python/pipeline=R2 p99_us=N rss_mb=M``, with
+R1 = b / a (goal <= 1.15) and R2 = c / b (goal >= 2.5), both on CPU time per frame (on an idle
+machine wall time gives the same; on a loaded one only CPU time compares two processes fairly,
+and the wall-clock ratios are printed beside them), N the wall-clock p99 latency of (b) in
+microseconds, M the peak RSS in MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+from . import common
+from .common import REPO, pct
+
+
+# -- (c) the authors' style Python stack -------------------------------------------------------
+
+class Kalman:
+    """Constant-velocity filter on the leader's body-frame position (6 states), white-noise
+    acceleration, a Mahalanobis gate: the "small Kalman filter" of the authors' stack."""
+
+    def __init__(self, np, accel_std: float, v0_std: float, gate: float) -> None:
+        self.np = np
+        self.q = accel_std ** 2
+        self.v0 = v0_std ** 2
+        self.gate = gate
+        self.x = None
+        self.P = None
+        self.t = 0.0
+
+    def step(self, t: float, z, R):
+        np = self.np
+        if self.x is None:
+            if z is None:
+                return None
+            self.x = np.concatenate([z, np.zeros(3)])
+            self.P = np.zeros((6, 6))
+            self.P[:3, :3] = R
+            self.P[3:, 3:] = np.eye(3) * self.v0
+            self.t = t
+            return self.x[:3]
+        dt = t - self.t
+        self.t = t
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        i3 = np.eye(3)
+        Q = self.q * np.block([[i3 * dt ** 4 / 4, i3 * dt ** 3 / 2], [i3 * dt ** 3 / 2, i3 * dt ** 2]])
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + Q
+        if z is not None:
+            S = self.P[:3, :3] + R
+            nu = z - self.x[:3]
+            d2 = float(nu @ np.linalg.solve(S, nu))
+            if d2 <= self.gate:
+                K = self.P[:, :3] @ np.linalg.inv(S)
+                self.x = self.x + K @ nu
+                self.P = self.P - K @ self.P[:3, :]
+        return self.x[:3]
+
+
+def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict:
+    """Runs (c) on ``frames_to_run`` frames of the looped clip; returns per-frame figures (s)."""
+    import cv2
+    import numpy as np
+    from pymavlink.dialects.v20 import common as mav
+
+    cv2.setNumThreads(1)
+    cfg = tomllib.loads((REPO / "config" / "follower.toml").read_text())
+    W, H = cfg["inference"]["input_width"], cfg["inference"]["input_height"]
+    thr = cfg["measure"]["threshold"]
+    min_px = cfg["measure"]["min_area_px"]
+    max_frac = cfg["measure"]["max_area_frac"]
+    hfov, vfov = math.radians(cfg["camera"]["hfov_deg"]), math.radians(cfg["camera"]["vfov_deg"])
+    fx, fy = (W / 2) / math.tan(hfov / 2), (H / 2) / math.tan(vfov / 2)
+    ld = cfg["leader"]
+    a_eff = ld["width_m"] * ld["height_m"] * ld["silhouette_fill"]
+    tr = cfg["track"]
+    ctl = cfg["control"]
+    offset = np.array(ctl["formation_offset_m"], float)
+    dead = ctl["dead_zone_diameter_m"] / 2
+    vmax = ctl["max_speed_mps"]
+
+    net = cv2.dnn.readNetFromONNX(str(model))
+    blob = clip.read_bytes()
+    nl = blob.index(b"\n")
+    toks = blob[:nl].decode().split(" ")
+    w = int(next(t[1:] for t in toks if t.startswith("W")))
+    h = int(next(t[1:] for t in toks if t.startswith("H")))
+    num, den = next(t[1:] for t in toks if t.startswith("F")).split(":")
+    fps = int(num) / int(den)
+    mono = "Cmono" in toks
+    fsize = w * h if mono else w * h + 2 * ((w + 1) // 2) * ((h + 1) // 2)
+    buf = memoryview(blob)
+    n_clip = (len(blob) - nl - 1) // (6 + fsize)
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    dest = ("127.0.0.1", port)
+    link = mav.MAVLink(None, srcSystem=1, srcComponent=191)
+    kf = Kalman(np, tr["accel_std_mps2"], tr["init_velocity_std_mps"], tr["gate_mahalanobis_sq"])
+    xs_grid = np.arange(W, dtype=np.float64) + 0.5
+    ys_grid = np.arange(H, dtype=np.float64) + 0.5
+
+    total, total_cpu, infer, infer_cpu, commands = [], [], [], [], 0
+    pos = nl + 1
+    for k in range(frames_to_run + 20):
+        t0, c0 = time.perf_counter(), time.process_time()
+        # The frame "arrives": parse the Y4M record from memory.
+        if pos >= len(blob):
+            pos = nl + 1
+        e = blob.index(b"\n", pos)
+        img = np.frombuffer(buf[e + 1:e + 1 + w * h], np.uint8).reshape(h, w)
+        pos = e + 1 + fsize
+        t = k / fps
+        small = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+        net.setInput(cv2.dnn.blobFromImage(small, scalefactor=1.0 / 255.0))
+        ti, ci = time.perf_counter(), time.process_time()
+        heat = net.forward()[0, 0]
+        ti, ci = time.perf_counter() - ti, time.process_time() - ci
+        P = np.minimum(heat, 1.0)
+        mask = P >= thr
+        n = int(np.count_nonzero(mask))
+        z = R = None
+        if min_px <= n <= max_frac * W * H:
+            m = np.where(mask, P, 0.0)
+            mass = float(m.sum())
+            cx = float((m.sum(axis=0) * xs_grid).sum() / mass)
+            cy = float((m.sum(axis=1) * ys_grid).sum() / mass)
+            area_frac = n / (W * H)
+            Z = math.sqrt(fx * fy * a_eff / (area_frac * W * H))
+            if tr["min_range_m"] <= Z <= tr["max_range_m"]:
+                X, Y = (cx - W / 2) * Z / fx, (cy - H / 2) * Z / fy
+                z = np.array([Z, X, Y])  # body FRD: forward, right, down
+                sl = max(tr["centroid_std_px"] * Z / fx, tr["min_std_m"])
+                sv = max(tr["centroid_std_px"] * Z / fy, tr["min_std_m"])
+                sz = max(tr["range_std_frac"] * Z, tr["min_std_m"])
+                R = np.diag([sz * sz, sl * sl, sv * sv])
+        p = kf.step(t, z, R)
+        cmd = np.zeros(3)
+        if p is not None:
+            s = p + offset
+            d = float(np.linalg.norm(s))
+            if d > dead:
+                cmd = ctl["gain_per_s"] * s
+                sp = float(np.linalg.norm(cmd))
+                if sp > vmax:
+                    cmd *= vmax / sp
+        msg = link.set_position_target_local_ned_encode(int(round(t * 1000)) & 0xFFFFFFFF, 1, 1, 8, 3527, 0, 0, 0,
+                                                        float(cmd[0]), float(cmd[1]), float(cmd[2]), 0, 0, 0, 0, 0)
+        sock.sendto(msg.pack(link), dest)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if k >= 20:  # warm-up
+            total.append(dt)
+            total_cpu.append(dc)
+            infer.append(ti)
+            infer_cpu.append(ci)
+            commands += bool(cmd.any())
+    sock.close()
+    return {"frames": len(total), "clip_frames": n_clip, "median_us": pct(total, 0.5) * 1e6,
+            "p99_us": pct(total, 0.99) * 1e6, "dnn_median_us": pct(infer, 0.5) * 1e6,
+            "cpu_median_us": pct(total_cpu, 0.5) * 1e6, "cpu_p99_us": pct(total_cpu, 0.99) * 1e6,
+            "dnn_cpu_median_us": pct(infer_cpu, 0.5) * 1e6,
+            "nonzero_commands": commands}
+
+
+# -- multiply-adds and the core's peak ---------------------------------------------------------
+
+def graph_macs(model: Path) -> tuple[float, list[str]]:
+    import onnx
+    from onnx import shape_inference
+
+    m = shape_inference.infer_shapes(onnx.load(str(model)))
+    shapes = {}
+    for vi in list(m.graph.value_info) + list(m.graph.input) + list(m.graph.output):
+        shapes[vi.name] = [d.dim_value for d in vi.type.tensor_type.shape.dim]
+    inits = {i.name: list(i.dims) for i in m.graph.initializer}
+    total, lines = 0, []
+    for n in m.graph.node:
+        if n.op_type not in ("Conv", "ConvTranspose"):
+            continue
+        wt = inits[n.input[1]]
+        if n.op_type == "Conv":
+            o = shapes[n.output[0]]
+            macs = math.prod(o) * wt[1] * wt[2] * wt[3]
+        else:
+            i = shapes[n.input[0]]
+            macs = math.prod(i) * wt[1] * wt[2] * wt[3]
+        lines.append(f"{n.op_type:<14} {str(shapes.get(n.input[0])):<18} -> {str(shapes.get(n.output[0])):<18} {macs / 1e6:7.3f} M")
+        total += macs
+    return float(total), lines
+
+
+def core_peak() -> dict:
+    info = Path("/proc/cpuinfo").read_text()
+    flags = set(re.search(r"^flags\s*:(.*)$", info, re.M).group(1).split()) if "flags" in info else set()
+    mhz_m = re.search(r"^cpu MHz\s*:\s*([\d.]+)", info, re.M)
+    model_m = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
+    mhz = float(mhz_m.group(1)) if mhz_m else float("nan")
+    try:
+        mx = Path("/sys/devices/system/cpu/cpu0/cpufreq/cpuinfo_max_freq").read_text()
+        mhz = max(mhz, int(mx) / 1000)
+    except OSError:
+        pass
+    lanes = 16 if "avx512f" in flags else 8 if "avx2" in flags else 4
+    fma = 2 if "fma" in flags or "avx512f" in flags else 1
+    peak = mhz * 1e6 * lanes * fma
+    return {"cpu": model_m.group(1).strip() if model_m else "?", "mhz": mhz, "lanes": lanes, "fma_units": fma,
+            "peak_macs": peak,
+            "how": f"{mhz:.0f} MHz x {lanes} FP32 lanes ({'AVX-512' if lanes == 16 else 'AVX2' if lanes == 8 else 'SSE'}) "
+                   f"x {fma} FMA units (assumed) = {peak / 1e9:.1f} GMAC/s"}
+
+
+def sgemm_reference() -> float:
+    """Single-thread numpy SGEMM, GMAC/s (best of 5), in a child with one BLAS thread."""
+    code = ("import numpy as np,time\n"
+            "a=np.random.rand(768,768).astype(np.float32);b=np.random.rand(768,768).astype(np.float32);a@b\n"
+            "best=min((lambda t:(a@b,time.perf_counter()-t)[1])(time.perf_counter()) for _ in range(7))\n"
+            "print(768**3/best/1e9)\n")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    try:
+        return float(out.stdout.strip())
+    except ValueError:
+        return float("nan")
+
+
+# -- peak RSS of follower fly ------------------------------------------------------------------
+
+def fly_peak_rss(model: Path, clip: Path, scratch: Path, loops: int = 5) -> dict:
+    """Peak RSS of ``follower fly`` on the clip (looped ``loops`` times on its stdin): the
+    largest ``VmHWM`` of /proc/PID/status, sampled every 5 ms until it exits. (Not wait4's
+    ``ru_maxrss``: that survives exec and so counts the forked Python parent too.)"""
+    import threading
+
+    exe = common.find_binary()
+    rec = scratch / "rss_flights"
+    cfg = common.write_config(scratch / "rss.toml", model, rec)
+    header, fps, w, h, frames = common.read_y4m(clip)
+    port = common.closed_udp_port()
+    env = dict(os.environ, RUST_LOG="warn", NO_COLOR="1")
+    t0 = time.monotonic()
+    proc = subprocess.Popen([str(exe), "fly", "--config", str(cfg), "--source", "y4m:-", "--link",
+                             f"udpout:127.0.0.1:{port}"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env)
+    hwm = [0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            hwm[0] = max(hwm[0], common.rss_kib(proc.pid)[1])
+            time.sleep(0.005)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    assert proc.stdin is not None
+    proc.stdin.write(common.mono_header(w, h, fps))
+    for _ in range(loops):
+        for f in frames:
+            proc.stdin.write(b"FRAME\n" + f)
+    proc.stdin.close()
+    proc.stdin = None
+    out, err = proc.communicate(timeout=60)
+    done.set()
+    th.join()
+    m = re.search(r"frames:\s+(\d+)", out.decode(errors="replace"))
+    return {"rc": proc.returncode, "peak_rss_mb": hwm[0] / 1024.0, "frames": int(m.group(1)) if m else None,
+            "frames_fed": loops * len(frames), "wall_s": time.monotonic() - t0,
+            "log_tail": "\n".join((out + err).decode(errors="replace").splitlines()[-8:])}
+
+
+# -- the run -----------------------------------------------------------------------------------
+
+def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path, cpu: int | None) -> dict:
+    exe = REPO / "target" / "release" / "examples" / "bench_step"
+    if not exe.is_file():
+        raise SystemExit(f"{exe} is missing: cargo build --release --example bench_step")
+    out = scratch / f"bench_step_{threads}_{time.monotonic_ns()}.json"
+    cmd = [str(exe), "--clip", str(clip), "--model", str(model), "--threads", str(threads), "--rounds", str(rounds),
+           "--json", str(out)]
+    if cpu is not None:
+        cmd += ["--cpu", str(cpu)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, RUST_LOG="warn"))
+    if r.returncode != 0:
+        raise SystemExit(f"bench_step failed:\n{r.stdout}\n{r.stderr}")
+    return json.loads(out.read_text())
+
+
+def med(xs: list[float]) -> float:
+    return pct(xs, 0.5)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, help="ONNX model (default: the shipped one, else a Table I stand-in)")
+    ap.add_argument("--clip", type=Path, default=common.CLIP)
+    ap.add_argument("--rounds", type=int, default=30, help="Rust batches of 50 frames per run (default 30)")
+    ap.add_argument("--repeats", type=int, default=3, help="alternations of the Rust and Python runs (default 3)")
+    ap.add_argument("--cpu", type=int, help="pin the Rust bench thread to this CPU")
+    ap.add_argument("--json", type=Path, help="also write every figure here")
+    args = ap.parse_args(argv)
+
+    scratch = Path(tempfile.mkdtemp(prefix="follower-bench-"))
+    model, model_name = (args.model.resolve(), str(args.model)) if args.model else common.default_model(REPO / "target" / "bench")
+    print(f"model: {model_name}")
+    print(f"clip:  {args.clip}")
+    print(f"host:  {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (other work on the machine slows "
+          f"every figure; the ratios are measured side by side)")
+
+    # A sink for the Python stack's setpoints (nobody reads it: the datagrams are dropped).
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
+    port = sink.getsockname()[1]
+
+    runs_r, runs_py = [], []
+    for k in range(args.repeats):
+        runs_r.append(rust_bench(model, args.clip, 1, args.rounds, scratch, args.cpu))
+        runs_py.append(python_stack(model, args.clip, args.rounds * 50 // 2, port))
+        print(f"  run {k + 1}/{args.repeats}: a {runs_r[-1]['inference_median_us']:.0f} us, "
+              f"b {runs_r[-1]['step_median_us']:.0f} us, c {runs_py[-1]['median_us']:.0f} us", flush=True)
+    two = rust_bench(model, args.clip, 2, max(5, args.rounds // 2), scratch, None)
+    sink.close()
+
+    # Wall clock (what a frame takes on this machine now) and thread / process CPU time (what it
+    # costs: the same figure without the time the thread waited for a core). On an idle machine
+    # they agree; on a loaded or `nice`d one only the CPU times compare fairly, so the ratios are
+    # taken on CPU time, and the wall-clock ratios are printed beside them.
+    a = med([r["inference_median_us"] for r in runs_r])
+    b = med([r["step_median_us"] for r in runs_r])
+    b_enc = med([r["step_encode_only_median_us"] for r in runs_r])
+    b_p99 = med([r["step_p99_us"] for r in runs_r])
+    a_cpu = med([r["inference_cpu_median_us"] for r in runs_r])
+    b_cpu = med([r["step_cpu_median_us"] for r in runs_r])
+    b_cpu_p99 = med([r["step_cpu_p99_us"] for r in runs_r])
+    c = med([r["median_us"] for r in runs_py])
+    c_p99 = med([r["p99_us"] for r in runs_py])
+    c_cpu = med([r["cpu_median_us"] for r in runs_py])
+    c_cpu_p99 = med([r["cpu_p99_us"] for r in runs_py])
+    c_dnn = med([r["dnn_median_us"] for r in runs_py])
+    c_dnn_cpu = med([r["dnn_cpu_median_us"] for r in runs_py])
+    r1, r2 = b_cpu / a_cpu, c_cpu / b_cpu
+    r1_wall, r2_wall = b / a, c / b
+
+    macs, mac_lines = graph_macs(model)
+    peak = core_peak()
+    sgemm = sgemm_reference()
+    rss = fly_peak_rss(model, args.clip, scratch)
+
+    print()
+    print("us per frame                                wall: median      p99    CPU time: median      p99")
+    print(f"(a) bare ONNX Runtime inference (Rust)          {a:9.1f} {pct([r['inference_p99_us'] for r in runs_r], 0.5):8.1f}"
+          f"              {a_cpu:9.1f} {med([r['inference_cpu_p99_us'] for r in runs_r]):8.1f}")
+    print(f"(b) follower: frame -> setpoint bytes written   {b:9.1f} {b_p99:8.1f}              {b_cpu:9.1f} {b_cpu_p99:8.1f}")
+    print(f"    (b without the link: step + encode only)    {b_enc:9.1f}")
+    print(f"(c) Python: cv2.dnn + numpy + Kalman + pymavlink {c:8.1f} {c_p99:8.1f}              {c_cpu:9.1f} {c_cpu_p99:8.1f}")
+    print(f"    (cv2.dnn forward alone)                     {c_dnn:9.1f}                       {c_dnn_cpu:9.1f}")
+    print(f"latency frame arrival -> setpoint bytes (b): p50 {b:.0f} us, p99 {b_p99:.0f} us wall "
+          f"(CPU time p50 {b_cpu:.0f} us, p99 {b_cpu_p99:.0f} us)")
+    print(f"ratio b/a = {r1:.3f} on CPU time, {r1_wall:.3f} wall (goal <= 1.15: {'met' if r1 <= 1.15 else 'NOT met'}); "
+          f"c/b = {r2:.2f} on CPU time, {r2_wall:.2f} wall (goal >= 2.5: {'met' if r2 >= 2.5 else 'NOT met'})")
+    print(f"intra-op threads: 1 -> a {a:.1f} us, b {b:.1f} us; 2 -> a {two['inference_median_us']:.1f} us, "
+          f"b {two['step_median_us']:.1f} us, wall (a2/a1 = {two['inference_median_us'] / a:.2f}; with 2 threads the "
+          f"thread CPU time misses the second thread, so only wall time compares)")
+    print(f"multiply-adds per frame (from the graph): {macs / 1e6:.2f} M")
+    for line in mac_lines:
+        print(f"    {line}")
+    ach_a, ach_b = macs / (a_cpu * 1e-6), macs / (b_cpu * 1e-6)
+    print(f"achieved (on CPU time): {ach_a / 1e9:.1f} GMAC/s in bare inference, {ach_b / 1e9:.1f} GMAC/s over the whole step")
+    print(f"core peak: {peak['cpu']}: {peak['how']}; inference reaches {100 * ach_a / peak['peak_macs']:.0f} % of it, "
+          f"the whole step {100 * ach_b / peak['peak_macs']:.0f} %")
+    print(f"    (measured reference: numpy SGEMM 768^3, one thread, best of 7: {sgemm:.1f} GMAC/s)")
+    print(f"peak RSS of follower fly: {rss['peak_rss_mb']:.1f} MB ({rss['frames']} of {rss['frames_fed']} frames, "
+          f"exit {rss['rc']}; goal <= 64 MB: {'met' if rss['peak_rss_mb'] <= 64 else 'NOT met'})")
+    doc = {"model": model_name, "a_us": a, "a_cpu_us": a_cpu, "b_us": b, "b_p99_us": b_p99, "b_cpu_us": b_cpu,
+           "b_cpu_p99_us": b_cpu_p99, "b_encode_only_us": b_enc, "c_us": c, "c_p99_us": c_p99, "c_cpu_us": c_cpu,
+           "c_cpu_p99_us": c_cpu_p99, "c_dnn_us": c_dnn, "c_dnn_cpu_us": c_dnn_cpu, "ratio_b_a": r1, "ratio_c_b": r2,
+           "ratio_b_a_wall": r1_wall, "ratio_c_b_wall": r2_wall, "threads2": two, "macs_per_frame": macs, "achieved_macs_inference": ach_a,
+           "achieved_macs_step": ach_b, "peak": peak, "sgemm_gmacs": sgemm, "rss": rss, "runs_rust": runs_r,
+           "runs_python": runs_py}
+    if args.json:
+        args.json.write_text(json.dumps(doc, indent=2))
+    print(f"pipeline/inference={r1:.3f} opencv_python/pipeline={r2:.2f} p99_us={b_p99:.0f} rss_mb={rss['peak_rss_mb']:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
