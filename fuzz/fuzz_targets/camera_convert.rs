@@ -14,10 +14,12 @@ fuzz_target!(|data: &[u8]| {
     // Sizes as a driver might answer: 1..=256 each (the JPEG decoder is capped at them).
     let width = 1 + data[1] as usize;
     let height = 1 + data[2] as usize;
-    // 0 = tightly packed; otherwise some padding (possibly too little: then it is refused).
+    // 0 = tightly packed; otherwise the row plus or minus up to 127 bytes (less than a row is
+    // what a confused driver might say: the converter must cope).
+    let row = width * format.bytes_per_pixel().max(1);
     let stride = match data[3] {
         0 => 0,
-        s => width * format.bytes_per_pixel().max(1) + s as usize - 128,
+        s => (row + s as usize).saturating_sub(128).max(1),
     };
     let split = data[4] as usize;
     let body = &data[5..];

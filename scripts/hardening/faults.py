@@ -199,7 +199,8 @@ class FaultFly(P.Fly):
                     self.cache[key] = frame
                 kind = "frame"
                 if self.noise:
-                    frame = bytes(self.rng.getrandbits(8) for _ in range(P.W * P.H))
+                    # Dark top-left pixel: the NaN model's trigger is a fault of its own.
+                    frame = b"\x00" + bytes(self.rng.getrandbits(8) for _ in range(P.W * P.H - 1))
                     kind = "noise"
                 if self.nan_pixel:
                     frame = b"\xff" + frame[1:]

@@ -21,18 +21,66 @@ use std::sync::Arc;
 use super::{FrameSource, SourceError};
 use crate::frame::FrameRef;
 
-/// Counts the bytes the decoder pulls.
+/// The largest width or height read, pixels: far above any camera (`source.width` and
+/// `height` stop at 8192), and small enough that no frame size can overflow. The `y4m` crate
+/// multiplies width by height unchecked, so the header is checked here first (issue 7: a
+/// header claiming W600000000006 made it panic).
+pub const MAX_DIMENSION: u64 = 16384;
+
+/// The longest stream header the `y4m` crate reads.
+const MAX_HEADER: usize = 1024;
+
+/// Counts the bytes the decoder pulls; serves the header read ahead of it first.
 struct Counting<R> {
+    prefix: Vec<u8>,
+    pos: usize,
     inner: R,
     count: Arc<AtomicU64>,
 }
 
 impl<R: Read> Read for Counting<R> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let n = self.inner.read(buf)?;
+        let n = if self.pos < self.prefix.len() {
+            let n = buf.len().min(self.prefix.len() - self.pos);
+            buf[..n].copy_from_slice(&self.prefix[self.pos..self.pos + n]);
+            self.pos += n;
+            n
+        } else {
+            self.inner.read(buf)?
+        };
         self.count.fetch_add(n as u64, Ordering::Relaxed);
         Ok(n)
     }
+}
+
+/// Reads the stream header line (up to and including its newline, at most [`MAX_HEADER`]
+/// bytes) and refuses a width or height above [`MAX_DIMENSION`]. Returns the bytes read, for
+/// the decoder to read again; anything else wrong with them is the decoder's to report.
+fn read_header<R: Read>(reader: &mut R, name: &str) -> Result<Vec<u8>, SourceError> {
+    let mut line = Vec::with_capacity(64);
+    let mut byte = [0u8; 1];
+    while line.len() < MAX_HEADER {
+        match reader.read(&mut byte) {
+            Ok(0) => break,
+            Ok(_) => {
+                line.push(byte[0]);
+                if byte[0] == b'\n' {
+                    break;
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(SourceError::Format(format!("{name}: cannot read the Y4M header ({e})"))),
+        }
+    }
+    for tok in line.split(|&b| b == b' ' || b == b'\n') {
+        let (Some(&key @ (b'W' | b'H')), Some(digits)) = (tok.first(), tok.get(1..)) else { continue };
+        let Some(v) = std::str::from_utf8(digits).ok().and_then(|d| d.parse::<u64>().ok()) else { continue };
+        if v > MAX_DIMENSION {
+            let what = if key == b'W' { "width" } else { "height" };
+            return Err(SourceError::Format(format!("{name}: a frame {what} of {v} pixels in the Y4M header; at most {MAX_DIMENSION} is read")));
+        }
+    }
+    Ok(line)
 }
 
 /// A Y4M stream.
@@ -91,9 +139,10 @@ fn frame_params(raw: Option<&[u8]>) -> Result<FrameParams, String> {
 
 impl<R: Read> Y4mSource<R> {
     /// Reads the header. `name` is used in messages.
-    pub fn new(reader: R, name: String) -> Result<Self, SourceError> {
+    pub fn new(mut reader: R, name: String) -> Result<Self, SourceError> {
         let count = Arc::new(AtomicU64::new(0));
-        let decoder = y4m::Decoder::new(Counting { inner: reader, count: count.clone() }).map_err(|e| match e {
+        let prefix = read_header(&mut reader, &name)?;
+        let decoder = y4m::Decoder::new(Counting { prefix, pos: 0, inner: reader, count: count.clone() }).map_err(|e| match e {
             y4m::Error::EOF => SourceError::Format(format!("{name}: empty or truncated Y4M header")),
             other => SourceError::Format(format!("{name}: not a readable Y4M stream ({other})")),
         })?;
@@ -298,6 +347,28 @@ mod tests {
                 other => panic!("{params:?}: {other:?}"),
             }
         }
+    }
+
+    /// Issue 7 (fuzzing, `y4m_source`): the crash input, a header whose width and height
+    /// overflow their product in the `y4m` crate; and the largest sizes still accepted.
+    #[test]
+    fn issue7_a_huge_frame_size_in_the_header_is_a_format_error_not_a_panic() {
+        let crash = b"YUV4MPEG2 W000000000000000600000000006 H5000000000000005\n F\x8b\x00\x00 F\x8b\x00\x00\n\x80\x80\x80\x80\x80\x80\x80\x80";
+        match Y4mSource::new(std::io::Cursor::new(crash.to_vec()), "fuzz".into()) {
+            Err(SourceError::Format(m)) => assert!(m.contains("width") && m.contains("16384"), "{m}"),
+            other => panic!("{:?}", other.map(|s| s.size())),
+        }
+        for h in ["H16385", "H99999999999999999999999"] {
+            let text = format!("YUV4MPEG2 W8 {h} F24:1 Cmono\n");
+            assert!(matches!(Y4mSource::new(std::io::Cursor::new(text.into_bytes()), "x".into()), Err(SourceError::Format(_))), "{h}");
+        }
+        // At the limit the header is taken (and the frame read as usual).
+        let s = Y4mSource::new(std::io::Cursor::new(b"YUV4MPEG2 W16384 H1 F24:1 Cmono\n".to_vec()), "x".into()).unwrap();
+        assert_eq!(s.size(), (16384, 1));
+        // The header read ahead is read again by the decoder: frames and byte counts unchanged.
+        let (frames, err) = read_all(clip("mono", 6, 4, 2));
+        assert!(err.is_none());
+        assert_eq!(frames.len(), 2);
     }
 
     #[test]
