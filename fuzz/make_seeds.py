@@ -85,6 +85,10 @@ def seeds_config() -> None:
         b"[failsafe]\nframe_timeout_periods = 3.0\nlost_leader_action = \"land\"\n"
         b"[source]\nuri = \"y4m:-\"\nread_timeout_s = 0.5\n[link]\naddress = \"udpout:127.0.0.1:14540\"\n")
     put("config_parse", "bad.toml", b"[camera]\nhfov_deg = nan\n[track]\nmin_range_m = 5.0\nmax_range_m = 2.0\n")
+    # Timeouts that are finite but do not fit a Duration (issue 7: they panicked downstream).
+    put("config_parse", "huge_timeouts.toml", b"[source]\nread_timeout_s = 1e300\n[failsafe]\nframe_timeout_periods = 1e300\n"
+        b"autopilot_timeout_s = 1e300\n")
+    put("config_parse", "huge_failsafe.toml", b"[failsafe]\nframe_timeout_periods = 1e300\n")
 
 
 class _Buf:

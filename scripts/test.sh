@@ -11,4 +11,8 @@ echo "== cargo test"
 cargo test --quiet 2>&1 || status=1
 echo "== pytest scripts/tests"
 .venv/bin/python -m pytest -q scripts/tests 2>&1 || status=1
+if [ "${FOLLOWER_SKIP_DEPLOY:-0}" != 1 ]; then
+  echo "== scripts/deploy-check.sh"
+  scripts/deploy-check.sh 2>&1 || status=1
+fi
 exit $status

@@ -22,6 +22,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::Deserialize;
 
+use crate::measure::BlobMode;
+
 /// A configuration error; the message names the offending key where there is one.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -210,16 +212,24 @@ impl Default for RawInference {
 pub struct RawMeasure {
     /// Threshold h_m on P = min(H, 1) (default 0.85, in (0, 1]).
     pub threshold: f64,
-    /// Fewer pixels above threshold than this is "no detection", pixels (default 6).
+    /// A blob of fewer pixels than this is "no detection", pixels (default 6).
     pub min_area_px: u32,
     /// A larger area fraction than this is "no detection" (something covers the lens),
-    /// fraction of the image (default 0.5, in (0, 1]).
+    /// fraction of the image (default 0.5, in (0, 1]). Counts every pixel above threshold,
+    /// whatever `blob` is.
     pub max_area_frac: f64,
+    /// Which thresholded pixels make the blob: `"all"` (every pixel above threshold, the
+    /// paper's eqs. 6-9) or `"largest"` (only the largest 8-connected component; ties: the
+    /// larger mass). Default `"largest"`, which departs from the paper: clutter pixels far from
+    /// the leader drag the whole-image centroid and inflate the area (on the committed replay
+    /// clip with the shipped model, median centroid error 5.2 px against 8.0 px with `"all"`).
+    /// See [`crate::measure::BlobMode`].
+    pub blob: String,
 }
 
 impl Default for RawMeasure {
     fn default() -> Self {
-        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5 }
+        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5, blob: BlobMode::default().as_str().into() }
     }
 }
 
@@ -359,6 +369,8 @@ pub struct MeasureConfig {
     pub threshold: f32,
     pub min_area_px: usize,
     pub max_area_frac: f64,
+    /// `measure.blob`.
+    pub blob: BlobMode,
 }
 
 #[derive(Debug, Clone)]
@@ -487,7 +499,11 @@ impl RawConfig {
         }
         let pixels = (inference.input_width * inference.input_height) as f64;
         ordered("measure.min_area_px", m.min_area_px as f64, "measure.max_area_frac (in pixels)", max_area_frac * pixels)?;
-        let measure = MeasureConfig { threshold: threshold as f32, min_area_px: m.min_area_px as usize, max_area_frac };
+        let blob = BlobMode::from_name(&m.blob).ok_or_else(|| {
+            let want = BlobMode::NAMES.map(|n| format!("\"{n}\"")).join(" or ");
+            ConfigError::invalid("measure.blob", format!("unknown variant \"{}\", expected {want}", m.blob))
+        })?;
+        let measure = MeasureConfig { threshold: threshold as f32, min_area_px: m.min_area_px as usize, max_area_frac, blob };
 
         let t = &self.track;
         let track = TrackConfig {
@@ -571,6 +587,19 @@ mod tests {
         assert_eq!(c.control.formation_offset_m, Vector3::new(-2.0, 0.0, 0.0));
         assert!((c.control.dead_zone_radius_m - 0.08).abs() < 1e-12);
         assert_eq!(c.measure.threshold, 0.85);
+        assert_eq!(c.measure.blob, BlobMode::Largest);
+    }
+
+    #[test]
+    fn measure_blob_takes_all_or_largest_and_names_the_key_otherwise() {
+        assert_eq!(parse("[measure]\nblob = \"all\"\n").unwrap().measure.blob, BlobMode::All);
+        assert_eq!(parse("[measure]\nblob = \"largest\"\n").unwrap().measure.blob, BlobMode::Largest);
+        for bad in ["\"biggest\"", "\"Largest\"", "\"\""] {
+            let e = err(&format!("[measure]\nblob = {bad}\n"));
+            assert!(e.contains("measure.blob") && e.contains("unknown variant") && e.contains("\"all\" or \"largest\""), "{e}");
+        }
+        let e = err("[measure]\nblob = 1\n");
+        assert!(e.contains("blob"), "{e}");
     }
 
     #[test]

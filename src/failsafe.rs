@@ -224,6 +224,22 @@ fn positive(key: &str, v: f64) -> Result<f64, String> {
     }
 }
 
+/// The longest timeout accepted (s). Timeouts become `Duration`s in the link's sender thread,
+/// and a huge one would panic there (issue 7: `frame_timeout_periods = 1e300` killed the
+/// sender, and with it the heartbeat and the zero on a stall); nothing sensible waits an hour.
+pub const MAX_TIMEOUT_S: f64 = 3600.0;
+
+/// The most frame periods `failsafe.frame_timeout_periods` accepts.
+pub const MAX_FRAME_TIMEOUT_PERIODS: f64 = 100.0;
+
+fn at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<f64, String> {
+    if v <= max {
+        Ok(v)
+    } else {
+        Err(format!("{key} must be at most {max} {unit}, got {v}"))
+    }
+}
+
 impl FailsafeConfig {
     /// Checks every field; the error names the key.
     pub fn validate(&self) -> Result<FailsafeParams, String> {
@@ -235,16 +251,13 @@ impl FailsafeConfig {
                 frame_timeout_periods
             ));
         }
+        at_most("failsafe.frame_timeout_periods", frame_timeout_periods, MAX_FRAME_TIMEOUT_PERIODS, "frame periods")?;
+        let autopilot_timeout_s = positive("failsafe.autopilot_timeout_s", self.autopilot_timeout_s)?;
+        let lost_leader_timeout_s = positive("failsafe.lost_leader_timeout_s", self.lost_leader_timeout_s)?;
         Ok(FailsafeParams {
             frame_timeout_periods,
-            autopilot_timeout_s: positive(
-                "failsafe.autopilot_timeout_s",
-                self.autopilot_timeout_s,
-            )?,
-            lost_leader_timeout_s: positive(
-                "failsafe.lost_leader_timeout_s",
-                self.lost_leader_timeout_s,
-            )?,
+            autopilot_timeout_s: at_most("failsafe.autopilot_timeout_s", autopilot_timeout_s, MAX_TIMEOUT_S, "s")?,
+            lost_leader_timeout_s: at_most("failsafe.lost_leader_timeout_s", lost_leader_timeout_s, MAX_TIMEOUT_S, "s")?,
             lost_leader_action: self.lost_leader_action,
         })
     }
@@ -588,6 +601,32 @@ mod tests {
             let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
             let e = c.validate().unwrap_err();
             assert!(e.contains(&format!("failsafe.{k}")), "{e}");
+        }
+    }
+
+    /// Issue 7 (config fuzz target): `frame_timeout_periods = 1e300` validated, and the link's
+    /// sender thread then panicked turning it into a `Duration` (no more HEARTBEAT, keepalive or
+    /// zero on a stall). Huge timeouts are refused now; every accepted one is a `Duration` at
+    /// any frame rate a source may report.
+    #[test]
+    fn issue7_huge_timeouts_are_refused_and_accepted_ones_are_durations() {
+        for (k, v) in [("frame_timeout_periods", "1e300"), ("frame_timeout_periods", "101"), ("autopilot_timeout_s", "1e300"), ("lost_leader_timeout_s", "3601")] {
+            let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
+            let e = c.validate().unwrap_err();
+            assert!(e.contains(&format!("failsafe.{k}")) && e.contains("at most"), "{k}: {e}");
+        }
+        let c = FailsafeConfig {
+            frame_timeout_periods: MAX_FRAME_TIMEOUT_PERIODS,
+            autopilot_timeout_s: MAX_TIMEOUT_S,
+            lost_leader_timeout_s: MAX_TIMEOUT_S,
+            ..Default::default()
+        };
+        let p = c.validate().unwrap();
+        for fps in [1.0 / u32::MAX as f64, 1e-3, 1.0, 30.0, 240.0] {
+            let s = p.settings(fps);
+            for t in [s.frame_timeout_s, s.autopilot_timeout_s, s.lost_leader_timeout_s] {
+                assert!(std::time::Duration::try_from_secs_f64(t).is_ok(), "{t} s at {fps} fps");
+            }
         }
     }
 }

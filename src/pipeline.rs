@@ -27,7 +27,7 @@ use crate::config::Config;
 use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
 use crate::localise::{level_from_body, CameraModel};
-use crate::measure::{self, Blob, Measurement};
+use crate::measure::{Blob, BlobFinder, Measurement};
 use crate::segment::{OrtSegmenter, SegmentError, Segmenter};
 use crate::track::{FixOutcome, TrackState, Tracker};
 
@@ -153,6 +153,8 @@ pub struct Pipeline {
     resizer: AreaResizer,
     segmenter: Box<dyn Segmenter>,
     measure_cfg: crate::config::MeasureConfig,
+    /// Label and flood-fill buffers of `measure.blob = "largest"`, sized for the model input.
+    blob_finder: BlobFinder,
     camera: CameraModel,
     tracker: Tracker,
     controller: Controller,
@@ -186,6 +188,7 @@ impl Pipeline {
             resizer: AreaResizer::new(w, h),
             segmenter,
             measure_cfg: cfg.measure.clone(),
+            blob_finder: BlobFinder::new(w, h),
             camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader),
             tracker: Tracker::new(cfg.track.clone()),
             controller: Controller::new(cfg.control.clone()),
@@ -293,10 +296,9 @@ impl Pipeline {
             self.record.refusal = Some(Refusal::InferenceFailed);
         }
 
-        let (w, h) = self.resizer.out_size();
         let mut fix = None;
         if self.record.refusal.is_none() {
-            match measure::measure(&self.heatmap, w, h, &self.measure_cfg) {
+            match self.blob_finder.measure(&self.heatmap, &self.measure_cfg) {
                 Measurement::NonFinite { index } => {
                     tracing::warn!(frame = frame.index(), index, "heatmap holds NaN/Inf; frame refused, command zero");
                     self.record.refusal = Some(Refusal::NonFiniteHeatmap);
@@ -381,7 +383,10 @@ mod tests {
     }
 
     fn pipeline() -> Pipeline {
-        let cfg = Config::defaults(Path::new("/"));
+        pipeline_with(Config::defaults(Path::new("/")))
+    }
+
+    fn pipeline_with(cfg: Config) -> Pipeline {
         let (w, h) = (cfg.inference.input_width, cfg.inference.input_height);
         Pipeline::with_segmenter(&cfg, Box::new(Identity(w, h))).unwrap()
     }
@@ -437,6 +442,38 @@ mod tests {
         // Same camera-frame fix either way: only the frame it is expressed in changed.
         assert_eq!(r.leader_cam_m, Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac).unwrap()));
         assert!(r.detected, "the level fix reached the filter");
+    }
+
+    #[test]
+    fn clutter_away_from_the_leader_drags_the_all_centroid_but_not_the_largest_blob() {
+        use crate::measure::BlobMode;
+        let body = Vector3::new(3.0, 0.1, 0.05);
+        let mut cfg = Config::defaults(Path::new("/"));
+        assert_eq!(cfg.measure.blob, BlobMode::Largest, "the default");
+        let mut largest = pipeline_with(cfg.clone());
+        cfg.measure.blob = BlobMode::All;
+        let mut all = pipeline_with(cfg);
+        let (w, h) = largest.input_size();
+        let clean = frame_with_leader(&largest, &body);
+        // A 3x3 bright patch in the top-left corner, far from the leader.
+        let mut cluttered = clean.clone();
+        for j in 2..5 {
+            for i in 2..5 {
+                cluttered[j * w + i] = 250;
+            }
+        }
+        let step = |p: &mut Pipeline, luma: &[u8]| p.step(FrameRef::new(luma, w, h, 0.0, 0).unwrap()).blob;
+        let (lc, lx) = (step(&mut largest, &clean), step(&mut largest, &cluttered));
+        let (ac, ax) = (step(&mut all, &clean), step(&mut all, &cluttered));
+        // One component: both modes agree on the clean frame.
+        assert_eq!(lc, ac);
+        assert!(lc.pixels > 40, "{lc:?}");
+        // The clutter is ignored by "largest", bit for bit ...
+        assert_eq!(lx, lc);
+        // ... and counted by "all": 9 more pixels and a centroid pulled several pixels away.
+        assert_eq!(ax.pixels, ac.pixels + 9);
+        let ([x0, y0], [x1, y1]) = (ac.centroid_px.unwrap(), ax.centroid_px.unwrap());
+        assert!((x1 - x0).hypot(y1 - y0) > 3.0, "{ac:?} -> {ax:?}");
     }
 
     #[test]

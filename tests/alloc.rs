@@ -1,7 +1,9 @@
 //! No heap allocation per frame in steady state: a counting global allocator watches
 //! `Pipeline::step` on the real ONNX Runtime path (Table I network), for frames at the model
 //! size and at another size (the area resize), after a few warm-up frames, and with and
-//! without an attitude to de-rotate by.
+//! without an attitude to de-rotate by; and the blob selection of both `measure.blob` modes
+//! (the default "largest" labels 8-connected components with buffers sized once) on frames of
+//! many components, one image-filling component and none.
 //!
 //! It counts Rust allocations on the calling thread (ONNX Runtime's own C++ allocator is not
 //! the global allocator, and with one intra-op thread it plans its memory once on the first run).
@@ -12,7 +14,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use follower::frame::FrameRef;
-use follower::pipeline::Pipeline;
+use follower::measure::BlobMode;
+use follower::pipeline::{Pipeline, Rejection};
 
 struct Counting;
 
@@ -61,6 +64,7 @@ fn steady_state_step_allocates_nothing() {
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "t1.onnx", &common::onnx::table1(96, 72, 3));
     let cfg = common::config_with_model(&model);
+    assert_eq!(cfg.measure.blob, BlobMode::Largest, "the shipped config measures the largest blob");
     let mut pipe = Pipeline::from_config(&cfg).unwrap();
     let cfg_clip = cfg.clone();
     let (clip, _) = common::synthetic_clip(&cfg_clip);
@@ -131,5 +135,86 @@ fn every_branch_of_the_chain_allocates_nothing() {
     assert!(commands > 50, "the clip must drive commands ({commands})");
     for s in ["tracking", "coasting", "lost"] {
         assert!(states.contains(s), "state {s} not exercised: {states:?}");
+    }
+}
+
+/// 96x72 frames for the blob selection: the leader (a disc) among clutter of many components
+/// (specks, diagonal chains, blobs at the borders), a frame lit everywhere (one component over
+/// the whole image: the flood fill's deepest stack), lit rows joined into one component, pairs
+/// of lit rows (24 components, two thirds of the image), and a dark frame.
+fn blob_frames() -> Vec<Vec<u8>> {
+    let (w, h) = (96usize, 72usize);
+    let mut frames = Vec::new();
+    for k in 0..24usize {
+        let mut img = vec![40u8; w * h];
+        let (u, v) = (30.0 + 1.5 * k as f64, 36.0 + 8.0 * (k as f64 * 0.4).sin());
+        for j in 0..h {
+            for i in 0..w {
+                if (i as f64 + 0.5 - u).powi(2) + (j as f64 + 0.5 - v).powi(2) <= 20.0 {
+                    img[j * w + i] = 240;
+                }
+            }
+        }
+        // Specks, a diagonal chain and blobs touching the image borders.
+        for s in 0..12 {
+            img[((k * 131 + s * 577) * 7) % (w * h)] = 250;
+        }
+        for d in 0..6 {
+            img[(5 + d) * w + 80 + d] = 230;
+        }
+        for j in 0..3 {
+            img[j * w] = 235;
+            img[(h - 1 - j) * w + w - 1] = 235;
+            img[(h - 1) * w + j] = 235;
+        }
+        frames.push(img);
+    }
+    frames.push(vec![250u8; w * h]);
+    frames.push((0..w * h).map(|i| if (i / w) % 2 == 0 || i % w == 7 { 250 } else { 0 }).collect());
+    frames.push((0..w * h).map(|i| if (i / w) % 3 != 2 { 250 } else { 0 }).collect());
+    frames.push(vec![0u8; w * h]);
+    frames
+}
+
+#[test]
+fn blob_selection_allocates_nothing_in_either_mode() {
+    let d = tempfile::tempdir().unwrap();
+    let model = common::write(d.path(), "id.onnx", &common::onnx::elementwise("Identity", 96, 72));
+    let frames = blob_frames();
+    for mode in [BlobMode::Largest, BlobMode::All] {
+        let mut cfg = common::config_with_model(&model);
+        cfg.measure.blob = mode;
+        let mut pipe = Pipeline::from_config(&cfg).unwrap();
+        pipe.step(FrameRef::new(&frames[0], 96, 72, 0.0, 0).unwrap());
+        let mut seen = Vec::with_capacity(4 * frames.len());
+        let (_, n) = count(|| {
+            for round in 0..4 {
+                for (k, f) in frames.iter().enumerate() {
+                    let i = (round * frames.len() + k + 1) as u64;
+                    let r = pipe.step(FrameRef::new(f, 96, 72, i as f64 / 24.0, i).unwrap());
+                    seen.push((k, r.blob.pixels, r.detected, r.rejection));
+                }
+            }
+        });
+        assert_eq!(n, 0, "Pipeline::step allocated {n} times with measure.blob = {mode:?}");
+
+        // The branches really ran: detections among clutter, an image-filling component and
+        // lit rows refused as too large, a dark frame too small.
+        let bright = |k: usize| frames[k].iter().filter(|&&v| v as f32 / 255.0 >= cfg.measure.threshold).count();
+        let last = frames.len() - 1;
+        assert!(seen.iter().any(|s| s.0 < 24 && s.2), "{mode:?}: no detection among the clutter");
+        for &(k, pixels, _, rejection) in &seen {
+            if k < 24 {
+                // The leader disc is about 61 px; the clutter adds at least 20 px to the image.
+                match mode {
+                    BlobMode::Largest => assert!(pixels < bright(k) && (50..=70).contains(&pixels), "frame {k}: {pixels} of {}", bright(k)),
+                    BlobMode::All => assert_eq!(pixels, bright(k), "frame {k}"),
+                }
+            } else if k == last {
+                assert_eq!((pixels, rejection), (0, Some(Rejection::TooSmall)), "frame {k}");
+            } else {
+                assert_eq!(rejection, Some(Rejection::TooLarge), "frame {k} ({mode:?}, {pixels} px)");
+            }
+        }
     }
 }

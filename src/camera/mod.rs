@@ -140,11 +140,13 @@ impl SourceConfig {
         let dim = |k: &str, v: u32| {
             if (8..=8192).contains(&v) { Ok(v) } else { Err(format!("source.{k} must be in [8, 8192], got {v}")) }
         };
+        // At most an hour: `Duration::from_secs_f64` panics on a huge value (issue 7:
+        // `read_timeout_s = 1e300` panicked at start), and no camera wait is that long.
         let secs = |k: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
+            if v.is_finite() && v > 0.0 && v <= 3600.0 {
                 Ok(Duration::from_secs_f64(v))
             } else {
-                Err(format!("source.{k} must be a positive finite number of seconds, got {v}"))
+                Err(format!("source.{k} must be a positive number of seconds, at most 3600, got {v}"))
             }
         };
         if !(1..=240).contains(&self.fps) {
@@ -510,6 +512,20 @@ mod tests {
             assert!(e.contains(&format!("source.{k}")), "{k}: {e}");
         }
         assert!(toml::from_str::<SourceConfig>("device = 1").is_err());
+    }
+
+    /// Issue 7 (hardening): `read_timeout_s = 1e300` was finite and positive, and
+    /// `Duration::from_secs_f64` panicked on it when `follower fly` started.
+    #[test]
+    fn issue7_a_huge_timeout_is_an_error_not_a_panic() {
+        for k in ["read_timeout_s", "reopen_min_s", "reopen_max_s"] {
+            let text = if k == "reopen_max_s" { format!("{k} = 1e300") } else { format!("{k} = 1e300\nreopen_max_s = 1e300") };
+            let c: SourceConfig = toml::from_str(&text).unwrap();
+            let e = c.validate().unwrap_err();
+            assert!(e.contains("source.") && e.contains("at most 3600"), "{k}: {e}");
+        }
+        let c: SourceConfig = toml::from_str("read_timeout_s = 3600.0\nreopen_max_s = 3600.0").unwrap();
+        assert_eq!(c.validate().unwrap().capture.read_timeout, Duration::from_secs(3600));
     }
 
     #[test]
