@@ -7,7 +7,7 @@
 #      on fold 0, at a reduced budget;
 #   3. pixel precision/recall on each run's held-out fold (models/eval.json, models/pr.png);
 #   4. export to ONNX (opset 17, onnxruntime parity check) with model cards, the golden frames
-#      for the Rust parity test, and the real-webcam strip (out/webcam/).
+#      for the Rust parity test, and the real-webcam strip (out/eval/webcam_strip.png; it shows the authors footage, so it stays out of the repository).
 # Budgets default to the ones the committed models were trained with on a 2-core CPU; raise
 # them on a bigger machine (CUDA is used when present):
 #   FINAL_PASSES=150000 FOLD_PASSES=30000 JOBS=2 THREADS=1 scripts/train_models.sh
@@ -45,4 +45,4 @@ ml export out/runs/siamese_ws0.1/final.pt models/follower_siamese_96x72.onnx --e
 ml export out/runs/baseline_ws0/final.pt models/follower_baseline_96x72.onnx --eval models/eval.json
 ml fixtures --no-clip --golden-model models/follower_siamese_96x72.onnx
 ml webcam models/follower_siamese_96x72.onnx models/follower_baseline_96x72.onnx
-echo "train_models: done (models/, out/webcam/)"
+echo "train_models: done (models/, out/eval/webcam_strip.png)"

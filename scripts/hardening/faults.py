@@ -431,12 +431,21 @@ def main_flight(rep: Report, out: Path, model: Path, quick: bool, ap_timeout: fl
         k_end = fly.frames_written
         time.sleep(0.1)
         sps = ap.setpoints(t_nan, P.now())
-        own = next((r for r in sps if r.msg.time_boot_ms == stamp(k_nan)), None)
+        # A frame's own setpoint: the last one with its stamp (a keepalive of the frame before
+        # may carry the same stamp, and arrives first).
+        def own_of(k: int):
+            return next((r for r in reversed(sps) if r.msg.time_boot_ms == stamp(k)), None)
+
+        own = own_of(k_nan)
         rep.check(row, "the NaN frame's own setpoint is zero", own is not None and P.is_zero(own.msg),
                   "missing" if own is None else f"v = ({own.msg.vx:.3f}, {own.msg.vy:.3f}, {own.msg.vz:.3f})")
-        nan_sps = [r for r in sps if stamp(k_nan) <= r.msg.time_boot_ms < stamp(k_end)]
-        rep.check(row, "zero for every NaN frame", bool(nan_sps) and all(P.is_zero(r.msg) for r in nan_sps),
-                  f"{len(nan_sps)} setpoints")
+        # From the first NaN frame's own setpoint on (a keepalive just before it, stamped with the
+        # previous frame's time plus the wait, still carries the previous frame's command).
+        nan_sps = [r for r in sps if own is not None and r.t >= own.t and r.msg.time_boot_ms < stamp(k_end)]
+        own_each = [own_of(k) for k in range(k_nan, k_end)]
+        rep.check(row, "zero for every NaN frame", bool(nan_sps) and all(P.is_zero(r.msg) for r in nan_sps)
+                  and all(r is not None and P.is_zero(r.msg) for r in own_each),
+                  f"{len(nan_sps)} setpoints, {sum(r is not None for r in own_each)}/{k_end - k_nan} frames' own")
         rec_t = wait_following(ap, 6)
         rep.check(row, "follows again", rec_t is not None)
         row.react_s = None if own is None else own.t - t_nan
