@@ -213,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"setpoint stream: {len(autopilot.stamps)} received ({autopilot.nonzero} non-zero), longest gap "
           f"{max_gap:.1f} ms of frame time (goal <= 100 ms); fastest command {autopilot.max_speed:.4f} m/s")
     if rec:
+        stopped = re.search(r"; stopped: (.*)\)\s*$", out, re.M)
         print(f"recorder: {rec.group(2)} steps written, {rec.group(3)} dropped (queue full: recording only, never "
-              f"the flight)")
+              f"the flight){'; stopped: ' + stopped.group(1) if stopped else ''}")
     print(f"speed: {fed[0] / fps:.0f} s of frame time in {wall:.0f} s ({fed[0] / fps / wall:.1f}x real time); exit {rc}")
     ok = (rc == 0 and core_frames == fed[0] == total and missing == 0 and max_gap <= 100
           and autopilot.max_speed <= 0.2 + 1e-6 and abs(last - first) < 4.0)
