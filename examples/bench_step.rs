@@ -24,13 +24,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use follower::config::Config;
-use follower::failsafe::{FailsafeConfig, TrackInput};
+use follower::failsafe::FailsafeConfig;
 use follower::frame::{AreaResizer, FrameRef};
 use follower::link::{messages, Link, LinkConfig, LinkOptions, Proposal};
 use follower::pipeline::Pipeline;
 use follower::segment::{OrtSegmenter, Segmenter};
 use follower::source::{FrameSource, Y4mSource};
-use follower::track::TrackState;
 use mavlink::dialects::common::{MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA};
 use mavlink::{MavHeader, MavlinkVersion};
 
@@ -71,14 +70,6 @@ fn parse_args() -> Result<Args, String> {
     Ok(a)
 }
 
-fn track_input(t: TrackState) -> TrackInput {
-    match t {
-        TrackState::Searching | TrackState::Confirming => TrackInput::Searching,
-        TrackState::Tracking => TrackInput::Tracking,
-        TrackState::Coasting => TrackInput::Coasting,
-        TrackState::Lost => TrackInput::Lost,
-    }
-}
 
 /// A PX4 stand-in on loopback: HEARTBEAT (armed, OFFBOARD) at 5 Hz to whoever sent last; counts
 /// the datagrams it receives.
@@ -254,7 +245,7 @@ fn main() -> std::process::ExitCode {
                 t_s: rec.t_s,
                 cmd_body_mps: rec.cmd_body_mps.into(),
                 leader_body_m: rec.leader_body_m.map(Into::into),
-                track: track_input(rec.track),
+                track: rec.track.into(),
             });
         });
         std::thread::sleep(Duration::from_millis(5));
@@ -286,7 +277,7 @@ fn main() -> std::process::ExitCode {
                     t_s: rec.t_s,
                     cmd_body_mps: rec.cmd_body_mps.into(),
                     leader_body_m: rec.leader_body_m.map(Into::into),
-                    track: track_input(rec.track),
+                    track: rec.track.into(),
                 });
             });
             b.push(t0.elapsed().as_secs_f64());

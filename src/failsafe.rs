@@ -42,6 +42,19 @@ pub enum TrackInput {
     Lost,
 }
 
+impl From<crate::track::TrackState> for TrackInput {
+    fn from(t: crate::track::TrackState) -> Self {
+        use crate::track::TrackState;
+        match t {
+            // A track still being confirmed gives the controller nothing: like searching.
+            TrackState::Searching | TrackState::Confirming => TrackInput::Searching,
+            TrackState::Tracking => TrackInput::Tracking,
+            TrackState::Coasting => TrackInput::Coasting,
+            TrackState::Lost => TrackInput::Lost,
+        }
+    }
+}
+
 /// The autopilot's flight mode, from its HEARTBEAT.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ModeInput {

@@ -36,7 +36,6 @@ use crate::link::{self, Link, LinkOptions, Proposal};
 use crate::pipeline::Pipeline;
 use crate::recorder::{FlightMeta, FramesKind, Recorder, RecorderStats};
 use crate::source::SourceError;
-use crate::track::TrackState;
 use anyhow::{bail, Context};
 use mavlink::dialects::common::MavSeverity;
 use std::io::Write;
@@ -92,15 +91,6 @@ impl LoopPulse {
     }
 }
 
-fn track_input(t: TrackState) -> TrackInput {
-    match t {
-        // A track still being confirmed gives the controller nothing: like searching.
-        TrackState::Searching | TrackState::Confirming => TrackInput::Searching,
-        TrackState::Tracking => TrackInput::Tracking,
-        TrackState::Coasting => TrackInput::Coasting,
-        TrackState::Lost => TrackInput::Lost,
-    }
-}
 
 /// What a flight did, printed at the end.
 #[derive(Debug, Clone, Default)]
@@ -378,7 +368,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                     t_s: rec.t_s,
                     cmd_body_mps: rec.cmd_body_mps.into(),
                     leader_body_m: rec.leader_body_m.map(Into::into),
-                    track: track_input(rec.track),
+                    track: rec.track.into(),
                 });
                 s.frames += 1;
                 s.detections += rec.detected as u64;
@@ -449,6 +439,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::track::TrackState;
     use crate::config::Config;
     use std::path::Path;
 
@@ -497,7 +488,7 @@ mod tests {
             (TrackState::Coasting, TrackInput::Coasting),
             (TrackState::Lost, TrackInput::Lost),
         ] {
-            assert_eq!(track_input(t), i);
+            assert_eq!(TrackInput::from(t), i);
         }
     }
 }
