@@ -31,7 +31,7 @@
 //! once, and the camera reopens with back-off while the link keeps streaming.
 
 use crate::camera::{self, SourceSpec};
-use crate::failsafe::{LostLeaderAction, TrackInput};
+use crate::failsafe::LostLeaderAction;
 use crate::link::{self, Link, LinkOptions, Proposal};
 use crate::pipeline::Pipeline;
 use crate::recorder::{FlightMeta, FramesKind, Recorder, RecorderStats};
@@ -439,6 +439,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::failsafe::TrackInput;
     use crate::track::TrackState;
     use crate::config::Config;
     use std::path::Path;
