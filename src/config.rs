@@ -219,11 +219,10 @@ pub struct RawMeasure {
     /// whatever `blob` is.
     pub max_area_frac: f64,
     /// Which thresholded pixels make the blob: `"all"` (every pixel above threshold, the
-    /// paper's eqs. 6-9) or `"largest"` (only the largest 8-connected component; ties: the
-    /// larger mass). Default `"largest"`, which departs from the paper: clutter pixels far from
-    /// the leader drag the whole-image centroid and inflate the area (on the committed replay
-    /// clip with the shipped model, median centroid error 5.2 px against 8.0 px with `"all"`).
-    /// See [`crate::measure::BlobMode`].
+    /// paper's eqs. 6-9), `"largest"` (only the largest 8-connected component; ties: the
+    /// larger mass) or `"track"` (while a track is held, the component nearest its prediction
+    /// inside the tracker's gate; otherwise the largest). See [`crate::measure::BlobMode`] and
+    /// the default in `config/follower.toml`.
     pub blob: String,
 }
 
@@ -594,9 +593,10 @@ mod tests {
     fn measure_blob_takes_all_or_largest_and_names_the_key_otherwise() {
         assert_eq!(parse("[measure]\nblob = \"all\"\n").unwrap().measure.blob, BlobMode::All);
         assert_eq!(parse("[measure]\nblob = \"largest\"\n").unwrap().measure.blob, BlobMode::Largest);
+        assert_eq!(parse("[measure]\nblob = \"track\"\n").unwrap().measure.blob, BlobMode::Track);
         for bad in ["\"biggest\"", "\"Largest\"", "\"\""] {
             let e = err(&format!("[measure]\nblob = {bad}\n"));
-            assert!(e.contains("measure.blob") && e.contains("unknown variant") && e.contains("\"all\" or \"largest\""), "{e}");
+            assert!(e.contains("measure.blob") && e.contains("unknown variant") && e.contains("\"all\" or \"largest\" or \"track\""), "{e}");
         }
         let e = err("[measure]\nblob = 1\n");
         assert!(e.contains("blob"), "{e}");

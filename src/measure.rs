@@ -43,16 +43,24 @@ pub enum BlobMode {
     /// clip with the shipped model).
     #[default]
     Largest,
+    /// `"track"`: while the tracker holds a track, the component whose position is most
+    /// consistent with the track's prediction (the smallest Mahalanobis distance inside the
+    /// tracker's gate, among components of at least `min_area_px` pixels); the largest
+    /// component when there is no track or no component inside the gate. This is
+    /// nearest-neighbour data association: once the leader is held, a larger piece of clutter
+    /// elsewhere in the image no longer takes the measurement away from it.
+    Track,
 }
 
 impl BlobMode {
     /// The values `measure.blob` accepts, in the file's spelling.
-    pub const NAMES: [&'static str; 2] = ["all", "largest"];
+    pub const NAMES: [&'static str; 3] = ["all", "largest", "track"];
 
     pub fn as_str(self) -> &'static str {
         match self {
             BlobMode::All => "all",
             BlobMode::Largest => "largest",
+            BlobMode::Track => "track",
         }
     }
 
@@ -61,6 +69,7 @@ impl BlobMode {
         match name {
             "all" => Some(BlobMode::All),
             "largest" => Some(BlobMode::Largest),
+            "track" => Some(BlobMode::Track),
             _ => None,
         }
     }
@@ -105,7 +114,8 @@ pub fn measure(heatmap: &[f32], w: usize, h: usize, cfg: &MeasureConfig) -> Meas
             let b = blob(heatmap, w, h, cfg.threshold);
             gate(b, b.pixels, w * h, cfg)
         }
-        BlobMode::Largest => BlobFinder::new(w, h).measure(heatmap, cfg),
+        // Without a track to consult, "track" selects what "largest" does.
+        BlobMode::Largest | BlobMode::Track => BlobFinder::new(w, h).measure(heatmap, cfg),
     }
 }
 
@@ -151,6 +161,20 @@ fn accumulate(heatmap: &[f32], w: usize, h: usize, threshold: f32, mut keep: imp
     Blob { pixels: n, area_frac: n as f64 / (w * h) as f64, centroid_px, mass: m }
 }
 
+/// One 8-connected component of the thresholded pixels, as found by the flood fill.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Component {
+    /// 1-based id (the label its pixels carry).
+    pub id: u32,
+    /// Pixels in the component.
+    pub pixels: usize,
+    /// Sum of P over the component.
+    pub mass: f64,
+    /// Mass-weighted centroid, pixel coordinates (x right, y down), summed in flood-fill order
+    /// (the chosen component's moments are summed again in row-major order).
+    pub centroid_px: [f64; 2],
+}
+
 /// Finds the largest 8-connected component of the thresholded pixels of a `w x h` heatmap,
 /// with buffers allocated once in [`BlobFinder::new`]: measuring allocates nothing.
 #[derive(Debug, Clone)]
@@ -168,6 +192,9 @@ pub struct BlobFinder {
     above_px: usize,
     /// Components found in the last call.
     components: u32,
+    /// Every component of the last call, in label order. Capacity: the most components a
+    /// `w x h` image can hold (isolated pixels two apart), so it never reallocates.
+    found: Vec<Component>,
 }
 
 impl BlobFinder {
@@ -175,7 +202,8 @@ impl BlobFinder {
     pub fn new(w: usize, h: usize) -> Self {
         assert!(w > 0 && h > 0, "BlobFinder needs a non-empty image, got {w}x{h}");
         let n = w.checked_mul(h).filter(|&n| n <= u32::MAX as usize).expect("image too large for u32 labels");
-        Self { w, h, labels: vec![0; n], stack: Vec::with_capacity(n), chosen: 0, above_px: 0, components: 0 }
+        let most = w.div_ceil(2) * h.div_ceil(2);
+        Self { w, h, labels: vec![0; n], stack: Vec::with_capacity(n), chosen: 0, above_px: 0, components: 0, found: Vec::with_capacity(most) }
     }
 
     /// The heatmap size this finder takes, (w, h).
@@ -188,6 +216,14 @@ impl BlobFinder {
     ///
     /// Panics when `heatmap.len()` is not w * h.
     pub fn measure(&mut self, heatmap: &[f32], cfg: &MeasureConfig) -> Measurement {
+        self.measure_preferring(heatmap, cfg, |_| None)
+    }
+
+    /// Measures like [`BlobFinder::measure`]; in `"track"` mode, `cost` scores each component
+    /// of at least `min_area_px` pixels (None: not acceptable, e.g. outside the track's gate)
+    /// and the acceptable one of least cost is the blob, the largest when none is acceptable.
+    /// `"all"` and `"largest"` ignore `cost`.
+    pub fn measure_preferring(&mut self, heatmap: &[f32], cfg: &MeasureConfig, mut cost: impl FnMut(&Component) -> Option<f64>) -> Measurement {
         assert_eq!(heatmap.len(), self.w * self.h, "heatmap size does not match the BlobFinder's {}x{}", self.w, self.h);
         if let Some(index) = first_non_finite(heatmap) {
             return Measurement::NonFinite { index };
@@ -198,6 +234,21 @@ impl BlobFinder {
                 (b, b.pixels)
             }
             BlobMode::Largest => (self.largest(heatmap, cfg.threshold), self.above_px),
+            BlobMode::Track => {
+                let largest = self.largest(heatmap, cfg.threshold);
+                let mut best: Option<(f64, u32)> = None;
+                for c in self.found.iter().filter(|c| c.pixels >= cfg.min_area_px) {
+                    if let Some(v) = cost(c).filter(|v| !v.is_nan()) {
+                        if best.is_none_or(|(b, _)| v < b) {
+                            best = Some((v, c.id));
+                        }
+                    }
+                }
+                match best {
+                    Some((_, id)) if id != self.chosen => (self.select(heatmap, cfg.threshold, id), self.above_px),
+                    _ => (largest, self.above_px),
+                }
+            }
         };
         gate(b, above_px, self.w * self.h, cfg)
     }
@@ -214,6 +265,7 @@ impl BlobFinder {
         let above = |k: usize| heatmap[k].min(1.0) >= threshold;
         self.labels.fill(0);
         self.stack.clear();
+        self.found.clear();
         let (mut id, mut total) = (0u32, 0usize);
         let (mut best, mut best_n, mut best_m) = (0u32, 0usize, 0.0f64);
         for k in 0..w * h {
@@ -223,12 +275,15 @@ impl BlobFinder {
             id += 1;
             self.labels[k] = id;
             self.stack.push(k as u32);
-            let (mut n, mut m) = (0usize, 0.0f64);
+            let (mut n, mut m, mut sx, mut sy) = (0usize, 0.0f64, 0.0f64, 0.0f64);
             while let Some(q) = self.stack.pop() {
                 let q = q as usize;
-                n += 1;
-                m += heatmap[q].min(1.0) as f64;
+                let p = heatmap[q].min(1.0) as f64;
                 let (i, j) = (q % w, q / w);
+                n += 1;
+                m += p;
+                sx += p * (i as f64 + 0.5);
+                sy += p * (j as f64 + 0.5);
                 // The 3x3 neighbourhood, clipped at the borders (no wrap from one row's end
                 // to the next row's start).
                 for jj in j.saturating_sub(1)..=(j + 1).min(h - 1) {
@@ -243,6 +298,8 @@ impl BlobFinder {
                 }
             }
             total += n;
+            debug_assert!(self.found.len() < self.found.capacity());
+            self.found.push(Component { id, pixels: n, mass: m, centroid_px: [sx / m, sy / m] });
             if n > best_n || (n == best_n && m > best_m) {
                 (best, best_n, best_m) = (id, n, m);
             }
@@ -253,10 +310,21 @@ impl BlobFinder {
         if best == 0 {
             return Blob { pixels: 0, area_frac: 0.0, centroid_px: None, mass: 0.0 };
         }
-        // The moments again in row-major order over the chosen component, so that a heatmap
-        // with one component gives exactly what "all" gives.
+        self.select(heatmap, threshold, best)
+    }
+
+    /// Makes component `id` of the last labelling the chosen one and returns its blob, with
+    /// the moments summed again in row-major order (so that a heatmap with one component
+    /// gives exactly what "all" gives).
+    fn select(&mut self, heatmap: &[f32], threshold: f32, id: u32) -> Blob {
+        self.chosen = id;
         let labels = &self.labels;
-        accumulate(heatmap, w, h, threshold, |k| labels[k] == best)
+        accumulate(heatmap, self.w, self.h, threshold, |k| labels[k] == id)
+    }
+
+    /// Every component of the last labelling, in label (row-major first pixel) order.
+    pub fn components_found(&self) -> &[Component] {
+        &self.found
     }
 
     /// Whether pixel `k` (row-major) belongs to the component chosen by the last
@@ -518,6 +586,45 @@ mod tests {
         assert!(!f.in_chosen(0));
         assert_eq!(f.largest(&vec![0.0; w * h], 0.85), Blob::default());
         assert!(!f.in_chosen(7 * w + 7));
+    }
+
+    #[test]
+    fn track_mode_takes_the_component_of_least_cost_and_the_largest_otherwise() {
+        let (w, h) = (20, 10);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(0, 6, 0, 6), 1.0); // 36 px, centroid (3, 3)
+        paint(&mut hm, w, &rect(14, 18, 4, 8), 1.0); // 16 px, centroid (16, 6)
+        paint(&mut hm, w, &rect(10, 11, 9, 10), 1.0); // 1 px: under min_area_px, never offered
+        let c = MeasureConfig { blob: BlobMode::Track, ..cfg() };
+        let mut f = BlobFinder::new(w, h);
+        let mut offered = vec![];
+        // Cost: distance of the centroid to (16, 6): the small component wins.
+        let m = f.measure_preferring(&hm, &c, |k| {
+            offered.push(k.pixels);
+            Some((k.centroid_px[0] - 16.0).hypot(k.centroid_px[1] - 6.0))
+        });
+        assert_eq!(offered, vec![36, 16]);
+        let Measurement::Detected(b) = m else { panic!("{m:?}") };
+        assert_eq!((b.pixels, b.centroid_px), (16, Some([16.0, 6.0])));
+        assert!(f.in_chosen(4 * w + 14) && !f.in_chosen(0));
+        // The flood-fill centroids agree with the row-major ones.
+        let comps = f.components_found();
+        assert_eq!(comps.len(), 3);
+        assert_eq!(comps[0].centroid_px, [3.0, 3.0]);
+        // Nothing acceptable (all outside the gate): the largest, as in "largest" mode.
+        let m = f.measure_preferring(&hm, &c, |_| None);
+        assert_eq!(m, f.measure(&hm, &cfg_largest()));
+        let Measurement::Detected(b) = m else { panic!("{m:?}") };
+        assert_eq!(b.pixels, 36);
+        // NaN costs are not acceptable either.
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(if k.pixels == 16 { f64::NAN } else { 5.0 })) else { panic!() };
+        assert_eq!(b.pixels, 36);
+        // "largest" ignores the cost.
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &cfg_largest(), |k| Some(-(k.pixels as f64))) else { panic!() };
+        assert_eq!(b.pixels, 36);
+        // The gates still apply to the chosen component as before.
+        let tight = MeasureConfig { max_area_frac: 0.2, ..c.clone() };
+        assert!(matches!(f.measure_preferring(&hm, &tight, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16));
     }
 
     /// Reference labelling, independent of the finder's flood fill: min-label propagation over

@@ -298,7 +298,24 @@ impl Pipeline {
 
         let mut fix = None;
         if self.record.refusal.is_none() {
-            match self.blob_finder.measure(&self.heatmap, &self.measure_cfg) {
+            // "track" mode: score each blob by where it would put the leader against the
+            // track's prediction (the same localisation and covariance as the chosen fix below).
+            let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+            let (camera, tracker, track_cfg) = (&self.camera, &self.tracker, &self.track_cfg);
+            let n_px = (self.heatmap.len()) as f64;
+            let cost = |c: &crate::measure::Component| {
+                let f = camera.fix(c.centroid_px, c.pixels as f64 / n_px)?;
+                if f.cam_m.z < track_cfg.min_range_m || f.cam_m.z > track_cfg.max_range_m {
+                    return None;
+                }
+                let cov = camera.measurement_cov(&f.cam_m, track_cfg);
+                let (z, r) = match level {
+                    Some(l) => (l * f.body_m, l * cov * l.transpose()),
+                    None => (f.body_m, cov),
+                };
+                tracker.gated_distance_sq(t, &z, &r)
+            };
+            match self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost) {
                 Measurement::NonFinite { index } => {
                     tracing::warn!(frame = frame.index(), index, "heatmap holds NaN/Inf; frame refused, command zero");
                     self.record.refusal = Some(Refusal::NonFiniteHeatmap);

@@ -168,6 +168,22 @@ impl Tracker {
         outcome
     }
 
+    /// The squared Mahalanobis distance at which a fix (body position, covariance) would meet
+    /// the track predicted to time `t`, when it is inside the gate (`gate_mahalanobis_sq`);
+    /// None when there is no track or the fix would be gated. Changes nothing: this is how
+    /// the measurement picks, among the blobs of one heatmap, the one the track expects.
+    pub fn gated_distance_sq(&self, t: f64, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
+        if !self.state.filter_active() {
+            return None;
+        }
+        let mut ahead = self.clone();
+        ahead.predict((t - self.t).max(0.0));
+        let s = ahead.p.fixed_view::<3, 3>(0, 0) + r;
+        let y = z - ahead.x.fixed_rows::<3>(0);
+        let d2 = (y.transpose() * s.try_inverse()? * y)[(0, 0)];
+        (d2 <= self.cfg.gate_mahalanobis_sq).then_some(d2)
+    }
+
     fn confirmed_or_confirming(&self) -> TrackState {
         if self.confirmations >= self.cfg.confirm_fixes {
             TrackState::Tracking
@@ -248,6 +264,25 @@ mod tests {
     }
     fn r(s: f64) -> Matrix3<f64> {
         Matrix3::identity() * (s * s)
+    }
+
+    #[test]
+    fn gated_distance_predicts_without_changing_the_track() {
+        let mut t = Tracker::new(cfg());
+        let z = Vector3::new(2.0, 0.0, 0.0);
+        assert_eq!(t.gated_distance_sq(0.0, &z, &r(0.1)), None, "no track: nothing to compare with");
+        t.step(0.0, Some((z, r(0.1))));
+        t.step(0.1, Some((Vector3::new(2.0, 0.1, 0.0), r(0.1))));
+        let before = t.clone();
+        let near = t.gated_distance_sq(0.2, &Vector3::new(2.0, 0.2, 0.0), &r(0.1)).expect("inside the gate");
+        let nearer = t.gated_distance_sq(0.2, &Vector3::new(2.0, 0.15, 0.0), &r(0.1)).expect("inside the gate");
+        assert!(near >= 0.0 && nearer >= 0.0 && near.min(nearer) < 1.0, "{near} {nearer}");
+        assert_eq!(t.gated_distance_sq(0.2, &Vector3::new(2.0, 5.0, 0.0), &r(0.1)), None, "5 m away is gated");
+        // The same d2 as the update would compute, and the filter is untouched.
+        let mut probe = t.clone();
+        let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, Some((Vector3::new(2.0, 0.2, 0.0), r(0.1)))) else { panic!() };
+        assert!((mahalanobis_sq - near).abs() < 1e-9, "{mahalanobis_sq} vs {near}");
+        assert_eq!((t.x, t.p, t.state), (before.x, before.p, before.state));
     }
 
     #[test]

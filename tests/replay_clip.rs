@@ -14,7 +14,9 @@ fn replay_clip_against_truth() {
     if !clip.is_file() || !truth.is_file() {
         return common::skip("replay_clip", "tests/fixtures/replay_clip.y4m / replay_clip_truth.jsonl do not exist yet");
     }
-    let Some(model) = common::shipped_model() else {
+    // FOLLOWER_CLIP_MODEL scores another model on the same clip (a candidate before shipping).
+    let model = std::env::var_os("FOLLOWER_CLIP_MODEL").map(std::path::PathBuf::from).or_else(common::shipped_model);
+    let Some(model) = model else {
         return common::skip("replay_clip", "models/follower_siamese_96x72.onnx does not exist yet");
     };
     let d = tempfile::tempdir().unwrap();

@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     pe.add_argument("--dynamic", action="store_true", help="dynamic H and W (multiples of 8)")
     pe.add_argument("--eval", default=None, help="evaluation JSON to quote in the model card")
     pe.add_argument("--name", default=None, help="model name for the card")
+    pe.add_argument("--size", type=train.parse_size, default=None,
+                    help="fixed input WxH of the file (default: the size the model was trained at)")
 
     pi = sub.add_parser("inspect", help="grid of injected pairs with mask outlines")
     pi.add_argument("--n", type=int, default=24)

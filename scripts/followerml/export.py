@@ -118,7 +118,7 @@ def parity(model: torch.nn.Module, onnx_path: Path, shapes: list[tuple[int, int]
 
 
 def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic: bool,
-               eval_json: dict | None) -> str:
+               eval_json: dict | None, size: tuple[int, int] = (96, 72)) -> str:
     bank = meta.get("bank", {})
     spec = bank.get("spec", {})
     lines = [
@@ -131,7 +131,7 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         "## Interface",
         f"- file: `{onnx_path.name}`, ONNX opset {OPSET}, one self-contained file",
         f"- sha256: `{sha256(onnx_path)}`",
-        "- input `frame`: float32 [1, 1, 72, 96] (N, C, H, W)"
+        f"- input `frame`: float32 [1, 1, {size[1]}, {size[0]}] (N, C, H, W)"
         + (", H and W dynamic (multiples of 8)" if dynamic else "")
         + "; monochrome luma, pixel = luma / 255 in [0, 1], full frame",
         "- output `heatmap`: float32, same shape; ReLU output H >= 0. P = min(H, 1) is the",
@@ -148,7 +148,10 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         f"- Adam, lr {meta.get('lr')}, batch {meta.get('batch')} pairs x accum {meta.get('accum')} "
         f"x world {meta.get('world')}",
         f"- image passes (both Siamese branches): {meta.get('passes')} "
-        f"({meta.get('steps')} optimizer steps)",
+        f"({meta.get('steps')} optimizer steps)"
+        + (f", fine-tuned from `{meta['init']['path']}` ({meta['init']['passes']} passes at "
+           f"w = {meta['init']['w']}, w_s = {meta['init']['ws']}): {meta.get('total_passes')} "
+           "passes in all" if meta.get("init") else ""),
         f"- seed: {meta.get('seed')}; held-out fold block: {meta.get('fold')}",
         f"- data: {bank.get('n_pairs')} consecutive pairs (seed {spec.get('seed')}): "
         f"{bank.get('n_greenscreen')} greenscreen injections of the authors' real quadcopter "
@@ -188,8 +191,11 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
 def run(args: argparse.Namespace) -> int:
     model, meta = load_final(args.checkpoint)
     onnx_path = Path(args.onnx)
-    export_onnx(model, onnx_path, dynamic=args.dynamic)
-    shapes = [(72, 96)] + ([(48, 64), (144, 192)] if args.dynamic else [])
+    # The network is fully convolutional: the file's fixed input size is the one it was
+    # trained at unless --size says otherwise.
+    w, h = args.size or tuple(meta.get("input_size", (96, 72)))
+    export_onnx(model, onnx_path, dynamic=args.dynamic, height=h, width=w)
+    shapes = [(h, w)] + ([(48, 64), (144, 192)] if args.dynamic else [])
     try:
         err = parity(model, onnx_path, shapes)
     except ParityError as e:
@@ -199,6 +205,6 @@ def run(args: argparse.Namespace) -> int:
     ev = json.loads(Path(args.eval).read_text()) if args.eval else None
     name = args.name or onnx_path.stem
     card = onnx_path.with_suffix(".md")
-    card.write_text(model_card(name, onnx_path, meta, err, args.dynamic, ev))
+    card.write_text(model_card(name, onnx_path, meta, err, args.dynamic, ev, (w, h)))
     print(f"wrote {onnx_path} (parity {err}) and {card}")
     return 0

@@ -50,15 +50,21 @@ class BankSpec:
     noise_sigma: float = 3.0  # sensor noise, gray levels (independent per frame)
     version: int = BANK_VERSION
     keying_version: int = keying.KEY_VERSION
+    out_w: int = OUT_W  # output size, pixels: the model input (96x72, or 192x144 for the finer one)
+    out_h: int = OUT_H
 
     def key(self) -> str:
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        d = asdict(self)
+        if (self.out_w, self.out_h) == (OUT_W, OUT_H):
+            # The size joined the spec after the 96x72 banks were cached: leave their key alone.
+            del d["out_w"], d["out_h"]
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
 @dataclass
 class Bank:
-    frames: np.ndarray  # uint8 [N, 2, 72, 96]: [:, 0] = frame t, [:, 1] = frame t+d
-    masks: np.ndarray  # bool [N, 2, 72, 96]
+    frames: np.ndarray  # uint8 [N, 2, out_h, out_w]: [:, 0] = frame t, [:, 1] = frame t+d
+    masks: np.ndarray  # bool [N, 2, out_h, out_w]
     gs_index: np.ndarray  # int32 [N], raw greenscreen frame index t, -1 for procedural
     offset: np.ndarray  # int8 [N], d = +-1
     block: np.ndarray  # int8 [N], fold block of gs_index, -1 for procedural
@@ -139,16 +145,16 @@ def random_similarity(rng: np.random.Generator, centre: tuple[float, float]) -> 
 
 
 def _finish(img: np.ndarray, rng_noise: np.random.Generator, sigma: float,
-            gcontrast: float, gbright: float) -> np.ndarray:
+            gcontrast: float, gbright: float, size: tuple[int, int] = (OUT_W, OUT_H)) -> np.ndarray:
     img = (img - 0.5) * gcontrast + 0.5 + gbright
-    small = cv2.resize(img.astype(np.float32), (OUT_W, OUT_H), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(img.astype(np.float32), size, interpolation=cv2.INTER_AREA)
     if sigma > 0:
         small = small + rng_noise.normal(0, sigma / 255.0, small.shape).astype(np.float32)
     return np.clip(np.round(small * 255), 0, 255).astype(np.uint8)
 
 
-def _mask_small(cov: np.ndarray) -> np.ndarray:
-    return cv2.resize(cov.astype(np.float32), (OUT_W, OUT_H), interpolation=cv2.INTER_AREA) >= 0.5
+def _mask_small(cov: np.ndarray, size: tuple[int, int] = (OUT_W, OUT_H)) -> np.ndarray:
+    return cv2.resize(cov.astype(np.float32), size, interpolation=cv2.INTER_AREA) >= 0.5
 
 
 class PairMaker:
@@ -238,22 +244,23 @@ class PairMaker:
         return frames, masks, -1, d
 
     def make(self, i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """Sample i: frames uint8 [2, 72, 96], masks bool [2, 72, 96], gs index, offset."""
+        """Sample i: frames uint8 [2, out_h, out_w], masks bool [2, out_h, out_w], gs index, offset."""
         rng = np.random.default_rng([self.spec.seed, i])
         procedural = self.keyed is None or rng.random() < self.spec.frac_procedural
         frames, masks, t, d = (self.procedural_pair(rng) if procedural else self.greenscreen_pair(rng))
         gc, gb = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-0.08, 0.08))
         noise = np.random.default_rng([self.spec.seed, i, 1])
-        f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb) for x in frames])
-        m = np.stack([_mask_small(x) for x in masks])
+        size = (self.spec.out_w, self.spec.out_h)
+        f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size) for x in frames])
+        m = np.stack([_mask_small(x, size) for x in masks])
         return f, m, t, d
 
 
 def build_bank(spec: BankSpec, progress: bool = True, need_greenscreen: bool = True) -> Bank:
     maker = PairMaker(spec, need_greenscreen=need_greenscreen)
     n = spec.n_pairs
-    frames = np.zeros((n, 2, OUT_H, OUT_W), np.uint8)
-    masks = np.zeros((n, 2, OUT_H, OUT_W), bool)
+    frames = np.zeros((n, 2, spec.out_h, spec.out_w), np.uint8)
+    masks = np.zeros((n, 2, spec.out_h, spec.out_w), bool)
     gs = np.zeros(n, np.int32)
     off = np.zeros(n, np.int8)
     it = range(n)

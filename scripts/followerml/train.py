@@ -72,12 +72,17 @@ def add_args(p: argparse.ArgumentParser) -> None:
                         f"at {SATURATED_STRIKES} checkpoints in a row after the ramp, or at the "
                         "end (the all-on trap); 1 disables")
     p.add_argument("--bank-pairs", type=int, default=20000)
+    p.add_argument("--size", type=parse_size, default=(96, 72),
+                   help="model input WxH the bank is rendered at (default 96x72)")
     p.add_argument("--bank-seed", type=int, default=None, help="bank seed (default: --seed)")
     p.add_argument("--procedural-only", action="store_true",
                    help="bank from the procedural renderer only (no authors' data needed)")
     p.add_argument("--checkpoint-every", type=float, default=60.0, help="seconds")
     p.add_argument("--log-every", type=int, default=10, help="optimizer steps")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from the weights of a trained run (final.pt or checkpoint.pt) "
+                        "with a fresh optimizer: a fine-tune, e.g. towards a larger --w")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     p.add_argument("--no-progress", action="store_true")
 
@@ -89,11 +94,23 @@ def _dist_env() -> tuple[int, int, int]:
     return world, rank, local
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' (multiples of 8, the network's stride) -> (w, h)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r}: expected WxH, e.g. 96x72") from None
+    if w <= 0 or h <= 0 or w % 8 or h % 8:
+        raise argparse.ArgumentTypeError(f"size {text!r}: W and H must be positive multiples of 8")
+    return w, h
+
+
 def bank_spec(args: argparse.Namespace) -> inject.BankSpec:
     seed = args.seed if args.bank_seed is None else args.bank_seed
+    w, h = getattr(args, "size", (inject.OUT_W, inject.OUT_H))
     if args.procedural_only:
-        return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0)
-    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed)
+        return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0, out_w=w, out_h=h)
+    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h)
 
 
 def _to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -198,6 +215,12 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     total_steps = max(1, math.ceil(args.passes / passes_per_step))
 
     step, epoch, pos = 0, 0, 0
+    init_meta: dict = {}
+    if args.init is not None:
+        if not Path(args.init).is_file():
+            raise SystemExit(f"--init {args.init}: no such file")
+        init_model, init_meta = load_final(args.init)
+        model.load_state_dict(init_model.state_dict())
     ckpt_path = out / "checkpoint.pt"
     if args.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -238,7 +261,13 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         "batch": args.batch, "accum": args.accum, "world": world, "ramp_steps": args.ramp,
         "passes_target": args.passes, "bank": bank.describe(), "train_pairs": int(len(train_idx)),
         "device": str(device), "torch": torch.__version__,
+        "input_size": [int(bank.frames.shape[-1]), int(bank.frames.shape[-2])],
     }
+    if args.init is not None:
+        # A fine-tune's budget is the sum of both runs: the model card reports it that way.
+        meta["init"] = {"path": str(args.init),
+                        "passes": int(init_meta.get("total_passes", init_meta.get("passes", 0))),
+                        "ws": init_meta.get("ws"), "w": init_meta.get("w")}
 
     def gather_pos() -> list[int]:
         if not distributed:
@@ -356,6 +385,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
               "background (train longer).", file=sys.stderr, flush=True)
     if is_main:
         meta.update({"passes": step * passes_per_step, "steps": step, "val": stats,
+                     "total_passes": step * passes_per_step + int(meta.get("init", {}).get("passes", 0)),
                      "final_L_H": lh_v, "final_L_S": ls_v})
         final = out / "final.pt"
         tmp = final.with_suffix(".tmp")
