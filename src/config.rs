@@ -189,6 +189,19 @@ pub struct RawInference {
     /// CPUs the thread running the flight core is pinned to (`sched_setaffinity`), e.g. `[4]`
     /// for a big core of a big.LITTLE board; empty (default) leaves it to the scheduler.
     pub cpu_affinity: Vec<u32>,
+    /// The model's blob area gain: thresholded blob area / the leader's true silhouette area.
+    /// `"model"` (default) reads it from the model file's metadata
+    /// (`follower.blob_area_gain`, written by the export) and takes 1.0 when the file has none;
+    /// a number in [0.05, 20] overrides it. Range from area divides the blob area by it.
+    pub blob_area_gain: RawGain,
+}
+
+/// A number, or the word `"model"`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum RawGain {
+    Number(f64),
+    Word(String),
 }
 
 impl Default for RawInference {
@@ -202,9 +215,13 @@ impl Default for RawInference {
             input_height: 72,
             intra_threads: 1,
             cpu_affinity: Vec::new(),
+            blob_area_gain: RawGain::Word("model".into()),
         }
     }
 }
+
+/// The blob area gains a config or a model file may declare, inclusive.
+pub const BLOB_AREA_GAIN_RANGE: (f64, f64) = (0.05, 20.0);
 
 /// `[measure]`: from heatmap to blob (eqs. 6-9).
 #[derive(Debug, Clone, Deserialize)]
@@ -361,6 +378,9 @@ pub struct InferenceConfig {
     pub intra_threads: usize,
     /// CPUs to pin the flight core's thread to (see `crate::affinity`); empty: not pinned.
     pub cpu_affinity: Vec<usize>,
+    /// `inference.blob_area_gain`: Some(gain) overrides the model's own; None takes the model's
+    /// metadata (1.0 when it has none).
+    pub blob_area_gain: Option<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -482,6 +502,13 @@ impl RawConfig {
             intra_threads: i.intra_threads as usize,
             cpu_affinity: crate::affinity::validate_cpu_list(&i.cpu_affinity)
                 .map_err(|m| ConfigError::invalid("inference.cpu_affinity", m))?,
+            blob_area_gain: match &i.blob_area_gain {
+                RawGain::Word(w) if w == "model" => None,
+                RawGain::Word(w) => {
+                    return Err(ConfigError::invalid("inference.blob_area_gain", format!("expected \"model\" or a number, got \"{w}\"")))
+                }
+                RawGain::Number(g) => Some(in_range("inference.blob_area_gain", *g, BLOB_AREA_GAIN_RANGE.0, BLOB_AREA_GAIN_RANGE.1)?),
+            },
         };
 
         let m = &self.measure;
@@ -638,6 +665,12 @@ mod tests {
         assert!(err("[measure]\nthreshold = 0\n").contains("measure.threshold"));
         assert!(err("[measure]\nmin_area_px = 5000\n").contains("measure.min_area_px"));
         assert!(err("[inference]\nintra_threads = 0\n").contains("inference.intra_threads"));
+        assert_eq!(parse("[inference]\nblob_area_gain = \"model\"\n").unwrap().inference.blob_area_gain, None);
+        assert_eq!(parse("[inference]\nblob_area_gain = 0.5\n").unwrap().inference.blob_area_gain, Some(0.5));
+        for bad in ["0.0", "-1.0", "nan", "21.0", "\"auto\""] {
+            let e = err(&format!("[inference]\nblob_area_gain = {bad}\n"));
+            assert!(e.contains("inference.blob_area_gain"), "{bad}: {e}");
+        }
         assert!(err("[inference]\ncpu_affinity = [4, 4]\n").contains("inference.cpu_affinity"));
         assert!(err("[inference]\ncpu_affinity = [5000]\n").contains("inference.cpu_affinity"));
         assert!(err("[inference]\ncpu_affinity = [-1]\n").contains("cpu_affinity"));

@@ -9,11 +9,14 @@
 //!   projects to u = W/2 + fx X/Z, v = H/2 + fy Y/Z.
 //!
 //! Range from area. A fronto-parallel patch of area a at depth Z covers a fx fy / Z^2 pixels.
-//! The leader's effective frontal area is a = width * height * silhouette_fill, and the blob
-//! covers n = A_t W H pixels, so
+//! The leader's effective frontal area is a = width * height * silhouette_fill. A network marks
+//! more or less than the true silhouette (its blob area gain g = blob area / silhouette area:
+//! below 1 when it marks only the leader's core, above when it bleeds into the surroundings;
+//! the export measures it and stores it in the model file), so the blob's n = A_t W H pixels
+//! stand for g a fx fy / Z^2 and
 //!
 //! ```text
-//! Z = sqrt(a fx fy / (A_t W H))
+//! Z = sqrt(g a fx fy / (A_t W H))
 //! ```
 //!
 //! Bearing from the centroid (cx, cy), inverting the projection at that depth:
@@ -63,7 +66,8 @@ pub struct CameraModel {
     pub fy: f64,
     pub body_from_camera: Matrix3<f64>,
     pub offset_body_m: Vector3<f64>,
-    /// Leader effective frontal area, m^2.
+    /// Leader effective frontal area as the model's blob sees it, m^2: the silhouette area
+    /// times the model's blob area gain.
     pub leader_area_m2: f64,
 }
 
@@ -89,6 +93,12 @@ impl CameraModel {
             offset_body_m: cam.offset_body_m,
             leader_area_m2: leader.effective_area_m2(),
         }
+    }
+
+    /// The same camera for a model whose blob area gain is `gain` (see the module notes).
+    pub fn with_blob_area_gain(mut self, gain: f64) -> Self {
+        self.leader_area_m2 *= gain;
+        self
     }
 
     /// Camera-frame position from centroid (pixels) and area fraction; None if the area is not

@@ -184,12 +184,18 @@ impl Pipeline {
             return Err(PipelineError::SizeMismatch { got, want });
         }
         let (w, h) = want;
+        let gain = cfg.inference.blob_area_gain.or(segmenter.blob_area_gain()).unwrap_or(1.0);
+        tracing::info!(
+            gain,
+            source = if cfg.inference.blob_area_gain.is_some() { "config" } else if segmenter.blob_area_gain().is_some() { "model" } else { "default" },
+            "blob area gain (range from area divides the blob area by it)"
+        );
         Ok(Self {
             resizer: AreaResizer::new(w, h),
             segmenter,
             measure_cfg: cfg.measure.clone(),
             blob_finder: BlobFinder::new(w, h),
-            camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader),
+            camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader).with_blob_area_gain(gain),
             tracker: Tracker::new(cfg.track.clone()),
             controller: Controller::new(cfg.control.clone()),
             track_cfg: cfg.track.clone(),

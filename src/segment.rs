@@ -38,7 +38,15 @@ pub trait Segmenter: Send {
     fn input_size(&self) -> (usize, usize);
     /// `input` is `w * h` values of luma / 255, row-major; `heatmap` receives `w * h` values.
     fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError>;
+    /// The blob area gain the model declares (thresholded blob area / true silhouette area,
+    /// measured when it was exported), if it declares one.
+    fn blob_area_gain(&self) -> Option<f64> {
+        None
+    }
 }
+
+/// The ONNX metadata key under which the export stores the model's blob area gain.
+pub const BLOB_AREA_GAIN_KEY: &str = "follower.blob_area_gain";
 
 /// Why the segmenter could not start or run.
 #[derive(Debug, thiserror::Error)]
@@ -228,6 +236,7 @@ pub struct OrtSegmenter {
     output_name: String,
     width: usize,
     height: usize,
+    blob_area_gain: Option<f64>,
 }
 
 fn ort_err(e: impl std::fmt::Display) -> String {
@@ -297,6 +306,17 @@ impl OrtSegmenter {
         let o = &session.outputs()[0];
         check_port("output", o.name(), o.dtype(), &cfg.output_name, w, h).map_err(mismatch)?;
 
+        let blob_area_gain = match session.metadata().ok().and_then(|m| m.custom(BLOB_AREA_GAIN_KEY)) {
+            None => None,
+            Some(text) => {
+                let (lo, hi) = crate::config::BLOB_AREA_GAIN_RANGE;
+                match text.trim().parse::<f64>() {
+                    Ok(g) if (lo..=hi).contains(&g) => Some(g),
+                    _ => return Err(invalid(format!("its metadata `{BLOB_AREA_GAIN_KEY}` is \"{text}\", expected a number in [{lo}, {hi}]"))),
+                }
+            }
+        };
+
         let shape = [1usize, 1, h, w];
         let alloc = Allocator::default();
         let input = Tensor::<f32>::new(&alloc, shape).map_err(|e| SegmentError::Run(e.to_string()))?;
@@ -304,7 +324,7 @@ impl OrtSegmenter {
         let run_options = RunOptions::new()
             .map_err(|e| SegmentError::Run(e.to_string()))?
             .with_outputs(OutputSelector::no_default().with(cfg.output_name.clone()).preallocate(cfg.output_name.clone(), output));
-        let mut seg = Self { session, input, run_options, output_name: cfg.output_name.clone(), width: w, height: h };
+        let mut seg = Self { session, input, run_options, output_name: cfg.output_name.clone(), width: w, height: h, blob_area_gain };
         // One warm-up run: ONNX Runtime plans its memory on the first run, and the shape of what
         // the model really produces is checked here, not on the first flight frame.
         let zeros = vec![0.0f32; w * h];
@@ -317,6 +337,10 @@ impl OrtSegmenter {
 impl Segmenter for OrtSegmenter {
     fn input_size(&self) -> (usize, usize) {
         (self.width, self.height)
+    }
+
+    fn blob_area_gain(&self) -> Option<f64> {
+        self.blob_area_gain
     }
 
     fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {

@@ -101,3 +101,38 @@ fn a_heatmap_with_inf_is_refused_and_the_command_is_zero() {
     follower::telemetry::write_record(&mut line, rec).unwrap();
     assert!(String::from_utf8(line).unwrap().contains("\"refused\":\"non_finite_heatmap\""));
 }
+
+#[test]
+fn the_model_declares_its_blob_area_gain_and_the_config_can_override_it() {
+    use follower::segment::BLOB_AREA_GAIN_KEY;
+    let (_d, s) = segmenter(&onnx::elementwise("Identity", 96, 72));
+    assert_eq!(s.unwrap().blob_area_gain(), None, "no metadata: no gain");
+    let (_d, s) = segmenter(&onnx::with_metadata(onnx::elementwise("Identity", 96, 72), BLOB_AREA_GAIN_KEY, "0.5"));
+    assert_eq!(s.unwrap().blob_area_gain(), Some(0.5));
+    for bad in ["zero", "0", "NaN", "100"] {
+        let (_d, s) = segmenter(&onnx::with_metadata(onnx::elementwise("Identity", 96, 72), BLOB_AREA_GAIN_KEY, bad));
+        let e = s.err().unwrap_or_else(|| panic!("{bad} accepted")).to_string();
+        assert!(e.contains(BLOB_AREA_GAIN_KEY) && e.contains(bad), "{e}");
+    }
+
+    // The range of a blob scales as sqrt(gain): the pipeline takes the model's gain unless the
+    // config names one.
+    let d = tempfile::tempdir().unwrap();
+    let p = common::write(d.path(), "g.onnx", &onnx::with_metadata(onnx::elementwise("Identity", 96, 72), BLOB_AREA_GAIN_KEY, "0.25"));
+    let mut frame = vec![0u8; 96 * 72];
+    for j in 30..40 {
+        for i in 40..60 {
+            frame[j * 96 + i] = 255;
+        }
+    }
+    let range = |cfg: &follower::config::Config| {
+        let mut p = Pipeline::from_config(cfg).unwrap();
+        let f = FrameRef::new(&frame, 96, 72, 0.0, 0).unwrap();
+        p.step(f).leader_cam_m.expect("a blob").z
+    };
+    let mut cfg = common::config_with_model(&p);
+    let with_model_gain = range(&cfg);
+    cfg.inference.blob_area_gain = Some(1.0);
+    let with_unit_gain = range(&cfg);
+    assert!((with_model_gain / with_unit_gain - 0.5).abs() < 1e-9, "{with_model_gain} vs {with_unit_gain}");
+}

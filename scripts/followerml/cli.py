@@ -5,6 +5,7 @@ or through the wrapper ``scripts/followerml.sh ...`` (which does exactly that).
 
 Commands:
   train     train a model (see train.py; works under torchrun for DDP)
+  calibrate measure an exported model's blob area gain (calibrate.py)
   evaluate  pixel P/R of run folders on held-out test banks (JSON + plot)
   webcam    strip of real webcam frames with each model's heatmap
   export    final.pt -> self-contained ONNX (opset 17) + onnxruntime parity + model card
@@ -43,6 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     pe.add_argument("--name", default=None, help="model name for the card")
     pe.add_argument("--size", type=train.parse_size, default=None,
                     help="fixed input WxH of the file (default: the size the model was trained at)")
+    pe.add_argument("--area-gain", default="auto",
+                    help="blob area gain stored in the file: auto (measured on the greenscreen test "
+                         "banks when the authors' data are present), none, or a number")
+
+    from . import calibrate
+
+    calibrate.add_args(sub.add_parser("calibrate", help="measure a model's blob area gain"))
 
     pi = sub.add_parser("inspect", help="grid of injected pairs with mask outlines")
     pi.add_argument("--n", type=int, default=24)
@@ -60,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         return train.run(args)
     if args.cmd == "evaluate":
         return evaluate.run(args)
+    if args.cmd == "calibrate":
+        return calibrate.run(args)
     if args.cmd == "webcam":
         from pathlib import Path
 

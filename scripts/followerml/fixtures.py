@@ -73,7 +73,9 @@ def make_clip() -> tuple[np.ndarray, list[dict]]:
         present = not (ABSENT_S[0] <= t < ABSENT_S[1])
         pose = leader_pose(t)
         if present:
-            img = render.render(pose, cam, af, supersample=2, parts=parts).over(img)
+            # At its physical size (edge inset 0.5, as the simulator draws it), so that the
+            # silhouette matches leader.silhouette_fill and the truth ranges.
+            img = render.render(pose, cam, af, supersample=2, parts=parts, edge_inset_px=0.5).over(img)
         small = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
         frames.append(np.clip(np.round(small * 255), 0, 255).astype(np.uint8))
         visible = present and in_view(pose, cam)

@@ -131,6 +131,16 @@ fn model(nodes: Vec<Vec<u8>>, inits: Vec<Vec<u8>>, input: Vec<u8>, output: Vec<u
     m
 }
 
+/// `model` with a metadata entry (ModelProto.metadata_props, field 14) appended: protobuf
+/// fields may come in any order, so appending is a valid encoding.
+pub fn with_metadata(mut model: Vec<u8>, key: &str, value: &str) -> Vec<u8> {
+    let mut e = Vec::new();
+    string(&mut e, 1, key);
+    string(&mut e, 2, value);
+    bytes(&mut model, 14, &e);
+    model
+}
+
 /// One elementwise op from `input` to `output`, both of shape `dims`.
 pub fn single_op(op: &str, input: &str, output: &str, dims: &[Dim]) -> Vec<u8> {
     model(vec![node(op, &[input], &[output], &[])], vec![], value_info(input, dims), value_info(output, dims))
