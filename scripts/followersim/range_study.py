@@ -1,0 +1,137 @@
+"""``scripts/bench_range``: how far the leader stays resolved and tracked, per model resolution.
+
+    scripts/bench_range [--out DIR] [--distances 2 4 5 6 8] [--duration S]
+                        [--model WxH=PATH ...] [--no-plots]
+
+For each model (default: the shipped 96x72 Siamese model and the 192x144 one, when present)
+and each distance D, the real binary follows a leader hovering with a slow 0.2 m vertical
+circle D metres ahead (formation offset D behind it, procedural airframe over a photograph,
+light clutter), with the camera rendered at the model's input size. Printed per distance:
+the leader's size in pixels, detection rate, localisation and track error, and false locks.
+"Resolved" here means detected on at least half of the frames with localisation error under
+50 cm; the script's last line names the farthest such distance for each model.
+
+Exit code 0, 1 if a run failed or a command exceeded 0.2 m/s, 2 if the binary or a model is
+missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import binary as binmod
+from . import scenario as scmod
+from .__main__ import write_outputs
+from .runner import SimError, run
+
+DEFAULT_MODELS = {"96x72": binmod.REPO / "models" / "follower_siamese_96x72.onnx",
+                  "192x144": binmod.REPO / "models" / "follower_siamese_192x144.onnx"}
+
+
+def scenario_at(distance_m: float, width: int, height: int, duration_s: float, seed: int = 21) -> scmod.Scenario:
+    return scmod.from_dict({
+        "name": f"range_{distance_m:g}m_{width}x{height}",
+        "description": f"hover with a 0.2 m vertical circle, {distance_m:g} m ahead, {width}x{height}",
+        "duration_s": duration_s, "fps": 30.0, "seed": seed,
+        "camera": {"width": width, "height": height},
+        "leader": {"airframe": "procedural", "path": "circle", "plane": "yz", "radius_m": 0.2,
+                   "period_s": 30.0, "origin_m": [distance_m, 0.0, -1.5]},
+        "formation": {"offset_m": [-distance_m, 0.0, 0.0]},
+        "autopilot": {"offboard_at_s": 2.0},
+        "metrics": {"settle_s": 3.0},
+        "background": {"kind": "photo"},
+        "clutter": {"robots": 1},
+    }, source=f"bench_range D={distance_m}")
+
+
+def resolved(row: dict[str, Any]) -> bool:
+    det, loc = row.get("detection_rate"), row.get("localization_error_mean_m")
+    return det is not None and loc is not None and det >= 0.5 and loc < 0.5
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/bench_range", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(binmod.REPO / "out" / "bench_range"))
+    ap.add_argument("--distances", nargs="+", type=float, default=[2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
+    ap.add_argument("--model", action="append", default=[], metavar="WxH=PATH",
+                    help="a model and its input size (default: the shipped 96x72 and 192x144)")
+    ap.add_argument("--no-plots", action="store_true")
+    a = ap.parse_args(argv)
+    if binmod.find_binary() is None:
+        print("bench_range: no follower binary (run scripts/setup.sh first)", file=sys.stderr)
+        return 2
+    models: dict[str, Path] = {}
+    for spec in a.model:
+        size, _, path = spec.partition("=")
+        models[size] = Path(path)
+    if not models:
+        models = {k: p for k, p in DEFAULT_MODELS.items() if p.is_file()}
+    for size, p in models.items():
+        if not p.is_file():
+            print(f"bench_range: model {p} ({size}) not found", file=sys.stderr)
+            return 2
+    out = Path(a.out)
+    rows: list[dict[str, Any]] = []
+    for size, path in models.items():
+        w, h = (int(v) for v in size.lower().split("x"))
+        for d in a.distances:
+            sc = scenario_at(d, w, h, a.duration)
+            run_dir = out / size / f"{d:g}m"
+            try:
+                res = run(sc, run_dir, model=path, controller="binary", progress=False)
+                doc = write_outputs(res, run_dir, plots=not a.no_plots)
+            except SimError as e:
+                print(f"bench_range: {size} at {d:g} m: {e}", file=sys.stderr)
+                rows.append({"size": size, "distance_m": d, "error": str(e)})
+                continue
+            frames = [json.loads(line) for line in (run_dir / "frames.jsonl").read_text().splitlines()]
+            px = [f["mask_px"] for f in frames if f.get("visible") and f.get("mask_px") is not None]
+            row = {"size": size, "distance_m": d, "leader_px": float(np.mean(px)) if px else None,
+                   **{k: doc.get(k) for k in ("detection_rate", "localization_error_mean_m",
+                                               "track_error_mean_m", "false_lock_frac", "max_cmd_mps",
+                                               "cmd_limit_ok")}}
+            rows.append(row)
+            fmt = lambda v, s=100.0, f="{:.1f}": "-" if v is None else f.format(v * s)  # noqa: E731
+            print(f"{size:8s} {d:4.1f} m  leader {fmt(row['leader_px'], 1, '{:.0f}'):>4s} px  "
+                  f"det {fmt(row['detection_rate'], 100, '{:.0f}'):>3s}%  loc {fmt(row['localization_error_mean_m']):>6s} cm  "
+                  f"track {fmt(row['track_error_mean_m']):>6s} cm  false lock {fmt(row['false_lock_frac'])}%", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_range.json").write_text(json.dumps(rows, indent=2) + "\n")
+    sizes = list(models)
+    lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / loc cm / track cm" for s in sizes) + " |",
+             "|---|" + "---|" * len(sizes)]
+    for d in a.distances:
+        cells = [f"{d:g}"]
+        for s in sizes:
+            r = next((r for r in rows if r["size"] == s and r["distance_m"] == d), None)
+            if r is None or "error" in r:
+                cells.append("err")
+                continue
+            f = lambda v, k=100.0, p="{:.0f}": "-" if v is None else p.format(v * k)  # noqa: E731
+            cells.append(f"{f(r['leader_px'], 1)} / {f(r['detection_rate'])} / "
+                         f"{f(r['localization_error_mean_m'], 100, '{:.1f}')} / {f(r['track_error_mean_m'], 100, '{:.1f}')}")
+        lines.append("| " + " | ".join(cells) + " |")
+    md = "\n".join(lines)
+    (out / "bench_range.md").write_text(md + "\n")
+    print()
+    print(md)
+    farthest = {}
+    for s in sizes:
+        ok = [r["distance_m"] for r in rows if r["size"] == s and "error" not in r and resolved(r)]
+        farthest[s] = max(ok) if ok else None
+    print("farthest resolved (det >= 50 %, loc < 50 cm): "
+          + " ".join(f"{s}={'-' if v is None else f'{v:g}m'}" for s, v in farthest.items()))
+    bad = [r for r in rows if "error" in r or r.get("cmd_limit_ok") is False]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
