@@ -40,6 +40,8 @@ struct Args {
     rounds: usize,
     cpu: Option<usize>,
     json: Option<PathBuf>,
+    /// Model input size (w, h); None: the config's.
+    size: Option<(usize, usize)>,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -50,6 +52,7 @@ fn parse_args() -> Result<Args, String> {
         rounds: 40,
         cpu: None,
         json: None,
+        size: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -61,8 +64,13 @@ fn parse_args() -> Result<Args, String> {
             "--rounds" => a.rounds = v()?.parse().map_err(|e| format!("--rounds: {e}"))?,
             "--cpu" => a.cpu = Some(v()?.parse().map_err(|e| format!("--cpu: {e}"))?),
             "--json" => a.json = Some(PathBuf::from(v()?)),
+            "--size" => {
+                let t = v()?;
+                let (w, h) = t.split_once('x').ok_or_else(|| format!("--size {t}: expected WxH"))?;
+                a.size = Some((w.parse().map_err(|e| format!("--size: {e}"))?, h.parse().map_err(|e| format!("--size: {e}"))?));
+            }
             "-h" | "--help" => {
-                return Err("usage: bench_step [--clip Y4M] [--model ONNX] [--threads N] [--rounds R] [--cpu C] [--json OUT]".into())
+                return Err("usage: bench_step [--clip Y4M] [--model ONNX] [--threads N] [--rounds R] [--cpu C] [--json OUT] [--size WxH]".into())
             }
             other => return Err(format!("unknown argument {other}")),
         }
@@ -199,6 +207,11 @@ fn main() -> std::process::ExitCode {
     let mut cfg = Config::load(&root.join("config/follower.toml")).expect("config/follower.toml");
     cfg.inference.model = args.model.clone();
     cfg.inference.intra_threads = args.threads;
+    if let Some((w, h)) = args.size {
+        // A finer model: the clip's frames are resized to its input like any camera's.
+        cfg.inference.input_width = w;
+        cfg.inference.input_height = h;
+    }
     if let Some(c) = args.cpu {
         follower::affinity::pin_current_thread(&[c]).expect("--cpu");
     }

@@ -307,7 +307,8 @@ def fly_peak_rss(model: Path, clip: Path, scratch: Path, loops: int = 5) -> dict
 
 # -- the run -----------------------------------------------------------------------------------
 
-def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path, cpu: int | None) -> dict:
+def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path, cpu: int | None,
+               size: tuple[int, int] | None = None) -> dict:
     exe = REPO / "target" / "release" / "examples" / "bench_step"
     if not exe.is_file():
         raise SystemExit(f"{exe} is missing: cargo build --release --example bench_step")
@@ -316,10 +317,43 @@ def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path
            "--json", str(out)]
     if cpu is not None:
         cmd += ["--cpu", str(cpu)]
+    if size is not None:
+        cmd += ["--size", f"{size[0]}x{size[1]}"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, RUST_LOG="warn"))
     if r.returncode != 0:
         raise SystemExit(f"bench_step failed:\n{r.stdout}\n{r.stderr}")
     return json.loads(out.read_text())
+
+
+def model_size(model: Path) -> tuple[int, int]:
+    import onnx
+
+    dims = onnx.load(str(model)).graph.input[0].type.tensor_type.shape.dim
+    return int(dims[3].dim_value), int(dims[2].dim_value)
+
+
+def fine_model(args: argparse.Namespace, model: Path, scratch: Path, a_cpu: float, macs: float) -> dict:
+    """The finer model against the main one, alternated on one thread (the paper's conclusion
+    says a finer resolution needs a GPU: this is what it costs on one CPU core)."""
+    size = model_size(args.fine)
+    rounds = max(5, args.rounds // 3)
+    main_runs, fine_runs = [], []
+    for _ in range(args.repeats):
+        main_runs.append(rust_bench(model, args.clip, 1, rounds, scratch, args.cpu))
+        fine_runs.append(rust_bench(args.fine, args.clip, 1, rounds, scratch, args.cpu, size))
+    a1 = med([r["inference_cpu_median_us"] for r in main_runs])
+    a2 = med([r["inference_cpu_median_us"] for r in fine_runs])
+    b2 = med([r["step_cpu_median_us"] for r in fine_runs])
+    b2_p99 = med([r["step_p99_us"] for r in fine_runs])
+    macs2, _ = graph_macs(args.fine)
+    w, h = size
+    print(f"finer model {args.fine.name} ({w}x{h}), one thread, alternated with the main model:")
+    print(f"    bare inference {a2:.1f} us CPU (main model in the same runs {a1:.1f} us): ratio {a2 / a1:.2f}; "
+          f"{macs2 / 1e6:.1f} M multiply-adds ({macs2 / macs:.2f}x), {macs2 / (a2 * 1e-6) / 1e9:.1f} GMAC/s")
+    print(f"    whole step {b2:.1f} us CPU, p99 {b2_p99:.0f} us wall: {1e6 / b2:.0f} frames/s of CPU on one core "
+          f"(the paper's XU4 ran 24 Hz at 96x72)")
+    return {"model": str(args.fine), "size": [w, h], "a_cpu_us": a2, "a_main_cpu_us": a1, "ratio": a2 / a1,
+            "b_cpu_us": b2, "b_p99_us": b2_p99, "macs_per_frame": macs2}
 
 
 def med(xs: list[float]) -> float:
@@ -334,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="alternations of the Rust and Python runs (default 3)")
     ap.add_argument("--cpu", type=int, help="pin the Rust bench thread to this CPU")
     ap.add_argument("--json", type=Path, help="also write every figure here")
+    ap.add_argument("--fine", type=Path, default=REPO / "models" / "follower_siamese_192x144.onnx",
+                    help="a finer model to time against the main one on one core (default: the "
+                         "shipped 192x144 one, when present; its input size is read from the file)")
     args = ap.parse_args(argv)
 
     scratch = Path(tempfile.mkdtemp(prefix="follower-bench-"))
@@ -414,6 +451,8 @@ def main(argv: list[str] | None = None) -> int:
            "ratio_b_a_wall": r1_wall, "ratio_c_b_wall": r2_wall, "threads2": two, "macs_per_frame": macs, "achieved_macs_inference": ach_a,
            "achieved_macs_step": ach_b, "peak": peak, "sgemm_gmacs": sgemm, "rss": rss, "runs_rust": runs_r,
            "runs_python": runs_py}
+    if args.fine and args.fine.is_file():
+        doc["fine"] = fine_model(args, model, scratch, a_cpu, macs)
     if args.json:
         args.json.write_text(json.dumps(doc, indent=2))
     print(f"pipeline/inference={r1:.3f} opencv_python/pipeline={r2:.2f} p99_us={b_p99:.0f} rss_mb={rss['peak_rss_mb']:.1f}")
