@@ -6,6 +6,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 mkdir -p out/demo
-target/release/follower replay tests/fixtures/replay_clip.y4m \
+target/release/follower replay tests/fixtures/sample_flight.y4m \
   --telemetry out/demo/telemetry.jsonl --overlay out/demo/overlay.y4m
 echo "demo: telemetry in out/demo/telemetry.jsonl, overlay video in out/demo/overlay.y4m"
