@@ -613,7 +613,7 @@ mod tests {
         assert_eq!(c.control.formation_offset_m, Vector3::new(-2.0, 0.0, 0.0));
         assert!((c.control.dead_zone_radius_m - 0.08).abs() < 1e-12);
         assert_eq!(c.measure.threshold, 0.85);
-        assert_eq!(c.measure.blob, BlobMode::Largest);
+        assert_eq!(c.measure.blob, BlobMode::Track);
     }
 
     #[test]

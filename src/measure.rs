@@ -3,8 +3,10 @@
 //! With H the network output and P = min(H, 1):
 //! - threshold (eq. 6): a pixel belongs to the target when P >= h_m (default 0.85);
 //! - blob selection (`measure.blob`, [`BlobMode`]): which of those pixels make the blob.
-//!   `"all"` is the paper: every pixel above threshold. `"largest"` (the default, a departure
-//!   from the paper) keeps only the largest 8-connected component of the thresholded pixels
+//!   `"all"` is the paper: every pixel above threshold. `"track"` (the default) keeps the
+//!   8-connected component the tracker's prediction expects, the largest one when there is no
+//!   track ([`BlobFinder::measure_preferring`]); `"largest"` (a departure from the paper, as
+//!   `"track"` is) keeps only the largest 8-connected component of the thresholded pixels
 //!   (ties: the larger mass sum(P)); the centroid, area and mass below are then sums over that
 //!   component alone, so clutter pixels elsewhere in the image neither drag the centroid towards
 //!   them nor inflate the area (hence shorten the range from area). On the committed replay clip
@@ -35,20 +37,22 @@ use crate::config::MeasureConfig;
 pub enum BlobMode {
     /// `"all"`: every pixel above threshold, the paper's eqs. 6-9.
     All,
-    /// `"largest"` (default): only the largest 8-connected component of the pixels above
+    /// `"largest"`: only the largest 8-connected component of the pixels above
     /// threshold; of components with as many pixels, the one with the larger mass sum(P) (and
     /// of exact ties the first in row-major order). Departs from the paper: with every pixel
     /// above threshold, clutter elsewhere in the image drags the centroid and inflates the area
     /// (median centroid error 8.0 px against 5.2 px with this mode, on the committed replay
     /// clip with the shipped model).
-    #[default]
     Largest,
-    /// `"track"`: while the tracker holds a track, the component whose position is most
+    /// `"track"` (default): while the tracker holds a track, the component whose position is most
     /// consistent with the track's prediction (the smallest Mahalanobis distance inside the
     /// tracker's gate, among components of at least `min_area_px` pixels); the largest
     /// component when there is no track or no component inside the gate. This is
     /// nearest-neighbour data association: once the leader is held, a larger piece of clutter
-    /// elsewhere in the image no longer takes the measurement away from it.
+    /// elsewhere in the image no longer takes the measurement away from it. In the closed-loop
+    /// CI scenario with the shipped model it lowered the mean track error from 41 to 38 cm
+    /// and the false locks from 45 % to 34 % of frames, against `"largest"`.
+    #[default]
     Track,
 }
 
@@ -369,12 +373,12 @@ mod tests {
     }
 
     #[test]
-    fn blob_mode_names_round_trip_and_largest_is_the_default() {
+    fn blob_mode_names_round_trip_and_track_is_the_default() {
         for name in BlobMode::NAMES {
             assert_eq!(BlobMode::from_name(name).unwrap().as_str(), name);
         }
         assert_eq!(BlobMode::from_name("Largest"), None);
-        assert_eq!(BlobMode::default(), BlobMode::Largest);
+        assert_eq!(BlobMode::default(), BlobMode::Track);
     }
 
     #[test]

@@ -468,11 +468,48 @@ mod tests {
     }
 
     #[test]
+    fn track_mode_stays_on_the_leader_when_a_larger_blob_appears_elsewhere() {
+        use crate::measure::BlobMode;
+        let cfg = Config::defaults(Path::new("/"));
+        assert_eq!(cfg.measure.blob, BlobMode::Track, "the default");
+        let mut largest_cfg = cfg.clone();
+        largest_cfg.measure.blob = BlobMode::Largest;
+        let (mut track, mut largest) = (pipeline_with(cfg), pipeline_with(largest_cfg));
+        let (w, h) = track.input_size();
+        let body = Vector3::new(3.0, 0.3, 0.0);
+        let clean = frame_with_leader(&track, &body);
+        let leader_px = clean.iter().filter(|&&v| v == 240).count();
+        // A 12x12 patch in the top-left corner: far larger than the leader, far from it.
+        let mut cluttered = clean.clone();
+        for j in 2..14 {
+            for i in 2..14 {
+                cluttered[j * w + i] = 250;
+            }
+        }
+        for k in 0..10u64 {
+            let luma = if k < 5 { &clean } else { &cluttered };
+            let t = k as f64 / 24.0;
+            let rt = track.step(FrameRef::new(luma, w, h, t, k).unwrap()).clone();
+            let rl = largest.step(FrameRef::new(luma, w, h, t, k).unwrap()).clone();
+            if k >= 5 {
+                // "track": the leader's blob, accepted; "largest": the patch, gated.
+                assert_eq!(rt.blob.pixels, leader_px, "frame {k}");
+                assert!(rt.detected && rt.track == TrackState::Tracking, "frame {k}: {rt:?}");
+                assert_eq!(rl.blob.pixels, 144, "frame {k}");
+                assert_eq!(rl.rejection, Some(Rejection::Gated), "frame {k}: {rl:?}");
+                assert_eq!(rl.track, TrackState::Coasting, "frame {k}");
+            } else {
+                assert_eq!((rt.blob, rt.track), (rl.blob, rl.track), "frame {k}: the same while there is one blob");
+            }
+        }
+    }
+
+    #[test]
     fn clutter_away_from_the_leader_drags_the_all_centroid_but_not_the_largest_blob() {
         use crate::measure::BlobMode;
         let body = Vector3::new(3.0, 0.1, 0.05);
         let mut cfg = Config::defaults(Path::new("/"));
-        assert_eq!(cfg.measure.blob, BlobMode::Largest, "the default");
+        cfg.measure.blob = BlobMode::Largest;
         let mut largest = pipeline_with(cfg.clone());
         cfg.measure.blob = BlobMode::All;
         let mut all = pipeline_with(cfg);

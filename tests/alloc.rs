@@ -64,7 +64,7 @@ fn steady_state_step_allocates_nothing() {
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "t1.onnx", &common::onnx::table1(96, 72, 3));
     let cfg = common::config_with_model(&model);
-    assert_eq!(cfg.measure.blob, BlobMode::Largest, "the shipped config measures the largest blob");
+    assert_eq!(cfg.measure.blob, BlobMode::Track, "the shipped config associates blobs with the track");
     let mut pipe = Pipeline::from_config(&cfg).unwrap();
     let cfg_clip = cfg.clone();
     let (clip, _) = common::synthetic_clip(&cfg_clip);
@@ -181,7 +181,7 @@ fn blob_selection_allocates_nothing_in_either_mode() {
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "id.onnx", &common::onnx::elementwise("Identity", 96, 72));
     let frames = blob_frames();
-    for mode in [BlobMode::Largest, BlobMode::All] {
+    for mode in [BlobMode::Largest, BlobMode::Track, BlobMode::All] {
         let mut cfg = common::config_with_model(&model);
         cfg.measure.blob = mode;
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
@@ -207,7 +207,9 @@ fn blob_selection_allocates_nothing_in_either_mode() {
             if k < 24 {
                 // The leader disc is about 61 px; the clutter adds at least 20 px to the image.
                 match mode {
-                    BlobMode::Largest => assert!(pixels < bright(k) && (50..=70).contains(&pixels), "frame {k}: {pixels} of {}", bright(k)),
+                    BlobMode::Largest | BlobMode::Track => {
+                        assert!(pixels < bright(k) && (50..=70).contains(&pixels), "frame {k}: {pixels} of {}", bright(k))
+                    }
                     BlobMode::All => assert_eq!(pixels, bright(k), "frame {k}"),
                 }
             } else if k == last {
