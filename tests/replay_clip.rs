@@ -45,9 +45,12 @@ fn replay_clip_against_truth() {
 }
 
 /// The accuracy the product needs on this clip. The committed model does not reach it yet (its
-/// training budget was ~0.2 % of the paper's; see models/*.md), so these bounds run only with
-/// FOLLOWER_STRICT_CLIP=1 (and in `replay_clip_accuracy`, ignored by default). The same bounds
-/// hold for the core with exact segmentation: tests/replay_synthetic.rs.
+/// training budget was ~0.9 % of the paper's; see models/*.md): on this clip it detects the
+/// leader on 75 of 108 visible frames, with a median range error of 38 % (p90 47 %), a median
+/// lateral error of 0.15 m (p90 0.31 m), and it locks on clutter for 6 of the 12 frames after
+/// the absent leader is declared lost. So these bounds run only with FOLLOWER_STRICT_CLIP=1
+/// (and in `replay_clip_accuracy`, ignored by default). The same bounds hold for the core with
+/// exact segmentation: tests/replay_synthetic.rs.
 fn assert_clip_accuracy(sc: &common::Scores) {
     assert!(sc.detected_visible as f64 >= 0.7 * sc.visible as f64, "detections on visible frames: {sc:?}");
     assert!(sc.range_rel_median < 0.2 && sc.range_rel_p90 < 0.4, "range error {sc:?}");
