@@ -4,12 +4,17 @@
                         [--model WxH=PATH ...] [--no-plots]
 
 For each model (default: the shipped 96x72 Siamese model and the 192x144 one, when present)
-and each distance D, the real binary follows a leader hovering with a slow 0.2 m vertical
-circle D metres ahead (formation offset D behind it, procedural airframe over a photograph,
-light clutter), with the camera rendered at the model's input size. Printed per distance:
-the leader's size in pixels, detection rate, localisation and track error, and false locks.
-"Resolved" here means detected on at least half of the frames with localisation error under
-50 cm; the script's last line names the farthest such distance for each model.
+and each distance D, the real binary watches a leader hovering with a slow 0.2 m vertical
+circle D metres ahead (procedural airframe over a photograph, light clutter), with the camera
+rendered at the model's input size. By default the follower holds its position (the pilot
+never hands over to OFFBOARD), so every distance is measured as scripted: a follower that
+acts on a biased range would fly itself to another distance. ``--closed-loop`` lets the
+binary fly (formation offset D behind the leader) and adds the track error. Printed per
+distance: the leader's size in pixels, detection rate, localisation error and false locks.
+Bearing (from the centroid) and range (from the area) are shown apart: the median lateral
+error and the median ratio of estimated to true range of the raw fixes. "Resolved" here means
+detected on at least half of the frames with a median lateral error under 5 % of the
+distance; the script's last line names the farthest such distance for each model.
 
 Exit code 0, 1 if a run failed or a command exceeded 0.2 m/s, 2 if the binary or a model is
 missing.
@@ -35,7 +40,8 @@ DEFAULT_MODELS = {"96x72": binmod.REPO / "models" / "follower_siamese_96x72.onnx
                   "192x144": binmod.REPO / "models" / "follower_siamese_192x144.onnx"}
 
 
-def scenario_at(distance_m: float, width: int, height: int, duration_s: float, seed: int = 21) -> scmod.Scenario:
+def scenario_at(distance_m: float, width: int, height: int, duration_s: float, seed: int = 21,
+                closed_loop: bool = False) -> scmod.Scenario:
     return scmod.from_dict({
         "name": f"range_{distance_m:g}m_{width}x{height}",
         "description": f"hover with a 0.2 m vertical circle, {distance_m:g} m ahead, {width}x{height}",
@@ -44,16 +50,38 @@ def scenario_at(distance_m: float, width: int, height: int, duration_s: float, s
         "leader": {"airframe": "procedural", "path": "circle", "plane": "yz", "radius_m": 0.2,
                    "period_s": 30.0, "origin_m": [distance_m, 0.0, -1.5]},
         "formation": {"offset_m": [-distance_m, 0.0, 0.0]},
-        "autopilot": {"offboard_at_s": 2.0},
+        "autopilot": {"offboard_at_s": 2.0 if closed_loop else -1.0},
         "metrics": {"settle_s": 3.0},
         "background": {"kind": "photo"},
         "clutter": {"robots": 1},
     }, source=f"bench_range D={distance_m}")
 
 
+def fix_errors(run_dir: Path) -> dict[str, float | None]:
+    """From the binary's raw per-frame fixes (telemetry ``leader_cam_m``) against the truth:
+    the median lateral (bearing) error in metres and the median ratio of estimated to true
+    range, over the visible frames with a fix. Bearing comes from the centroid, range from the
+    area: the two fail differently, so they are shown apart."""
+    tel_path = binmod.find_telemetry(run_dir)
+    truth = {f["k"]: f for f in map(json.loads, (run_dir / "frames.jsonl").read_text().splitlines())}
+    lat, ratio = [], []
+    for t in binmod.read_jsonl(tel_path) if tel_path else []:
+        f = truth.get(t.get("frame"))
+        est = t.get("leader_cam_m")
+        if f is None or not f.get("visible") or est is None:
+            continue
+        true = f["leader_cam_true"]
+        lat.append(float(np.hypot(est[0] - true[0], est[1] - true[1])))
+        ratio.append(est[2] / true[2])
+    return {"lateral_median_m": float(np.median(lat)) if lat else None,
+            "range_ratio_median": float(np.median(ratio)) if ratio else None}
+
+
 def resolved(row: dict[str, Any]) -> bool:
-    det, loc = row.get("detection_rate"), row.get("localization_error_mean_m")
-    return det is not None and loc is not None and det >= 0.5 and loc < 0.5
+    """Detected on at least half of the visible frames, with a median bearing error under 5 %
+    of the distance (the range from area is judged separately, by its ratio)."""
+    det, lat = row.get("detection_rate"), row.get("lateral_median_m")
+    return det is not None and lat is not None and det >= 0.5 and lat < 0.05 * row["distance_m"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--model", action="append", default=[], metavar="WxH=PATH",
                     help="a model and its input size (default: the shipped 96x72 and 192x144)")
+    ap.add_argument("--closed-loop", action="store_true", help="let the binary fly (default: hold)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
     if binmod.find_binary() is None:
@@ -83,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     for size, path in models.items():
         w, h = (int(v) for v in size.lower().split("x"))
         for d in a.distances:
-            sc = scenario_at(d, w, h, a.duration)
+            sc = scenario_at(d, w, h, a.duration, closed_loop=a.closed_loop)
             run_dir = out / size / f"{d:g}m"
             try:
                 res = run(sc, run_dir, model=path, controller="binary", progress=False)
@@ -97,16 +126,18 @@ def main(argv: list[str] | None = None) -> int:
             row = {"size": size, "distance_m": d, "leader_px": float(np.mean(px)) if px else None,
                    **{k: doc.get(k) for k in ("detection_rate", "localization_error_mean_m",
                                                "track_error_mean_m", "false_lock_frac", "max_cmd_mps",
-                                               "cmd_limit_ok")}}
+                                               "cmd_limit_ok")}, **fix_errors(run_dir)}
             rows.append(row)
             fmt = lambda v, s=100.0, f="{:.1f}": "-" if v is None else f.format(v * s)  # noqa: E731
             print(f"{size:8s} {d:4.1f} m  leader {fmt(row['leader_px'], 1, '{:.0f}'):>4s} px  "
-                  f"det {fmt(row['detection_rate'], 100, '{:.0f}'):>3s}%  loc {fmt(row['localization_error_mean_m']):>6s} cm  "
+                  f"det {fmt(row['detection_rate'], 100, '{:.0f}'):>3s}%  lateral {fmt(row['lateral_median_m']):>5s} cm  "
+                  f"range x{fmt(row['range_ratio_median'], 1, '{:.2f}')}  loc {fmt(row['localization_error_mean_m']):>6s} cm  "
                   f"track {fmt(row['track_error_mean_m']):>6s} cm  false lock {fmt(row['false_lock_frac'])}%", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_range.json").write_text(json.dumps(rows, indent=2) + "\n")
     sizes = list(models)
-    lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / loc cm / track cm" for s in sizes) + " |",
+    lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / lateral cm / range ratio / loc cm"
+                                          + (" / track cm" if a.closed_loop else "") for s in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for d in a.distances:
         cells = [f"{d:g}"]
@@ -117,7 +148,9 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             f = lambda v, k=100.0, p="{:.0f}": "-" if v is None else p.format(v * k)  # noqa: E731
             cells.append(f"{f(r['leader_px'], 1)} / {f(r['detection_rate'])} / "
-                         f"{f(r['localization_error_mean_m'], 100, '{:.1f}')} / {f(r['track_error_mean_m'], 100, '{:.1f}')}")
+                         f"{f(r['lateral_median_m'], 100, '{:.1f}')} / {f(r['range_ratio_median'], 1, '{:.2f}')} / "
+                         f"{f(r['localization_error_mean_m'], 100, '{:.1f}')}"
+                         + (f" / {f(r['track_error_mean_m'], 100, '{:.1f}')}" if a.closed_loop else ""))
         lines.append("| " + " | ".join(cells) + " |")
     md = "\n".join(lines)
     (out / "bench_range.md").write_text(md + "\n")
@@ -127,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in sizes:
         ok = [r["distance_m"] for r in rows if r["size"] == s and "error" not in r and resolved(r)]
         farthest[s] = max(ok) if ok else None
-    print("farthest resolved (det >= 50 %, loc < 50 cm): "
+    print("farthest resolved (det >= 50 %, median lateral error < 5 % of the distance): "
           + " ".join(f"{s}={'-' if v is None else f'{v:g}m'}" for s, v in farthest.items()))
     bad = [r for r in rows if "error" in r or r.get("cmd_limit_ok") is False]
     return 1 if bad else 0
