@@ -32,7 +32,7 @@ def test_train_export_parity(tmp_path: Path) -> None:
     assert log[-1]["step"] == 6 and {"L_H", "L_S", "w", "images_per_s"} <= set(log[-1])
 
     onnx_path = tmp_path / "m.onnx"
-    assert cli.main(["export", str(final), str(onnx_path)]) == 0
+    assert cli.main(["export", str(final), str(onnx_path), "--area-gain", "0.5"]) == 0
     assert not (tmp_path / "m.onnx.data").exists()
     m = onnx.load(str(onnx_path))
     assert m.opset_import[0].version == export.OPSET
@@ -42,6 +42,8 @@ def test_train_export_parity(tmp_path: Path) -> None:
     assert dims == [1, 1, 72, 96]
     card = (tmp_path / "m.md").read_text()
     assert export.sha256(onnx_path) in card and "0.85" in card
+    assert {p.key: p.value for p in m.metadata_props} == {"follower.blob_area_gain": "0.5000"}
+    assert "blob area gain 0.500" in card
 
     # Independent parity check with onnxruntime.
     import onnxruntime as ort
@@ -121,3 +123,29 @@ def test_saturated_output_is_detected() -> None:
     assert stats["bg_saturated"] > 0.99  # reported, not fatal, during the ramp
     with pytest.raises(train.DeadOutput, match="saturated"):
         train.check_alive(net, frames, masks, torch.device("cpu"), after_ramp=True, max_saturated=0.9)
+
+
+def test_fine_tune_at_another_size(tmp_path: Path) -> None:
+    """--init starts from a finished run (the budget is summed), --size renders the bank at
+    another input size, and the export keeps the size the model was trained at."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert cli.main(["train", "--passes", "64", "--out", str(first), *TINY]) == 0
+    assert cli.main(["train", "--passes", "32", "--out", str(second), "--size", "64x48",
+                     "--init", str(first / "final.pt"), *TINY]) == 0
+    meta = torch.load(second / "final.pt", weights_only=False)["meta"]
+    assert meta["input_size"] == [64, 48]
+    assert meta["init"]["passes"] == 64 and meta["total_passes"] == 96
+    # The weights really came from the first run: one step of Adam moves them only a little.
+    w0 = torch.load(first / "final.pt", weights_only=False)["state_dict"]["conv1.weight"]
+    w1 = torch.load(second / "final.pt", weights_only=False)["state_dict"]["conv1.weight"]
+    fresh = FollowerNet().state_dict()["conv1.weight"]
+    assert (w1 - w0).abs().max() < 0.5 * (fresh - w0).abs().max()
+    onnx_path = tmp_path / "fine.onnx"
+    assert cli.main(["export", str(second / "final.pt"), str(onnx_path), "--area-gain", "none"]) == 0
+    m = onnx.load(str(onnx_path))
+    assert [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim] == [1, 1, 48, 64]
+    assert not m.metadata_props
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--passes", "32", "--out", str(tmp_path / "x"), "--size", "60x48", *TINY])
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--passes", "32", "--out", str(tmp_path / "y"), "--init", str(tmp_path / "nope.pt"), *TINY])
