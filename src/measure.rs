@@ -9,9 +9,10 @@
 //!   `"track"` is) keeps only the largest 8-connected component of the thresholded pixels
 //!   (ties: the larger mass sum(P)); the centroid, area and mass below are then sums over that
 //!   component alone, so clutter pixels elsewhere in the image neither drag the centroid towards
-//!   them nor inflate the area (hence shorten the range from area). On the committed replay clip
-//!   with the shipped Siamese model the median centroid error is 5.2 px with `"largest"` against
-//!   8.0 px with `"all"`;
+//!   them nor inflate the area (hence shorten the range from area). With the first, w = 0.1
+//!   Siamese model, which fired on clutter, the median centroid error on the replay clip was
+//!   5.2 px with `"largest"` against 8.0 px with `"all"`; the shipped w = 0.5 model rarely
+//!   fires away from the leader, and all three modes give 3.4 px on the current clip;
 //! - centroid (eq. 7): the first moment of the thresholded heatmap,
 //!   c = sum(P_ij * (i + 0.5, j + 0.5)) / sum(P_ij) over the blob's pixels, in pixel
 //!   coordinates with pixel (i, j) covering [i, i+1) x [j, j+1) (the contract's geometry).
@@ -41,8 +42,8 @@ pub enum BlobMode {
     /// threshold; of components with as many pixels, the one with the larger mass sum(P) (and
     /// of exact ties the first in row-major order). Departs from the paper: with every pixel
     /// above threshold, clutter elsewhere in the image drags the centroid and inflates the area
-    /// (median centroid error 8.0 px against 5.2 px with this mode, on the committed replay
-    /// clip with the shipped model).
+    /// (median centroid error 8.0 px against 5.2 px with this mode on the replay clip, with
+    /// the first, w = 0.1 model; see the module notes).
     Largest,
     /// `"track"` (default): while the tracker holds a track, the component whose position is most
     /// consistent with the track's prediction (the smallest Mahalanobis distance inside the
