@@ -351,7 +351,17 @@ fn check_model(cfg: &Config) -> Line {
         return Line::new("model", Status::Fail, format!("{} loaded, but inference failed: {e}", cfg.inference.model.display()));
     }
     let run_ms = t1.elapsed().as_secs_f64() * 1e3;
-    finite_verdict(&cfg.inference.model, w, h, &heat, load_ms, run_ms)
+    let mut line = finite_verdict(&cfg.inference.model, w, h, &heat, load_ms, run_ms);
+    if line.status == Status::Pass {
+        // The gain changes every range: the pilot should see which one flies.
+        let gain = match (cfg.inference.blob_area_gain, seg.blob_area_gain()) {
+            (Some(g), _) => format!("blob area gain {g} (config)"),
+            (None, Some(g)) => format!("blob area gain {g} (model metadata)"),
+            (None, None) => "blob area gain 1 (the model declares none)".to_string(),
+        };
+        line.detail = format!("{}; {gain}", line.detail);
+    }
+    line
 }
 
 fn finite_verdict(model: &Path, w: usize, h: usize, heat: &[f32], load_ms: f64, run_ms: f64) -> Line {

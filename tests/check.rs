@@ -86,7 +86,7 @@ fn without_hardware_it_says_what_is_missing_fails_and_does_not_hang() {
     assert!(took < Duration::from_secs(10), "took {took:?}");
     assert_line(&o, "config", "PASS", &["valid", "v4l:/dev/nonexistent-video7"]);
     assert_line(&o, "onnxruntime", "PASS", &["version 1."]);
-    assert_line(&o, "model", "PASS", &["identity.onnx", "(96x72)", "output finite"]);
+    assert_line(&o, "model", "PASS", &["identity.onnx", "(96x72)", "output finite", "blob area gain 1 (the model declares none)"]);
     assert_line(&o, "camera", "FAIL", &["missing", "/dev/nonexistent-video7 does not exist"]);
     assert_line(&o, "serial", "FAIL", &["missing", "/dev/nonexistent-ttyACM7 does not exist"]);
     assert_line(&o, "heartbeat", "SKIP", &["serial port"]);
