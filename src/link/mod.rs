@@ -743,15 +743,33 @@ fn view(shared: &Shared, now: Instant) -> AutopilotView {
     view_of(&lock(&shared.ap), now)
 }
 
-fn reader_thread(shared: Arc<Shared>) {
+/// Runs `body` until it returns. A panic inside it is logged and `body` starts again after
+/// `pause`: a bug met while handling one message must not end a link thread (a sender that
+/// died would leave the autopilot without setpoints until its own failsafe). Returns how
+/// many times it restarted.
+fn supervised(thread: &str, pause: Duration, mut body: impl FnMut()) -> u32 {
+    let mut restarts = 0;
     loop {
-        // A panic while decoding hostile input must not end the reader: log and go on.
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| reader_loop(&shared)));
-        if r.is_err() {
-            tracing::error!("MAVLink reader panicked; restarting it");
-            std::thread::sleep(Duration::from_millis(50));
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(&mut body)) {
+            Ok(()) => return restarts,
+            Err(_) => {
+                restarts += 1;
+                tracing::error!(thread, restarts, "panicked; restarting it");
+                std::thread::sleep(pause);
+            }
         }
     }
+}
+
+fn reader_thread(shared: Arc<Shared>) {
+    // A panic while decoding hostile input must not end the reader: log and go on.
+    supervised("mavlink-reader", Duration::from_millis(50), || reader_loop(&shared));
+}
+
+fn sender_thread(sh: Arc<Shared>) {
+    // Restarted from a clean state (a heartbeat first, then the setpoint due): the stream of
+    // zero or live setpoints goes on. It returns only once it has stopped the link.
+    supervised("mavlink-sender", Duration::from_millis(10), || sender_loop(sh.clone()));
 }
 
 fn reader_loop(shared: &Shared) {
@@ -1006,7 +1024,7 @@ fn send_texts(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64
     }
 }
 
-fn sender_thread(sh: Arc<Shared>) {
+fn sender_loop(sh: Arc<Shared>) {
     let params = sh.params.clone();
     let opts = sh.opts;
     let keepalive = Duration::from_secs_f64(params.keepalive_period_s);
@@ -1205,6 +1223,19 @@ fn sender_thread(sh: Arc<Shared>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_panicking_link_thread_body_is_restarted_until_it_returns() {
+        let mut runs = 0;
+        let restarts = supervised("test", Duration::ZERO, || {
+            runs += 1;
+            if runs <= 2 {
+                panic!("deliberate panic {runs} (this test checks the restart)");
+            }
+        });
+        assert_eq!((restarts, runs), (2, 3));
+        assert_eq!(supervised("test", Duration::ZERO, || {}), 0);
+    }
 
     #[test]
     fn config_defaults_validate() {

@@ -82,7 +82,15 @@ try:
     last_hb = ap.last_heartbeat_t
     time.sleep(7.0)
     after = [r for r in ap.setpoints(last_hb, now())]
-    first_zero = next((r.t for r in after if is_zero(r.msg)), None)
+    # The start of the zero stream that lasts to the end of the window: on a loaded machine
+    # the frame feeder can stall for a moment (the binary rightly commands zero, then follows
+    # again), and that earlier, brief zero is not the heartbeat timeout being measured.
+    first_zero = None
+    for r in after:
+        if not is_zero(r.msg):
+            first_zero = None
+        elif first_zero is None:
+            first_zero = r.t
     lost_at = None if first_zero is None else first_zero - last_hb
     c.check("zero after about 5 missed heartbeats", lost_at is not None and 4.5 <= lost_at <= 5.8, f"{lost_at if lost_at is None else round(lost_at, 2)} s after the last heartbeat")
     tail = ap.setpoints(last_hb + 6.2, now())
