@@ -253,13 +253,7 @@ fn main() -> std::process::ExitCode {
     while link.autopilot().heartbeats == 0 && t_warm.elapsed() < Duration::from_secs(5) {
         frames_b.with_next(|f| {
             let rec = pipe_b.step(f);
-            link.propose(Proposal {
-                frame: rec.frame,
-                t_s: rec.t_s,
-                cmd_body_mps: rec.cmd_body_mps.into(),
-                leader_body_m: rec.leader_body_m.map(Into::into),
-                track: rec.track.into(),
-            });
+            link.propose(Proposal::from(rec));
         });
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -285,13 +279,7 @@ fn main() -> std::process::ExitCode {
             let (c0, t0) = (thread_cpu_s(), Instant::now());
             frames_b.with_next(|f| {
                 let rec = pipe_b.step(f);
-                link.propose(Proposal {
-                    frame: rec.frame,
-                    t_s: rec.t_s,
-                    cmd_body_mps: rec.cmd_body_mps.into(),
-                    leader_body_m: rec.leader_body_m.map(Into::into),
-                    track: rec.track.into(),
-                });
+                link.propose(Proposal::from(rec));
             });
             b.push(t0.elapsed().as_secs_f64());
             b_cpu.push(thread_cpu_s() - c0);

@@ -363,13 +363,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                 }
                 pipeline.step(frame.with_attitude(attitude));
                 let rec = pipeline.record();
-                link.propose(Proposal {
-                    frame: rec.frame,
-                    t_s: rec.t_s,
-                    cmd_body_mps: rec.cmd_body_mps.into(),
-                    leader_body_m: rec.leader_body_m.map(Into::into),
-                    track: rec.track.into(),
-                });
+                link.propose(Proposal::from(rec));
                 s.frames += 1;
                 s.detections += rec.detected as u64;
                 s.commands += rec.commanding() as u64;

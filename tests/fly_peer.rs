@@ -101,6 +101,25 @@ fn peer(test: &str, script: &str, run: &Run, extra: &[&str], timeout: Duration) 
     }
 }
 
+/// `follower replay` of a recorded flight's frames with its config gives the flight's
+/// telemetry again, all but `stage_us`.
+fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
+    let replayed = run.dir.path().join("replay.jsonl");
+    let o = common::follower(&[
+        "replay",
+        folder.join("frames.y4m").to_str().unwrap(),
+        "--config",
+        folder.join("config.toml").to_str().unwrap(),
+        "--telemetry",
+        replayed.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
+    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
+    assert_eq!(a, b, "the replay of {what} differs from the flight");
+}
+
 /// The one flight folder under `run`'s recorder dir.
 fn flight_folder(run: &Run) -> PathBuf {
     let dirs: Vec<PathBuf> = std::fs::read_dir(run.dir.path().join("flights")).unwrap().flatten().map(|e| e.path()).collect();
@@ -175,20 +194,7 @@ fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
     assert!(folder.join("config.toml").is_file());
 
     // `follower replay` re-runs the flight exactly: same telemetry but for stage_us.
-    let replayed = run.dir.path().join("replay.jsonl");
-    let o = common::follower(&[
-        "replay",
-        folder.join("frames.y4m").to_str().unwrap(),
-        "--config",
-        folder.join("config.toml").to_str().unwrap(),
-        "--telemetry",
-        replayed.to_str().unwrap(),
-        "--no-progress",
-    ]);
-    assert!(o.status.success(), "{}", common::text(&o));
-    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
-    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
-    assert_eq!(a, b, "the replay of the recorded flight differs from the flight");
+    assert_replay_matches(&run, &folder, "the recorded flight");
 }
 
 #[test]
@@ -284,20 +290,7 @@ fn attitude_derotation_uses_only_fresh_attitude_and_the_flight_replays_exactly()
     assert!(headers[first_tilted..=last_tilted].iter().all(|h| h.contains(" Xr=")), "gaps while ATTITUDE streamed");
 
     // `follower replay` of the recorded frames de-rotates the same frames the same way.
-    let replayed = run.dir.path().join("replay.jsonl");
-    let o = common::follower(&[
-        "replay",
-        folder.join("frames.y4m").to_str().unwrap(),
-        "--config",
-        folder.join("config.toml").to_str().unwrap(),
-        "--telemetry",
-        replayed.to_str().unwrap(),
-        "--no-progress",
-    ]);
-    assert!(o.status.success(), "{}", common::text(&o));
-    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
-    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
-    assert_eq!(a, b, "the replay of the de-rotated flight differs from the flight");
+    assert_replay_matches(&run, &folder, "the de-rotated flight");
 }
 
 /// Prints the binary's log (and keeps its folder) if the test fails after the peer passed.

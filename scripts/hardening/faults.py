@@ -285,6 +285,18 @@ def first(sps, pred, t0: float):
     return next((r for r in sps if r.t >= t0 and pred(r)), None)
 
 
+def check_zero_for_good(rep: Report, row: Row, sps: list, t_fault: float) -> float | None:
+    """The two checks of a fault that ends the flight: the first zero setpoint comes within
+    2 frame periods of ``t_fault``, and nothing non-zero follows it. Returns the reaction
+    time (s), None without a zero."""
+    z = first(sps, lambda r: P.is_zero(r.msg), t_fault)
+    react = None if z is None else z.t - t_fault
+    rep.check(row, "zero within 2 frame periods", react is not None and react <= 2 * PERIOD + SLACK_S,
+              f"{'none' if react is None else f'{react * 1000:.0f} ms'}")
+    rep.check(row, "nothing non-zero after it", z is not None and all(P.is_zero(r.msg) for r in sps if r.t >= z.t))
+    return react
+
+
 def wait_following(ap: P.Autopilot, timeout: float) -> float | None:
     t0 = P.now()
     ok = ap.wait_for(lambda: following(ap.setpoints(P.now() - 0.4, P.now()), 0.9), timeout)
@@ -548,11 +560,7 @@ def main_flight(rep: Report, out: Path, model: Path, quick: bool, ap_timeout: fl
         rc = fly.wait(10)
         time.sleep(0.2)
         sps = ap.setpoints(t_sig, P.now())
-        z = first(sps, lambda r: P.is_zero(r.msg), t_sig)
-        react = None if z is None else z.t - t_sig
-        rep.check(row, "zero within 2 frame periods", react is not None and react <= 2 * PERIOD + SLACK_S,
-                  f"{'none' if react is None else f'{react * 1000:.0f} ms'}")
-        rep.check(row, "nothing non-zero after it", z is not None and all(P.is_zero(r.msg) for r in sps if r.t >= z.t))
+        react = check_zero_for_good(rep, row, sps, t_sig)
         rep.check(row, "exit 0", rc == 0, f"{rc}")
         row.react_s = react
         row.observed = f"zero {'-' if react is None else f'{react * 1000:.0f} ms'} after the signal, exit {rc}"
@@ -607,11 +615,7 @@ def truncated_run(rep: Report, out: Path, model: Path, ap_timeout: float, header
         rc = fly.wait(10)
         time.sleep(0.2)
         sps = ap.setpoints(t_fault, P.now())
-        z = first(sps, lambda r: P.is_zero(r.msg), t_fault)
-        react = None if z is None else z.t - t_fault
-        rep.check(row, "zero within 2 frame periods", react is not None and react <= 2 * PERIOD + SLACK_S,
-                  f"{'none' if react is None else f'{react * 1000:.0f} ms'}")
-        rep.check(row, "nothing non-zero after it", z is not None and all(P.is_zero(r.msg) for r in sps if r.t >= z.t))
+        react = check_zero_for_good(rep, row, sps, t_fault)
         rep.check(row, "exit 1", rc == 1, f"{rc}")
         log = fly.log()
         why = next((ln for ln in log.splitlines() if "frame source failed" in ln), "")

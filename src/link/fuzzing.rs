@@ -12,7 +12,7 @@
 //! [`ReceiveHarness::check`] states the invariants the fuzz target asserts after every input.
 
 use super::transport::decode_datagram;
-use super::{apply_message, autopilot, view_of, ApState, AutopilotView};
+use super::{apply_message, view_of, ApState, AutopilotView};
 use crate::failsafe::{Decision, Failsafe, FailsafeSettings, Inputs, LostLeaderAction, ModeInput, Output, TrackInput};
 use mavlink::dialects::common::MavMessage;
 use mavlink::error::MessageReadError;
@@ -35,19 +35,7 @@ impl ReceiveHarness {
     /// key, only input signed with it.
     pub fn new(wanted: Option<u8>, signing_key: Option<[u8; 32]>) -> Self {
         ReceiveHarness {
-            ap: ApState {
-                system_id: None,
-                component_id: autopilot::AUTOPILOT_COMPONENT_ID,
-                kind: autopilot::AutopilotKind::Other,
-                armed: false,
-                mode: ModeInput::Unknown,
-                custom_mode: 0,
-                last_heartbeat: None,
-                heartbeats: 0,
-                attitude: None,
-                last_ack: None,
-                port_lost: false,
-            },
+            ap: ApState::unknown(),
             wanted,
             verify: signing_key.map(|k| SigningData::from_config(SigningConfig::new(k, 0, false, false))),
             failsafe: Failsafe::new(FailsafeSettings {

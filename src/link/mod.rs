@@ -276,6 +276,19 @@ pub struct Proposal {
     pub track: TrackInput,
 }
 
+impl From<&crate::pipeline::StepRecord> for Proposal {
+    /// What one step of the flight core proposes to the link.
+    fn from(rec: &crate::pipeline::StepRecord) -> Self {
+        Proposal {
+            frame: rec.frame,
+            t_s: rec.t_s,
+            cmd_body_mps: rec.cmd_body_mps.into(),
+            leader_body_m: rec.leader_body_m.map(Into::into),
+            track: rec.track.into(),
+        }
+    }
+}
+
 /// The follower's attitude from ATTITUDE (rad). With `attitude_derotation` on, `follower fly`
 /// hands the fresh roll and pitch to the flight core with each frame, which de-rotates the
 /// camera measurement itself (`crate::localise::level_from_body`).
@@ -409,6 +422,23 @@ struct ApState {
 }
 
 impl ApState {
+    /// Before the first HEARTBEAT: nothing known about the autopilot.
+    fn unknown() -> Self {
+        ApState {
+            system_id: None,
+            component_id: autopilot::AUTOPILOT_COMPONENT_ID,
+            kind: AutopilotKind::Other,
+            armed: false,
+            mode: ModeInput::Unknown,
+            custom_mode: 0,
+            last_heartbeat: None,
+            heartbeats: 0,
+            attitude: None,
+            last_ack: None,
+            port_lost: false,
+        }
+    }
+
     /// The HEARTBEAT age the failsafe and the found / lost logic use (see `port_lost`).
     fn usable_heartbeat_age_s(&self, v: &AutopilotView) -> Option<f64> {
         if self.port_lost {
@@ -544,19 +574,7 @@ impl Link {
         })?;
         let shared = Arc::new(Shared {
             tr,
-            ap: Mutex::new(ApState {
-                system_id: None,
-                component_id: autopilot::AUTOPILOT_COMPONENT_ID,
-                kind: AutopilotKind::Other,
-                armed: false,
-                mode: ModeInput::Unknown,
-                custom_mode: 0,
-                last_heartbeat: None,
-                heartbeats: 0,
-                attitude: None,
-                last_ack: None,
-                port_lost: false,
-            }),
+            ap: Mutex::new(ApState::unknown()),
             control: Mutex::new(Control {
                 failsafe: Failsafe::new(opts.failsafe),
                 proposal: None,
