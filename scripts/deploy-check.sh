@@ -96,6 +96,11 @@ for arch in armhf amd64; do
 done
 
 step "systemd unit: verify in a staging root, security score"
+if ! command -v systemd-analyze >/dev/null; then
+  # A container image may lack systemd; the unit checks need its systemd-analyze.
+  echo "deploy-check: installing systemd (for systemd-analyze)"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd >/dev/null
+fi
 vroot="$work/unit-root"
 rm -rf "$vroot"; mkdir -p "$vroot/lib/systemd/system" "$vroot/usr/bin" "$vroot/etc"
 # The host's units (targets, slices, sockets the unit refers to) and the packaged unit and

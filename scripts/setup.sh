@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything follower needs on a fresh Debian/Ubuntu machine of this kind, idempotently:
-#   1. Debian packages (libclang for the v4l bindings, socat for the serial tests, pkg-config);
+#   1. Debian packages (libclang for the v4l bindings, socat for the serial tests, pkg-config,
+#      python3-venv for the venv below: Debian's python3 has no ensurepip without it);
 #   2. a local Python venv in .venv with the pinned scripts/requirements.txt (training,
 #      evaluation, the pymavlink peer, and the onnxruntime wheel whose shared library the Rust
 #      binary loads at run time);
@@ -11,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 root=$(pwd)
 
-apt_packages=(libclang-dev pkg-config socat)
+apt_packages=(libclang-dev pkg-config socat python3-venv)
 if [ "${FOLLOWER_SKIP_APT:-0}" != 1 ]; then
   missing=()
   for p in "${apt_packages[@]}"; do
