@@ -306,10 +306,16 @@ impl Pipeline {
         if self.record.refusal.is_none() {
             // "track" mode: score each blob by where it would put the leader against the
             // track's prediction (the same localisation and covariance as the chosen fix below).
+            // The track is predicted once per frame, and only when there is one.
             let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
-            let (camera, tracker, track_cfg) = (&self.camera, &self.tracker, &self.track_cfg);
-            let n_px = (self.heatmap.len()) as f64;
+            let prediction = match self.measure_cfg.blob {
+                crate::measure::BlobMode::Track => self.tracker.prediction_at(t),
+                _ => None,
+            };
+            let (camera, track_cfg) = (&self.camera, &self.track_cfg);
+            let n_px = self.heatmap.len() as f64;
             let cost = |c: &crate::measure::Component| {
+                let prediction = prediction.as_ref()?;
                 let f = camera.fix(c.centroid_px, c.pixels as f64 / n_px)?;
                 if f.cam_m.z < track_cfg.min_range_m || f.cam_m.z > track_cfg.max_range_m {
                     return None;
@@ -319,7 +325,7 @@ impl Pipeline {
                     Some(l) => (l * f.body_m, l * cov * l.transpose()),
                     None => (f.body_m, cov),
                 };
-                tracker.gated_distance_sq(t, &z, &r)
+                prediction.gated_distance_sq(&z, &r)
             };
             match self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost) {
                 Measurement::NonFinite { index } => {

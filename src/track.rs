@@ -101,6 +101,27 @@ pub struct Tracker {
 
 type Matrix36 = SMatrix<f64, 3, 6>;
 
+/// The track's position predicted to some time, with the gate to meet fixes with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Predicted leader position, body frame FRD (m).
+    pub position_m: Vector3<f64>,
+    /// Its covariance (m^2).
+    pub covariance: Matrix3<f64>,
+    gate_sq: f64,
+}
+
+impl Prediction {
+    /// The squared Mahalanobis distance of a fix (body position, covariance) from the
+    /// prediction, when it is inside the gate (`track.gate_mahalanobis_sq`), as the filter's
+    /// update would compute it; None when it would be gated. Changes nothing.
+    pub fn gated_distance_sq(&self, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
+        let y = z - self.position_m;
+        let d2 = (y.transpose() * (self.covariance + r).try_inverse()? * y)[(0, 0)];
+        (d2 <= self.gate_sq).then_some(d2)
+    }
+}
+
 impl Tracker {
     pub fn new(cfg: TrackConfig) -> Self {
         Self { cfg, state: TrackState::Searching, x: Vector6::zeros(), p: Matrix6::identity(), t: 0.0, t_fix: 0.0, gated_since: None, confirmations: 0 }
@@ -168,20 +189,26 @@ impl Tracker {
         outcome
     }
 
-    /// The squared Mahalanobis distance at which a fix (body position, covariance) would meet
-    /// the track predicted to time `t`, when it is inside the gate (`gate_mahalanobis_sq`);
-    /// None when there is no track or the fix would be gated. Changes nothing: this is how
-    /// the measurement picks, among the blobs of one heatmap, the one the track expects.
-    pub fn gated_distance_sq(&self, t: f64, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
+    /// The track predicted to time `t` (the filter itself unchanged), None when there is no
+    /// track. The measurement asks it, once per frame, which of the heatmap's blobs the track
+    /// expects ([`Prediction::gated_distance_sq`]).
+    pub fn prediction_at(&self, t: f64) -> Option<Prediction> {
         if !self.state.filter_active() {
             return None;
         }
-        let mut ahead = self.clone();
-        ahead.predict((t - self.t).max(0.0));
-        let s = ahead.p.fixed_view::<3, 3>(0, 0) + r;
-        let y = z - ahead.x.fixed_rows::<3>(0);
-        let d2 = (y.transpose() * s.try_inverse()? * y)[(0, 0)];
-        (d2 <= self.cfg.gate_mahalanobis_sq).then_some(d2)
+        let dt = (t - self.t).max(0.0);
+        let (x, p) = if dt == 0.0 { (self.x, self.p) } else { self.propagated(dt) };
+        Some(Prediction {
+            position_m: x.fixed_rows::<3>(0).into_owned(),
+            covariance: p.fixed_view::<3, 3>(0, 0).into_owned(),
+            gate_sq: self.cfg.gate_mahalanobis_sq,
+        })
+    }
+
+    /// The squared Mahalanobis distance at which a fix (body position, covariance) would meet
+    /// the track predicted to time `t`, when it is inside the gate; see [`Prediction`].
+    pub fn gated_distance_sq(&self, t: f64, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
+        self.prediction_at(t)?.gated_distance_sq(z, r)
     }
 
     fn confirmed_or_confirming(&self) -> TrackState {
@@ -212,6 +239,12 @@ impl Tracker {
         if dt == 0.0 {
             return;
         }
+        (self.x, self.p) = self.propagated(dt);
+    }
+
+    /// State and covariance propagated `dt` (> 0) seconds ahead (constant velocity, white
+    /// acceleration noise); the covariance is symmetrised.
+    fn propagated(&self, dt: f64) -> (Vector6<f64>, Matrix6<f64>) {
         let mut f = Matrix6::identity();
         f.fixed_view_mut::<3, 3>(0, 3).copy_from(&(Matrix3::identity() * dt));
         let q = self.cfg.accel_std_mps2.powi(2);
@@ -221,9 +254,8 @@ impl Tracker {
         qm.fixed_view_mut::<3, 3>(0, 3).copy_from(&(i3 * (q * dt.powi(3) / 2.0)));
         qm.fixed_view_mut::<3, 3>(3, 0).copy_from(&(i3 * (q * dt.powi(3) / 2.0)));
         qm.fixed_view_mut::<3, 3>(3, 3).copy_from(&(i3 * (q * dt * dt)));
-        self.x = f * self.x;
-        self.p = f * self.p * f.transpose() + qm;
-        self.symmetrise();
+        let p = f * self.p * f.transpose() + qm;
+        (f * self.x, (p + p.transpose()) * 0.5)
     }
 
     fn update(&mut self, t: f64, z: Vector3<f64>, r: Matrix3<f64>) -> FixOutcome {
