@@ -77,7 +77,7 @@ fn stages(c: &mut Criterion) {
     let camera = CameraModel::new(96, 72, &s.cfg.camera, &s.cfg.leader);
     c.bench_function("localise", |b| {
         b.iter(|| {
-            let f = camera.fix(black_box([50.2, 33.1]), black_box(0.007)).unwrap();
+            let f = camera.fix(black_box([50.2, 33.1]), black_box(0.007), None).unwrap();
             camera.measurement_cov(&f.cam_m, &s.cfg.track)
         })
     });

@@ -159,11 +159,17 @@ pub struct RawLeader {
     /// Fraction of the width x height box the level leader's silhouette covers from behind
     /// (default 0.357, what `python -m followerml fill` reports for the procedural airframe; (0, 1]).
     pub silhouette_fill: f64,
+    /// Projected area of the level leader seen from the side, m^2 (default 0.025, the
+    /// procedural airframe; at least 0).
+    pub side_area_m2: f64,
+    /// Projected area of the level leader seen from above, m^2 (default 0.133, the procedural
+    /// airframe with its propeller discs; at least 0).
+    pub top_area_m2: f64,
 }
 
 impl Default for RawLeader {
     fn default() -> Self {
-        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.357 }
+        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.357, side_area_m2: 0.025, top_area_m2: 0.133 }
     }
 }
 
@@ -257,6 +263,9 @@ pub struct RawTrack {
     pub min_range_m: f64,
     /// Farthest plausible range, metres; farther fixes are refused (default 12).
     pub max_range_m: f64,
+    /// Farthest range at which a new track may start, metres: without a confirmed track,
+    /// farther fixes are refused (default 5; in (min_range_m, max_range_m]).
+    pub acquire_max_range_m: f64,
     /// White-noise acceleration of the relative motion, m/s^2 standard deviation (default 1.5).
     pub accel_std_mps2: f64,
     /// Bearing noise of the centroid, pixels standard deviation (default 1.5).
@@ -286,6 +295,7 @@ impl Default for RawTrack {
         Self {
             min_range_m: 0.3,
             max_range_m: 12.0,
+            acquire_max_range_m: 5.0,
             accel_std_mps2: 1.5,
             centroid_std_px: 1.5,
             range_std_frac: 0.15,
@@ -356,12 +366,20 @@ pub struct LeaderConfig {
     pub width_m: f64,
     pub height_m: f64,
     pub silhouette_fill: f64,
+    pub side_area_m2: f64,
+    pub top_area_m2: f64,
 }
 
 impl LeaderConfig {
     /// Effective frontal area, m^2 (width * height * fill).
     pub fn effective_area_m2(&self) -> f64 {
         self.width_m * self.height_m * self.silhouette_fill
+    }
+
+    /// Projected areas seen from behind, from the side and from above, m^2 (normals forward,
+    /// right, down): see [`crate::localise`].
+    pub fn face_areas_m2(&self) -> Vector3<f64> {
+        Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
     }
 }
 
@@ -396,6 +414,7 @@ pub struct MeasureConfig {
 pub struct TrackConfig {
     pub min_range_m: f64,
     pub max_range_m: f64,
+    pub acquire_max_range_m: f64,
     pub accel_std_mps2: f64,
     pub centroid_std_px: f64,
     pub range_std_frac: f64,
@@ -466,6 +485,8 @@ impl RawConfig {
             width_m: positive("leader.width_m", l.width_m)?,
             height_m: positive("leader.height_m", l.height_m)?,
             silhouette_fill: positive("leader.silhouette_fill", l.silhouette_fill)?,
+            side_area_m2: non_negative("leader.side_area_m2", l.side_area_m2)?,
+            top_area_m2: non_negative("leader.top_area_m2", l.top_area_m2)?,
         };
         if leader.silhouette_fill > 1.0 {
             return Err(ConfigError::invalid("leader.silhouette_fill", format!("must be in (0, 1], got {}", leader.silhouette_fill)));
@@ -535,6 +556,7 @@ impl RawConfig {
         let track = TrackConfig {
             min_range_m: positive("track.min_range_m", t.min_range_m)?,
             max_range_m: positive("track.max_range_m", t.max_range_m)?,
+            acquire_max_range_m: positive("track.acquire_max_range_m", t.acquire_max_range_m)?,
             accel_std_mps2: positive("track.accel_std_mps2", t.accel_std_mps2)?,
             centroid_std_px: positive("track.centroid_std_px", t.centroid_std_px)?,
             range_std_frac: positive("track.range_std_frac", t.range_std_frac)?,
@@ -550,6 +572,13 @@ impl RawConfig {
             },
         };
         ordered("track.min_range_m", track.min_range_m, "track.max_range_m", track.max_range_m)?;
+        ordered("track.min_range_m", track.min_range_m, "track.acquire_max_range_m", track.acquire_max_range_m)?;
+        if track.acquire_max_range_m > track.max_range_m {
+            return Err(ConfigError::invalid(
+                "track.acquire_max_range_m",
+                format!("must be at most track.max_range_m ({}), got {}", track.max_range_m, track.acquire_max_range_m),
+            ));
+        }
         ordered("track.reinit_after_s", track.reinit_after_s, "track.lost_after_s", track.lost_after_s)?;
 
         let k = &self.control;
@@ -659,6 +688,9 @@ mod tests {
         assert!(err("[track]\nmin_range_m = 5.0\nmax_range_m = 2.0\n").contains("track.min_range_m"));
         assert!(err("[track]\nreinit_after_s = 2.0\n").contains("track.reinit_after_s"));
         assert!(err("[track]\nconfirm_fixes = 0\n").contains("track.confirm_fixes"));
+        assert!(err("[track]\nacquire_max_range_m = 20.0\n").contains("track.acquire_max_range_m"));
+        assert!(err("[track]\nacquire_max_range_m = 0.2\n").contains("track.acquire_max_range_m"));
+        assert!(err("[leader]\ntop_area_m2 = -0.1\n").contains("leader.top_area_m2"));
         assert!(err("[control]\nmax_speed_mps = inf\n").contains("control.max_speed_mps"));
         assert!(err("[control]\nformation_offset_m = [0, nan, 0]\n").contains("control.formation_offset_m[1]"));
         assert!(err("[control]\ndead_zone_diameter_m = -1\n").contains("control.dead_zone_diameter_m"));

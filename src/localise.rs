@@ -8,15 +8,32 @@
 //! - Camera frame: x right, y down, z forward along the optical axis, metres. A point (X, Y, Z)
 //!   projects to u = W/2 + fx X/Z, v = H/2 + fy Y/Z.
 //!
-//! Range from area. A fronto-parallel patch of area a at depth Z covers a fx fy / Z^2 pixels.
-//! The leader's effective frontal area is a = width * height * silhouette_fill. A network marks
+//! Range from area. A planar patch of area a with unit normal n, at camera-frame position
+//! p = Z q (q = (X/Z, Y/Z, 1), the ray through its image), covers a |n . q| fx fy / Z^2 pixels
+//! (the solid angle a |n . p| / |p|^3 times the pixels per steradian there, fx fy |p|^3 / Z^3).
+//! The leader is modelled as its three projected areas, seen from behind (front, a_f = width *
+//! height * silhouette_fill), from the side (a_s) and from above (a_t), with normals along the
+//! forward, right and down axes of the frame it is assumed level in: the follower's level frame
+//! when the frame carries the follower's attitude, its body frame otherwise (formation flight:
+//! both level, same heading). With q_l = R q that ray in that frame (R = level_from_body *
+//! body_from_camera), the leader shows
+//!
+//! ```text
+//! a(q) = a_f |q_l.x| + a_s |q_l.y| + a_t |q_l.z|
+//! ```
+//!
+//! A straight-ahead leader shows only its front; one 10 % of the range above or below the axis
+//! also shows 10 % of its top, and a quadcopter's top (propeller discs) is about five times its
+//! front, so that is +50 % of area (measured on the procedural airframe's renders; the frontal
+//! term alone made range from the exact silhouette 18 % short on the replay clip, median).
+//! A network marks
 //! more or less than the true silhouette (its blob area gain g = blob area / silhouette area:
 //! below 1 when it marks only the leader's core, above when it bleeds into the surroundings;
 //! the export measures it and stores it in the model file), so the blob's n = A_t W H pixels
-//! stand for g a fx fy / Z^2 and
+//! stand for g a(q) fx fy / Z^2 and
 //!
 //! ```text
-//! Z = sqrt(g a fx fy / (A_t W H))
+//! Z = sqrt(g a(q) fx fy / (A_t W H))
 //! ```
 //!
 //! Bearing from the centroid (cx, cy), inverting the projection at that depth:
@@ -66,9 +83,10 @@ pub struct CameraModel {
     pub fy: f64,
     pub body_from_camera: Matrix3<f64>,
     pub offset_body_m: Vector3<f64>,
-    /// Leader effective frontal area as the model's blob sees it, m^2: the silhouette area
-    /// times the model's blob area gain.
-    pub leader_area_m2: f64,
+    /// The leader's projected areas as the model's blob sees them, m^2: front, side and top
+    /// (normals forward, right, down in the level or body frame), each times the model's blob
+    /// area gain.
+    pub leader_faces_m2: Vector3<f64>,
 }
 
 /// A leader position fix from one frame.
@@ -91,27 +109,41 @@ impl CameraModel {
             fy,
             body_from_camera: cam.body_from_camera,
             offset_body_m: cam.offset_body_m,
-            leader_area_m2: leader.effective_area_m2(),
+            leader_faces_m2: leader.face_areas_m2(),
         }
     }
 
     /// The same camera for a model whose blob area gain is `gain` (see the module notes).
     pub fn with_blob_area_gain(mut self, gain: f64) -> Self {
-        self.leader_area_m2 *= gain;
+        self.leader_faces_m2 *= gain;
         self
     }
 
-    /// Camera-frame position from centroid (pixels) and area fraction; None if the area is not
-    /// positive.
-    pub fn camera_point(&self, centroid_px: [f64; 2], area_frac: f64) -> Option<Vector3<f64>> {
+    /// The area the leader shows along the camera-frame ray `q` (z component 1), m^2: a(q) of
+    /// the module notes. `level` is level_from_body of the follower's attitude, if known.
+    fn shown_area_m2(&self, q: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> f64 {
+        let body = self.body_from_camera * q;
+        let l = level.map_or(body, |r| r * body);
+        self.leader_faces_m2.dot(&l.abs())
+    }
+
+    /// The pixels the leader covers at camera-frame position `cam` (in front of the camera):
+    /// the forward model that [`Self::camera_point`] inverts.
+    pub fn leader_pixels(&self, cam: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> f64 {
+        let q = cam / cam.z;
+        self.shown_area_m2(&q, level) * self.fx * self.fy / (cam.z * cam.z)
+    }
+
+    /// Camera-frame position from centroid (pixels) and area fraction, for a follower whose
+    /// attitude gives `level` (None: assume it level); None if the area is not positive.
+    pub fn camera_point(&self, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Vector3<f64>> {
         if area_frac.is_nan() || area_frac <= 0.0 {
             return None;
         }
         let (w, h) = (self.width as f64, self.height as f64);
-        let z = (self.leader_area_m2 * self.fx * self.fy / (area_frac * w * h)).sqrt();
-        let x = (centroid_px[0] - w / 2.0) * z / self.fx;
-        let y = (centroid_px[1] - h / 2.0) * z / self.fy;
-        Some(Vector3::new(x, y, z))
+        let q = Vector3::new((centroid_px[0] - w / 2.0) / self.fx, (centroid_px[1] - h / 2.0) / self.fy, 1.0);
+        let z = (self.shown_area_m2(&q, level) * self.fx * self.fy / (area_frac * w * h)).sqrt();
+        Some(q * z)
     }
 
     /// Camera frame -> body frame.
@@ -119,9 +151,9 @@ impl CameraModel {
         self.body_from_camera * cam + self.offset_body_m
     }
 
-    /// Both frames at once.
-    pub fn fix(&self, centroid_px: [f64; 2], area_frac: f64) -> Option<Fix> {
-        let cam_m = self.camera_point(centroid_px, area_frac)?;
+    /// Both frames at once (see [`Self::camera_point`]).
+    pub fn fix(&self, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Fix> {
+        let cam_m = self.camera_point(centroid_px, area_frac, level)?;
         Some(Fix { cam_m, body_m: self.to_body(&cam_m) })
     }
 
@@ -170,23 +202,49 @@ mod tests {
     #[test]
     fn area_and_centroid_invert_the_projection() {
         let m = model();
+        let tilted = level_from_body(0.1, -0.2);
         for p in [Vector3::new(0.0, 0.0, 2.0), Vector3::new(0.3, -0.2, 1.5), Vector3::new(-0.8, 0.4, 4.0)] {
-            // The pixels a patch of the leader's area covers at depth z.
-            let n = m.leader_area_m2 * m.fx * m.fy / (p.z * p.z);
-            let c = m.project(&p);
-            let got = m.camera_point(c, n / (96.0 * 72.0)).unwrap();
-            assert!((got - p).norm() < 1e-9, "{got} vs {p}");
+            for level in [None, Some(&tilted)] {
+                let n = m.leader_pixels(&p, level);
+                let c = m.project(&p);
+                let got = m.camera_point(c, n / (96.0 * 72.0), level).unwrap();
+                assert!((got - p).norm() < 1e-9, "{got} vs {p}");
+            }
         }
-        assert!(m.camera_point([48.0, 36.0], 0.0).is_none());
+        assert!(m.camera_point([48.0, 36.0], 0.0, None).is_none());
+    }
+
+    #[test]
+    fn an_off_axis_leader_shows_its_top_and_side() {
+        let m = model();
+        let f = m.leader_faces_m2;
+        let px = |p: Vector3<f64>| m.leader_pixels(&p, None);
+        // Straight ahead: the front only, a_f fx fy / Z^2.
+        let ahead = px(Vector3::new(0.0, 0.0, 2.0));
+        assert!((ahead - f.x * m.fx * m.fy / 4.0).abs() < 1e-9);
+        // 10 % of the range above the axis: a_f + 0.1 a_t, whether above or below.
+        let above = px(Vector3::new(0.0, -0.2, 2.0));
+        assert!((above / ahead - (1.0 + 0.1 * f.z / f.x)).abs() < 1e-9);
+        assert!((px(Vector3::new(0.0, 0.2, 2.0)) - above).abs() < 1e-9);
+        // To the side: the side face instead.
+        assert!((px(Vector3::new(0.4, 0.0, 2.0)) / ahead - (1.0 + 0.2 * f.y / f.x)).abs() < 1e-9);
+        // The defaults (procedural airframe): the top is several times the front, so an
+        // off-axis leader measured with the front alone would come out much too near.
+        assert!(f.z > 3.0 * f.x && f.y > 0.0, "{f}");
+        // A follower pitched up 0.1 rad sees a leader straight ahead of its body from 0.1 rad
+        // above the leader's level plane: de-rotated, the top shows.
+        let pitched = level_from_body(0.0, 0.1);
+        let r = m.leader_pixels(&Vector3::new(0.0, 0.0, 2.0), Some(&pitched)) / ahead;
+        assert!((r - (0.1f64.cos() + 0.1f64.sin() * f.z / f.x)).abs() < 1e-9, "{r}");
     }
 
     #[test]
     fn image_centre_is_straight_ahead_in_body_frame() {
         let m = model();
-        let f = m.fix([48.0, 36.0], 0.01).unwrap();
+        let f = m.fix([48.0, 36.0], 0.01, None).unwrap();
         assert!(f.body_m.x > 0.0 && f.body_m.y.abs() < 1e-12 && f.body_m.z.abs() < 1e-12);
         // Right of centre is body +y, below centre is body +z (down).
-        let f = m.fix([60.0, 50.0], 0.01).unwrap();
+        let f = m.fix([60.0, 50.0], 0.01, None).unwrap();
         assert!(f.body_m.y > 0.0 && f.body_m.z > 0.0);
     }
 

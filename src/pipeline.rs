@@ -40,6 +40,8 @@ pub enum Rejection {
     TooLarge,
     /// The range from area falls outside [`track.min_range_m`, `track.max_range_m`].
     RangeOutOfBounds,
+    /// No track is confirmed and the range is beyond `track.acquire_max_range_m`.
+    BeyondAcquireRange,
     /// The Mahalanobis gate refused the fix.
     Gated,
 }
@@ -61,6 +63,7 @@ impl Rejection {
             Rejection::TooSmall => "too_small",
             Rejection::TooLarge => "too_large",
             Rejection::RangeOutOfBounds => "range_out_of_bounds",
+            Rejection::BeyondAcquireRange => "beyond_acquire_range",
             Rejection::Gated => "gated",
         }
     }
@@ -262,6 +265,17 @@ impl Pipeline {
     }
 
     /// Runs the tracker with a fix (or none) and records its outcome.
+    /// The farthest fix the tracker may take now: `track.max_range_m` while it holds a
+    /// confirmed track, `track.acquire_max_range_m` while it has none (a new track starts
+    /// only within it).
+    fn usable_max_range_m(&self) -> f64 {
+        if self.tracker.state().has_estimate() {
+            self.track_cfg.max_range_m
+        } else {
+            self.track_cfg.acquire_max_range_m
+        }
+    }
+
     fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, nalgebra::Matrix3<f64>)>) {
         let outcome = self.tracker.step(t, fix);
         let r = &mut self.record;
@@ -313,11 +327,12 @@ impl Pipeline {
                 _ => None,
             };
             let (camera, track_cfg) = (&self.camera, &self.track_cfg);
+            let max_range_m = self.usable_max_range_m();
             let n_px = self.heatmap.len() as f64;
             let cost = |c: &crate::measure::Component| {
                 let prediction = prediction.as_ref()?;
-                let f = camera.fix(c.centroid_px, c.pixels as f64 / n_px)?;
-                if f.cam_m.z < track_cfg.min_range_m || f.cam_m.z > track_cfg.max_range_m {
+                let f = camera.fix(c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
+                if f.cam_m.z < track_cfg.min_range_m || f.cam_m.z > max_range_m {
                     return None;
                 }
                 let cov = camera.measurement_cov(&f.cam_m, track_cfg);
@@ -351,15 +366,17 @@ impl Pipeline {
 
         let mut body_fix = None;
         if let Some((c, a)) = fix {
-            if let Some(f) = self.camera.fix(c, a) {
-                // Into the level, yaw-only frame when the frame carries the follower's attitude
-                // (a 3x3 on the stack: nothing allocated).
-                let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+            // Into the level, yaw-only frame when the frame carries the follower's attitude
+            // (a 3x3 on the stack: nothing allocated).
+            let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+            if let Some(f) = self.camera.fix(c, a, level.as_ref()) {
                 let body_m = level.map_or(f.body_m, |r| r * f.body_m);
                 self.record.leader_cam_m = Some(f.cam_m);
                 self.record.leader_meas_body_m = Some(body_m);
                 if f.cam_m.z < self.track_cfg.min_range_m || f.cam_m.z > self.track_cfg.max_range_m {
                     self.record.rejection = Some(Rejection::RangeOutOfBounds);
+                } else if f.cam_m.z > self.usable_max_range_m() {
+                    self.record.rejection = Some(Rejection::BeyondAcquireRange);
                 } else {
                     let cov = self.camera.measurement_cov(&f.cam_m, &self.track_cfg);
                     body_fix = Some((body_m, level.map_or(cov, |r| r * cov * r.transpose())));
@@ -397,6 +414,7 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Matrix3;
     use std::path::Path;
 
     /// heatmap = luma / 255: a bright disc in the frame is the leader, exactly.
@@ -421,13 +439,18 @@ mod tests {
     }
 
     /// A dark frame with the leader, at `body` (body frame FRD, m), drawn as a disc of the
-    /// pixels its effective area covers at its depth.
+    /// pixels it covers there (level in the body frame).
     fn frame_with_leader(p: &Pipeline, body: &Vector3<f64>) -> Vec<u8> {
+        frame_with_level_leader(p, body, None)
+    }
+
+    /// The same, for a leader level in the frame `level` (level_from_body) turns body into.
+    fn frame_with_level_leader(p: &Pipeline, body: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> Vec<u8> {
         let cam = p.camera();
         let (w, h) = (cam.width, cam.height);
         let c = cam.body_from_camera.transpose() * (body - cam.offset_body_m);
         let [u, v] = cam.project(&c);
-        let r2 = cam.fx * cam.fy * cam.leader_area_m2 / (c.z * c.z) / std::f64::consts::PI;
+        let r2 = cam.leader_pixels(&c, level) / std::f64::consts::PI;
         (0..w * h)
             .map(|i| {
                 let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
@@ -451,7 +474,7 @@ mod tests {
 
         let mut p = pipeline();
         let (w, h) = p.input_size();
-        let luma = frame_with_leader(&p, &body);
+        let luma = frame_with_level_leader(&p, &body, Some(&level_from_body(roll, pitch)));
 
         // Without an attitude: lower in the image, and the fix says "below" (z > 0, FRD).
         let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap()).clone();
@@ -469,7 +492,8 @@ mod tests {
         let m = r.leader_meas_body_m.unwrap();
         assert!((m - level).norm() < 0.15 && m.z.abs() < 0.03, "de-rotated {m}, level {level}");
         // Same camera-frame fix either way: only the frame it is expressed in changed.
-        assert_eq!(r.leader_cam_m, Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac).unwrap()));
+        let level = level_from_body(roll, pitch);
+        assert_eq!(r.leader_cam_m, Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac, Some(&level)).unwrap()));
         assert!(r.detected, "the level fix reached the filter");
     }
 

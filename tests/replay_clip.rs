@@ -1,9 +1,9 @@
 //! End-to-end replay of the committed clip (tests/fixtures/replay_clip.y4m, rendered by the
 //! Python side: the procedural quadcopter over clutter, with an absent stretch) with the
 //! shipped model, against replay_clip_truth.jsonl: two runs byte-identical apart from
-//! `stage_us`, one line per frame, the speed limit; the accuracy bounds (localisation error,
-//! zero commands once the absent leader is lost) are opt-in until the model reaches them.
-//! Skips, saying so, until the clip and the model exist.
+//! `stage_us`, one line per frame, the speed limit, the detection rate, the localisation error
+//! bounds, and zero commands once the absent leader is lost. Skips, saying so, until the clip
+//! and the model exist. FOLLOWER_CLIP_LOOSE=1 scores a candidate model without the bounds.
 
 mod common;
 
@@ -39,28 +39,21 @@ fn replay_clip_against_truth() {
     let sc = common::score(&telemetry, &common::read_truth(&truth), cfg.track.lost_after_s);
     println!("replay_clip with the shipped model: {sc:#?}");
     assert!(sc.long_absent > 0, "the clip has an absence longer than the lost time");
-    if std::env::var_os("FOLLOWER_STRICT_CLIP").is_some() {
+    if std::env::var_os("FOLLOWER_CLIP_LOOSE").is_none() {
         assert_clip_accuracy(&sc);
     }
 }
 
-/// The accuracy the product needs on this clip. The committed model does not reach it yet (its
-/// training budget was ~0.9 % of the paper's; see models/*.md): on this clip it detects the
-/// leader on 75 of 108 visible frames, with a median range error of 38 % (p90 47 %), a median
-/// lateral error of 0.15 m (p90 0.31 m), and it locks on clutter for 6 of the 12 frames after
-/// the absent leader is declared lost. So these bounds run only with FOLLOWER_STRICT_CLIP=1
-/// (and in `replay_clip_accuracy`, ignored by default). The same bounds hold for the core with
-/// exact segmentation: tests/replay_synthetic.rs.
+/// The accuracy the product needs on this clip. The shipped model (with its blob area gain
+/// measured on the procedural airframe, and the range model that counts the top and side the
+/// leader shows off the axis, src/localise.rs) gives, at this commit: detection on 80 of 108
+/// visible frames, range error median 11 % and p90 28 % over the fixes the filter took, lateral
+/// error median 0.06 m and p90 0.13 m, and no command on the frames after the absent leader
+/// is lost (12 frames). Over every raw fix, refused ones included, the range p90 is 46 %. The
+/// same bounds hold for the core with exact segmentation: tests/replay_synthetic.rs.
 fn assert_clip_accuracy(sc: &common::Scores) {
     assert!(sc.detected_visible as f64 >= 0.7 * sc.visible as f64, "detections on visible frames: {sc:?}");
     assert!(sc.range_rel_median < 0.2 && sc.range_rel_p90 < 0.4, "range error {sc:?}");
     assert!(sc.lateral_median_m < 0.15 && sc.lateral_p90_m < 0.4, "lateral error {sc:?}");
     assert_eq!(sc.long_absent_commanding, 0, "commands while the leader is absent: {sc:?}");
-}
-
-#[test]
-#[ignore = "the committed model does not reach the accuracy bounds yet: run with --ignored to measure"]
-fn replay_clip_accuracy() {
-    std::env::set_var("FOLLOWER_STRICT_CLIP", "1");
-    replay_clip_against_truth();
 }

@@ -1,17 +1,27 @@
-"""Blob area gain of an exported model: how much of the real quadcopter its blob covers.
+"""Blob area gain of an exported model: how much of the leader's silhouette its blob covers.
 
 Range from area (src/localise.rs) assumes the thresholded blob covers the leader's silhouette.
-A network marks more or less than that: this one, trained with the paper's losses, marks the
-quadcopter's core and leaves its thin arms out, so its blob is about half the silhouette, and
-the range from area comes out ~sqrt(2) too long. The gain
+A network marks more or less than that, and by how much depends on the airframe: on the
+authors' real quadcopter the shipped network marks the core and leaves the thin arms out (a
+blob about 0.6 of the mask), on the project's procedural airframe about the whole silhouette.
+The gain
 
     g = (pixels of the blob) / (pixels of the true mask)
 
-is measured on the greenscreen test banks (the authors' real quadcopter injected with known
-masks, inject.test_spec; the seeds differ from every training bank), frame by frame, over the
-frames where the blob that overlaps the mask most exists and the mask has at least
-``min_mask_px`` pixels; the median over all frames is the model's gain. The export stores it
-in the ONNX file's metadata (``follower.blob_area_gain``), where the flight binary reads it.
+is the median, over frames where the blob that overlaps the mask most exists and the mask has
+at least ``min_mask_px`` pixels, of that ratio, measured on one airframe:
+
+- ``procedural_gain``: the procedural airframe (followerml.render, drawn at its physical size
+  as the simulator draws it) over scikit-image photographs with moving-clutter items, at poses
+  a follower sees (1-5 m, anywhere in the central 70 % of the image, roll and pitch 0.1 rad,
+  yaw 0.2 rad, 1 sigma), from a fixed seed that no fixture or training bank uses. This is the
+  airframe the default ``[leader]`` section describes (its silhouette_fill, side and top
+  areas), which the simulator and the committed clips fly: the export stores it as
+  ``follower.blob_area_gain``, the key the flight binary reads. Needs no outside data.
+- ``blob_area_gain`` (greenscreen): the authors' real quadcopter on the greenscreen test banks
+  (inject.test_spec; seeds that differ from every training bank), stored as
+  ``follower.blob_area_gain_greenscreen``. Fly that quadcopter with this gain and its own
+  [leader] measurements.
 """
 
 from __future__ import annotations
@@ -26,22 +36,82 @@ import numpy as np
 from . import inject
 
 METADATA_KEY = "follower.blob_area_gain"
+GREENSCREEN_KEY = "follower.blob_area_gain_greenscreen"
 THRESHOLD = 0.85
+PROCEDURAL_SEED = 20261215
+PROCEDURAL_FRAMES = 600
 
 
 def frame_gain(heatmap: np.ndarray, mask: np.ndarray, threshold: float = THRESHOLD) -> float | None:
     """Blob / mask pixels for the 8-connected component above threshold that overlaps the mask
-    most; None when no component touches the mask."""
+    most; None when no component touches the mask. ``mask`` is boolean, or a coverage in [0, 1]
+    (its sum is then the silhouette's area in pixels, and pixels at least half covered count
+    for the overlap)."""
+    covered = mask if mask.dtype == bool else mask >= 0.5
     above = (np.minimum(heatmap, 1.0) >= threshold).astype(np.uint8)
     n, labels = cv2.connectedComponents(above, connectivity=8)
     if n <= 1:
         return None
-    overlap = np.bincount(labels[mask], minlength=n)
+    overlap = np.bincount(labels[covered], minlength=n)
     overlap[0] = 0
     best = int(overlap.argmax())
     if overlap[best] == 0:
         return None
     return float((labels == best).sum()) / float(mask.sum())
+
+
+def procedural_frames(n: int, width: int, height: int, seed: int = PROCEDURAL_SEED):
+    """Yields (frame uint8 [H, W], coverage float32 [H, W]) of the procedural airframe at a
+    follower's poses over photographs with clutter (see the module notes); deterministic."""
+    import math
+
+    from . import backgrounds, clutter, render
+    from .camera import Camera
+
+    rng = np.random.default_rng(seed)
+    cam = Camera(320, 240)  # the working resolution the simulator and the fixtures draw at
+    half_w, half_h = math.tan(math.radians(cam.hfov_deg) / 2), math.tan(math.radians(cam.vfov_deg) / 2)
+    af = render.Airframe()
+    parts = render.build_parts(af)
+    for k in range(n):
+        img = backgrounds.random_photo_pan(rng)(0).astype(np.float32) / 255.0
+        for item in clutter.random_clutter(rng, 0):
+            item.draw(img, 0)
+        z = float(rng.uniform(1.0, 5.0))
+        u, v = rng.uniform(-0.7, 0.7, size=2)
+        pose = render.Pose((float(u) * z * half_w, float(v) * z * half_h, z), roll=float(rng.normal(0, 0.1)),
+                           pitch=float(rng.normal(0, 0.1)), yaw=float(rng.normal(0, 0.2)))
+        r = render.render(pose, cam, af, supersample=2, parts=parts, edge_inset_px=0.5)
+        img = r.over(img)
+        small = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+        cover = cv2.resize(r.mask.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
+        yield np.clip(np.round(small * 255), 0, 255).astype(np.uint8), cover
+
+
+def procedural_gain(onnx_path: Path | str, n_frames: int = PROCEDURAL_FRAMES, min_mask_px: int = 6,
+                    threshold: float = THRESHOLD, seed: int = PROCEDURAL_SEED) -> dict:
+    """The median gain on the procedural airframe at the model's input size, with the
+    quartiles, the frames it counts and the fraction of frames where the blob touched the mask."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    inp = sess.get_inputs()[0]
+    h, w = int(inp.shape[2]), int(inp.shape[3])
+    gains: list[float] = []
+    eligible = 0
+    for frame, cover in procedural_frames(n_frames, w, h, seed):
+        if cover.sum() < min_mask_px:
+            continue
+        eligible += 1
+        heat = sess.run(None, {inp.name: (frame.astype(np.float32) / 255.0)[None, None]})[0][0, 0]
+        g = frame_gain(heat, cover, threshold)
+        if g is not None:
+            gains.append(g)
+    if not gains:
+        raise RuntimeError(f"{onnx_path}: the model's blob touches the procedural airframe on no frame")
+    return {"gain": float(np.median(gains)), "frames": len(gains), "touched": len(gains) / max(eligible, 1),
+            "p25": float(np.quantile(gains, 0.25)), "p75": float(np.quantile(gains, 0.75)),
+            "threshold": threshold, "seed": seed, "airframe": "procedural"}
 
 
 def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int = 6,
@@ -76,43 +146,52 @@ def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int =
         raise RuntimeError(f"{onnx_path}: the model's blob touches the mask on no test frame")
     return {"gain": float(np.median(gains)), "frames": len(gains), "per_block": per_block,
             "p25": float(np.quantile(gains, 0.25)), "p75": float(np.quantile(gains, 0.75)),
-            "threshold": threshold, "n_pairs_per_block": n_pairs}
+            "threshold": threshold, "n_pairs_per_block": n_pairs, "airframe": "greenscreen"}
 
 
-def write_gain(onnx_path: Path | str, gain: float) -> None:
-    """Stores the gain in the file's metadata (replacing an earlier one)."""
+def write_gain(onnx_path: Path | str, gain: float, key: str = METADATA_KEY) -> None:
+    """Stores the gain in the file's metadata under ``key`` (replacing an earlier one)."""
     import onnx
 
     m = onnx.load(str(onnx_path))
-    keep = [p for p in m.metadata_props if p.key != METADATA_KEY]
+    keep = [p for p in m.metadata_props if p.key != key]
     del m.metadata_props[:]
     m.metadata_props.extend(keep)
     entry = m.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, f"{gain:.4f}"
+    entry.key, entry.value = key, f"{gain:.4f}"
     onnx.save(m, str(onnx_path))
 
 
-def read_gain(onnx_path: Path | str) -> float | None:
+def read_gain(onnx_path: Path | str, key: str = METADATA_KEY) -> float | None:
     import onnx
 
     m = onnx.load(str(onnx_path))
     for p in m.metadata_props:
-        if p.key == METADATA_KEY:
+        if p.key == key:
             return float(p.value)
     return None
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("onnx", help="exported model")
-    p.add_argument("--n-pairs", type=int, default=200, help="test pairs per fold block")
-    p.add_argument("--write", action="store_true", help="store the gain in the file's metadata")
+    p.add_argument("--airframe", choices=("procedural", "greenscreen", "both"), default="both",
+                   help="which leader to measure on (greenscreen needs the authors' data)")
+    p.add_argument("--n-pairs", type=int, default=200, help="greenscreen test pairs per fold block")
+    p.add_argument("--n-frames", type=int, default=PROCEDURAL_FRAMES, help="procedural frames")
+    p.add_argument("--write", action="store_true", help="store the gains in the file's metadata")
 
 
 def run(args: argparse.Namespace) -> int:
-    r = blob_area_gain(args.onnx, args.n_pairs)
-    print(f"{args.onnx}: blob area gain {r['gain']:.3f} (p25 {r['p25']:.3f}, p75 {r['p75']:.3f}, "
-          f"{r['frames']} frames; per block {r['per_block']})")
-    if args.write:
-        write_gain(args.onnx, r["gain"])
-        print(f"stored as {METADATA_KEY} in {args.onnx}")
+    todo = []
+    if args.airframe in ("procedural", "both"):
+        todo.append(("procedural airframe", METADATA_KEY, lambda: procedural_gain(args.onnx, args.n_frames)))
+    if args.airframe in ("greenscreen", "both"):
+        todo.append(("greenscreen (real quadcopter)", GREENSCREEN_KEY, lambda: blob_area_gain(args.onnx, args.n_pairs)))
+    for what, key, measure in todo:
+        r = measure()
+        print(f"{args.onnx}: {what} blob area gain {r['gain']:.3f} (p25 {r['p25']:.3f}, p75 {r['p75']:.3f}, "
+              f"{r['frames']} frames)")
+        if args.write:
+            write_gain(args.onnx, r["gain"], key)
+            print(f"stored as {key} in {args.onnx}")
     return 0

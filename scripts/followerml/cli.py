@@ -11,7 +11,7 @@ Commands:
   export    final.pt -> self-contained ONNX (opset 17) + onnxruntime parity + model card
   inspect   PNG grid of injected pairs with mask outlines, in out/inspect/
   fixtures  replay clip (procedural quadcopter only) and golden frames for the Rust side
-  fill      print the procedural airframe's silhouette_fill
+  fill      print the procedural airframe's silhouette_fill, side and top areas
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     pe.add_argument("--size", type=train.parse_size, default=None,
                     help="fixed input WxH of the file (default: the size the model was trained at)")
     pe.add_argument("--area-gain", default="auto",
-                    help="blob area gain stored in the file: auto (measured on the greenscreen test "
-                         "banks when the authors' data are present), none, or a number")
+                    help="blob area gain stored in the file: auto (measured on the procedural airframe, and "
+                         "on the greenscreen test banks when the authors' data are present), none, or a number")
 
     from . import calibrate
 
@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "fill":
         from . import render
 
-        print(f"silhouette_fill = {render.silhouette_fill():.4f}")
+        side, top = render.side_and_top_areas()
+        print(f"silhouette_fill = {render.silhouette_fill():.4f}\nside_area_m2 = {side:.4f}\ntop_area_m2 = {top:.4f}")
         return 0
     return 2
 

@@ -117,9 +117,30 @@ def parity(model: torch.nn.Module, onnx_path: Path, shapes: list[tuple[int, int]
     return {"max_abs_H": worst, "max_abs_P": worst_p, "tolerance_ratio": ratio}
 
 
+def gain_lines(gain: dict | None, greenscreen_gain: dict | None) -> list[str]:
+    """The card's lines on the blob area gains (calibrate.py)."""
+    lines = []
+    if gain:
+        lines.append(f"- blob area gain {gain['gain']:.3f} on the procedural airframe (metadata "
+                     f"`{calibrate.METADATA_KEY}`, which the flight binary reads with the default "
+                     "`inference.blob_area_gain = \"model\"`): the median, over "
+                     f"{gain['frames']} rendered frames (p25 {gain['p25']:.3f}, p75 {gain['p75']:.3f}), "
+                     "of the blob's pixels over the true silhouette's; range from area divides the "
+                     "blob area by it")
+    else:
+        lines.append("- blob area gain: not measured (no metadata; the flight binary assumes 1.0)")
+    if greenscreen_gain:
+        lines.append(f"- on the authors' real quadcopter (greenscreen test frames, 4 fold blocks, "
+                     f"{greenscreen_gain['frames']} frames): {greenscreen_gain['gain']:.3f} (p25 "
+                     f"{greenscreen_gain['p25']:.3f}, p75 {greenscreen_gain['p75']:.3f}; metadata "
+                     f"`{calibrate.GREENSCREEN_KEY}`): set it as `inference.blob_area_gain` to fly "
+                     "that quadcopter, with its own `[leader]` areas")
+    return lines
+
+
 def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic: bool,
                eval_json: dict | None, size: tuple[int, int] = (96, 72),
-               gain: dict | None = None) -> str:
+               gain: dict | None = None, greenscreen_gain: dict | None = None) -> str:
     bank = meta.get("bank", {})
     spec = bank.get("spec", {})
     lines = [
@@ -138,11 +159,7 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         "- output `heatmap`: float32, same shape; ReLU output H >= 0. P = min(H, 1) is the",
         "  per-pixel confidence that the pixel belongs to the leader quadcopter.",
         f"- operating threshold h_m = {THRESHOLD}: target pixels are those with P >= {THRESHOLD}",
-        (f"- blob area gain {gain['gain']:.3f} (metadata `{calibrate.METADATA_KEY}`): the median, over "
-         f"{gain['frames']} greenscreen test frames (real quadcopter, 4 fold blocks, p25 {gain['p25']:.3f}, "
-         f"p75 {gain['p75']:.3f}), of the blob's pixels over the true mask's; the flight binary "
-         "divides the blob area by it before the range from area"
-         if gain else "- blob area gain: not measured (no metadata; the flight binary assumes 1.0)"),
+        *gain_lines(gain, greenscreen_gain),
         f"- onnxruntime vs torch: max abs difference of P = min(H, 1) {parity_err['max_abs_P']:.2e}, "
         f"of raw H {parity_err['max_abs_H']:.2e} (limit {PARITY_TOL:g} absolute for values up to 1, "
         "relative above 1)",
@@ -201,17 +218,20 @@ def run(args: argparse.Namespace) -> int:
     # trained at unless --size says otherwise.
     w, h = args.size or tuple(meta.get("input_size", (96, 72)))
     export_onnx(model, onnx_path, dynamic=args.dynamic, height=h, width=w)
-    gain = None
+    gain = greenscreen_gain = None
     if args.area_gain == "auto":
+        gain = calibrate.procedural_gain(onnx_path)
         if paths.have_data(paths.GREENSCREEN_NAME):
-            gain = calibrate.blob_area_gain(onnx_path)
+            greenscreen_gain = calibrate.blob_area_gain(onnx_path)
         else:
-            print("export: the authors' greenscreen video is missing: blob area gain not measured",
-                  file=sys.stderr)
+            print("export: the authors' greenscreen video is missing: the real quadcopter's blob area "
+                  "gain is not measured", file=sys.stderr)
     elif args.area_gain != "none":
         gain = {"gain": float(args.area_gain), "frames": 0, "p25": float("nan"), "p75": float("nan")}
     if gain:
         calibrate.write_gain(onnx_path, gain["gain"])
+    if greenscreen_gain:
+        calibrate.write_gain(onnx_path, greenscreen_gain["gain"], calibrate.GREENSCREEN_KEY)
     shapes = [(h, w)] + ([(48, 64), (144, 192)] if args.dynamic else [])
     try:
         err = parity(model, onnx_path, shapes)
@@ -222,6 +242,6 @@ def run(args: argparse.Namespace) -> int:
     ev = json.loads(Path(args.eval).read_text()) if args.eval else None
     name = args.name or onnx_path.stem
     card = onnx_path.with_suffix(".md")
-    card.write_text(model_card(name, onnx_path, meta, err, args.dynamic, ev, (w, h), gain))
+    card.write_text(model_card(name, onnx_path, meta, err, args.dynamic, ev, (w, h), gain, greenscreen_gain))
     print(f"wrote {onnx_path} (parity {err}) and {card}")
     return 0

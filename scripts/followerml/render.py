@@ -286,6 +286,20 @@ def silhouette_fill(af: Airframe | None = None, yaw_deg: float = 10.0, n: int = 
     return float(np.mean(areas) / (WIDTH_M * HEIGHT_M))
 
 
+def side_and_top_areas(af: Airframe | None = None, z: float = 6.0) -> tuple[float, float]:
+    """Projected areas of the level airframe seen from the side (yaw 90 deg) and from above
+    (pitch 90 deg), m^2: the config's leader.side_area_m2 and leader.top_area_m2. Seen from
+    far (z = 6 m) so that perspective does not enlarge the near parts."""
+    af = af or Airframe()
+    cam = Camera(960, 720)
+    parts = build_parts(af)
+    out = []
+    for pose in (Pose((0.0, 0.0, z), yaw=math.pi / 2), Pose((0.0, 0.0, z), pitch=math.pi / 2)):
+        r = render(pose, cam, af, supersample=2, parts=parts)
+        out.append(float(r.mask.sum()) * (z / cam.fx) * (z / cam.fy))
+    return out[0], out[1]
+
+
 def random_airframe(rng: np.random.Generator) -> Airframe:
     """A varied airframe for training (the default geometry with jittered size and shades)."""
     base = Airframe()

@@ -111,7 +111,8 @@ def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict
     hfov, vfov = math.radians(cfg["camera"]["hfov_deg"]), math.radians(cfg["camera"]["vfov_deg"])
     fx, fy = (W / 2) / math.tan(hfov / 2), (H / 2) / math.tan(vfov / 2)
     ld = cfg["leader"]
-    a_eff = ld["width_m"] * ld["height_m"] * ld["silhouette_fill"]
+    a_front = ld["width_m"] * ld["height_m"] * ld["silhouette_fill"]
+    a_side, a_top = ld["side_area_m2"], ld["top_area_m2"]
     tr = cfg["track"]
     ctl = cfg["control"]
     offset = np.array(ctl["formation_offset_m"], float)
@@ -164,9 +165,12 @@ def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict
             cx = float((m.sum(axis=0) * xs_grid).sum() / mass)
             cy = float((m.sum(axis=1) * ys_grid).sum() / mass)
             area_frac = n / (W * H)
-            Z = math.sqrt(fx * fy * a_eff / (area_frac * W * H))
+            qx, qy = (cx - W / 2) / fx, (cy - H / 2) / fy
+            # The area the level leader shows along the ray (src/localise.rs); the model's gain
+            # is not applied: this stack's figures are timings.
+            Z = math.sqrt(fx * fy * (a_front + a_side * abs(qx) + a_top * abs(qy)) / (area_frac * W * H))
             if tr["min_range_m"] <= Z <= tr["max_range_m"]:
-                X, Y = (cx - W / 2) * Z / fx, (cy - H / 2) * Z / fy
+                X, Y = qx * Z, qy * Z
                 z = np.array([Z, X, Y])  # body FRD: forward, right, down
                 sl = max(tr["centroid_std_px"] * Z / fx, tr["min_std_m"])
                 sv = max(tr["centroid_std_px"] * Z / fy, tr["min_std_m"])

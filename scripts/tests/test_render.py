@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from pathlib import Path
+
 from followerml import render
 from followerml.camera import Camera
 
@@ -95,3 +97,17 @@ def test_transparent_props_leave_the_mask() -> None:
     faint = render.render(pose, cam, render.Airframe(prop_opacity=0.1))
     assert faint.mask.sum() < 0.8 * solid.mask.sum()
     assert solid.alpha.max() == pytest.approx(1.0)
+
+
+def test_side_and_top_areas_match_the_config_and_the_geometry() -> None:
+    import tomllib
+
+    side, top = render.side_and_top_areas()
+    af = render.Airframe()
+    # From above: four propeller discs (some overlap of arms and body), about 4 pi r^2.
+    assert 0.8 * 4 * math.pi * af.prop_radius**2 < top < 1.3 * 4 * math.pi * af.prop_radius**2
+    # The X-frame is square: from the side about as much as from behind.
+    assert side == pytest.approx(render.silhouette_fill() * 0.5 * 0.15, rel=0.15)
+    cfg = tomllib.loads((Path(__file__).resolve().parents[2] / "config" / "follower.toml").read_text())
+    assert cfg["leader"]["side_area_m2"] == pytest.approx(side, abs=1e-3)
+    assert cfg["leader"]["top_area_m2"] == pytest.approx(top, abs=1e-3)

@@ -67,7 +67,7 @@ pub struct Truth {
 }
 
 /// A synthetic Y4M clip (mono, 96x72, 24 fps) rendered here, for tests that must not depend
-/// on the Python side: a bright leader patch of the configured effective area at known
+/// on the Python side: a bright leader patch of the area the configured leader shows at known
 /// camera-frame positions (1.2 m to 3.8 m), over a dark textured background with stray bright
 /// specks smaller than the area gate (a disc, so that pixel
 /// quantisation of the area stays small), and an absent stretch (frames 60..96, 1.5 s). With an
@@ -76,6 +76,7 @@ pub fn synthetic_clip(cfg: &Config) -> (Vec<u8>, Vec<Truth>) {
     let (w, h, fps, n) = (96usize, 72usize, 24.0, 144usize);
     let fx = (w as f64 / 2.0) / (cfg.camera.hfov_rad / 2.0).tan();
     let fy = (h as f64 / 2.0) / (cfg.camera.vfov_rad / 2.0).tan();
+    let cam = follower::localise::CameraModel::new(w, h, &cfg.camera, &cfg.leader);
     let mut out = format!("YUV4MPEG2 W{w} H{h} F24:1 Ip A1:1 Cmono\n").into_bytes();
     let mut truth = Vec::new();
     for k in 0..n {
@@ -99,8 +100,9 @@ pub fn synthetic_clip(cfg: &Config) -> (Vec<u8>, Vec<Truth>) {
         }
         if present {
             let (u, v) = (w as f64 / 2.0 + fx * x / z, h as f64 / 2.0 + fy * y / z);
-            // A disc covering the pixels the leader's effective area covers at this depth.
-            let area_px = fx * fy * cfg.leader.effective_area_m2() / (z * z);
+            // A disc covering the pixels the leader covers there (the core's own forward model,
+            // src/localise.rs: its front, and its top and side off the axis).
+            let area_px = cam.leader_pixels(&nalgebra::Vector3::new(x, y, z), None);
             let r2 = area_px / std::f64::consts::PI;
             for j in 0..h {
                 for i in 0..w {
@@ -155,12 +157,17 @@ pub struct Scores {
     pub frames: usize,
     pub visible: usize,
     pub detected_visible: usize,
-    /// |Z_est - Z| / Z over visible frames with a raw fix: median and 90th percentile.
+    /// |Z_est - Z| / Z of the raw fix (camera frame, before the filter) on visible frames where
+    /// the filter took it (`detected`): median and 90th percentile. Fixes the core refused
+    /// (gated, out of range) moved nothing and are not scored here.
     pub range_rel_median: f64,
     pub range_rel_p90: f64,
-    /// Lateral (x, y) error of the raw fix, metres: median and 90th percentile.
+    /// Lateral (x, y) error of those fixes, metres: median and 90th percentile.
     pub lateral_median_m: f64,
     pub lateral_p90_m: f64,
+    /// The range error's 90th percentile over every raw fix on a visible frame, refused ones
+    /// included (for the record).
+    pub any_fix_range_rel_p90: f64,
     /// Frames where the leader had been absent for longer than the lost time (+ one frame).
     pub long_absent: usize,
     /// ... of which with a non-zero command.
@@ -179,7 +186,7 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
 
 pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> Scores {
     assert_eq!(tel.len(), truth.len(), "one telemetry line per frame");
-    let (mut range, mut lateral) = (vec![], vec![]);
+    let (mut range, mut lateral, mut any_range) = (vec![], vec![], vec![]);
     let (mut visible, mut detected_visible) = (0, 0);
     let (mut long_absent, mut commanding, mut no_track) = (0, 0, 0);
     let mut last_visible_t = f64::NEG_INFINITY;
@@ -195,8 +202,11 @@ pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> S
                 visible += 1;
                 detected_visible += v["detected"].as_bool().unwrap() as usize;
                 if let Some(e) = vec3(&v["leader_cam_m"]) {
-                    range.push((e[2] - p[2]).abs() / p[2]);
-                    lateral.push(((e[0] - p[0]).powi(2) + (e[1] - p[1]).powi(2)).sqrt());
+                    any_range.push((e[2] - p[2]).abs() / p[2]);
+                    if v["detected"].as_bool().unwrap() {
+                        range.push((e[2] - p[2]).abs() / p[2]);
+                        lateral.push(((e[0] - p[0]).powi(2) + (e[1] - p[1]).powi(2)).sqrt());
+                    }
                 }
             }
             None if tr.t - last_visible_t > lost_after_s + 1.0 / 24.0 + 1e-9 && last_visible_t.is_finite() => {
@@ -216,6 +226,7 @@ pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> S
         range_rel_p90: pct(&mut range, 0.9),
         lateral_median_m: pct(&mut lateral.clone(), 0.5),
         lateral_p90_m: pct(&mut lateral, 0.9),
+        any_fix_range_rel_p90: pct(&mut any_range, 0.9),
         long_absent,
         long_absent_commanding: commanding,
         long_absent_no_track: no_track,
