@@ -157,19 +157,19 @@ pub struct RawLeader {
     /// Leader height seen from behind, metres (default 0.15).
     pub height_m: f64,
     /// Fraction of the width x height box the level leader's silhouette covers from behind
-    /// (default 0.357, what `python -m followerml fill` reports for the procedural airframe; (0, 1]).
+    /// (default 0.344, what `python -m followerml fill` reports for the procedural airframe; (0, 1]).
     pub silhouette_fill: f64,
-    /// Projected area of the level leader seen from the side, m^2 (default 0.025, the
-    /// procedural airframe; at least 0).
+    /// Growth of the apparent area per unit |q_x| of the ray to the leader (seen from the side),
+    /// m^2 (default 0.0088, the procedural airframe; at least 0).
     pub side_area_m2: f64,
-    /// Projected area of the level leader seen from above, m^2 (default 0.133, the procedural
-    /// airframe with its propeller discs; at least 0).
+    /// Growth of the apparent area per unit |q_y| (seen from above or below: the propeller
+    /// discs), m^2 (default 0.104, the procedural airframe; at least 0).
     pub top_area_m2: f64,
 }
 
 impl Default for RawLeader {
     fn default() -> Self {
-        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.357, side_area_m2: 0.025, top_area_m2: 0.133 }
+        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.344, side_area_m2: 0.0088, top_area_m2: 0.104 }
     }
 }
 

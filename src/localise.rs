@@ -11,21 +11,25 @@
 //! Range from area. A planar patch of area a with unit normal n, at camera-frame position
 //! p = Z q (q = (X/Z, Y/Z, 1), the ray through its image), covers a |n . q| fx fy / Z^2 pixels
 //! (the solid angle a |n . p| / |p|^3 times the pixels per steradian there, fx fy |p|^3 / Z^3).
-//! The leader is modelled as its three projected areas, seen from behind (front, a_f = width *
-//! height * silhouette_fill), from the side (a_s) and from above (a_t), with normals along the
-//! forward, right and down axes of the frame it is assumed level in: the follower's level frame
-//! when the frame carries the follower's attitude, its body frame otherwise (formation flight:
-//! both level, same heading). With q_l = R q that ray in that frame (R = level_from_body *
+//! The leader is modelled as three such faces, seen from behind (front, a_f = width * height *
+//! silhouette_fill), from the side (a_s) and from above (a_t), with normals along the forward,
+//! right and down axes of the frame it is assumed level in: the follower's level frame when the
+//! frame carries the follower's attitude, its body frame otherwise (formation flight: both
+//! level, same heading). With q_l = R q that ray in that frame (R = level_from_body *
 //! body_from_camera), the leader shows
 //!
 //! ```text
 //! a(q) = a_f |q_l.x| + a_s |q_l.y| + a_t |q_l.z|
 //! ```
 //!
-//! A straight-ahead leader shows only its front; one 10 % of the range above or below the axis
-//! also shows 10 % of its top, and a quadcopter's top (propeller discs) is about five times its
-//! front, so that is +50 % of area (measured on the procedural airframe's renders; the frontal
-//! term alone made range from the exact silhouette 18 % short on the replay clip, median).
+//! For a box, a_s and a_t are its side and top areas. A quadcopter's parts overlap in
+//! projection, so its a_s and a_t are fitted to its apparent area over the views a follower has
+//! (`followerml fill`; near the axis, where |q_l.x| = 1 and the growth is linear). A
+//! straight-ahead leader shows only its front; one 10 % of the range above or below the axis
+//! shows 10 % of a_t more, and the procedural airframe's a_t (its propeller discs) is about four
+//! times its front, so that is +40 % of area. On the replay clip, where the leader sways up to
+//! 15 % of the range up and down and 20 % sideways, the frontal term alone (fill 0.357) made range from the
+//! exact silhouette 16 % short (median); with the fitted model it is 3 % short.
 //! A network marks
 //! more or less than the true silhouette (its blob area gain g = blob area / silhouette area:
 //! below 1 when it marks only the leader's core, above when it bleeds into the surroundings;

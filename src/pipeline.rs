@@ -498,6 +498,36 @@ mod tests {
     }
 
     #[test]
+    fn a_new_track_starts_only_within_the_acquisition_range_and_a_held_one_is_kept_beyond_it() {
+        let cfg = Config::defaults(Path::new("/"));
+        assert_eq!(cfg.track.acquire_max_range_m, 5.0, "the default");
+        let mut p = pipeline();
+        let (w, h) = p.input_size();
+        // A leader-sized blob 6 m away, from the start: never a track, never a command.
+        let far = frame_with_leader(&p, &Vector3::new(6.0, 0.0, 0.0));
+        for k in 0..10 {
+            let r = p.step(FrameRef::new(&far, w, h, k as f64 / 24.0, k as u64).unwrap()).clone();
+            assert_eq!(r.rejection, Some(Rejection::BeyondAcquireRange), "frame {k}");
+            assert!(!r.detected && r.track == TrackState::Searching && r.cmd_body_mps == Vector3::zeros());
+            assert!((r.leader_cam_m.unwrap().z - 6.0).abs() < 0.5, "the raw fix is still recorded");
+        }
+        // Acquired at 4 m, then followed as it drifts out to 6 m at 0.5 m/s.
+        let mut p = pipeline();
+        let n = 96;
+        for k in 0..=n {
+            let x = 4.0 + 2.0 * k as f64 / n as f64;
+            let luma = frame_with_leader(&p, &Vector3::new(x, 0.0, 0.0));
+            let r = p.step(FrameRef::new(&luma, w, h, k as f64 / 24.0, k as u64).unwrap()).clone();
+            if k >= 3 {
+                assert!(r.detected && r.track == TrackState::Tracking, "frame {k} at {x} m: {:?} {:?}", r.track, r.rejection);
+            }
+            if k == n {
+                assert!((r.leader_body_m.unwrap().x - 6.0).abs() < 0.5, "{:?}", r.leader_body_m);
+            }
+        }
+    }
+
+    #[test]
     fn track_mode_stays_on_the_leader_when_a_larger_blob_appears_elsewhere() {
         use crate::measure::BlobMode;
         let cfg = Config::defaults(Path::new("/"));

@@ -44,13 +44,15 @@ fn replay_clip_against_truth() {
     }
 }
 
-/// The accuracy the product needs on this clip. The shipped model (with its blob area gain
-/// measured on the procedural airframe, and the range model that counts the top and side the
-/// leader shows off the axis, src/localise.rs) gives, at this commit: detection on 80 of 108
-/// visible frames, range error median 11 % and p90 28 % over the fixes the filter took, lateral
-/// error median 0.06 m and p90 0.13 m, and no command on the frames after the absent leader
-/// is lost (12 frames). Over every raw fix, refused ones included, the range p90 is 46 %. The
-/// same bounds hold for the core with exact segmentation: tests/replay_synthetic.rs.
+/// The accuracy the product needs on this clip (bounds unchanged since they were set, opt-in
+/// until the shipped model met them). At this commit, with the model's blob area gain measured
+/// on the procedural airframe and the range model that counts what the leader shows off the
+/// axis (src/localise.rs), the shipped model gives: detection on 81 of 108 visible frames;
+/// over every raw fix, range error median 13 % and p90 36 % (29 % over the fixes the filter
+/// took), lateral error median 0.06 m and p90 0.18 m; and no command on the 12 frames after the
+/// absent leader is lost. Before those two changes: 75 of 108, 38 % / 47 %, 0.15 / 0.31 m, and
+/// commands on 6 of the 12 frames. The same bounds hold for the core with exact segmentation:
+/// tests/replay_synthetic.rs.
 fn assert_clip_accuracy(sc: &common::Scores) {
     assert!(sc.detected_visible as f64 >= 0.7 * sc.visible as f64, "detections on visible frames: {sc:?}");
     assert!(sc.range_rel_median < 0.2 && sc.range_rel_p90 < 0.4, "range error {sc:?}");

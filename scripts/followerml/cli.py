@@ -11,7 +11,7 @@ Commands:
   export    final.pt -> self-contained ONNX (opset 17) + onnxruntime parity + model card
   inspect   PNG grid of injected pairs with mask outlines, in out/inspect/
   fixtures  replay clip (procedural quadcopter only) and golden frames for the Rust side
-  fill      print the procedural airframe's silhouette_fill, side and top areas
+  fill      print the procedural airframe's [leader] silhouette_fill, side and top areas
 """
 
 from __future__ import annotations
@@ -93,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "fill":
         from . import render
 
-        side, top = render.side_and_top_areas()
-        print(f"silhouette_fill = {render.silhouette_fill():.4f}\nside_area_m2 = {side:.4f}\ntop_area_m2 = {top:.4f}")
+        m = render.apparent_area_model()
+        print(f"silhouette_fill = {m['fill']:.3f}\nside_area_m2 = {m['side_m2']:.4f}\ntop_area_m2 = {m['top_m2']:.3f}\n"
+              f"# least squares over 1.5-4 m, |q| <= 0.2: median relative residual {m['median_rel_residual']:.3f}")
         return 0
     return 2
 

@@ -286,18 +286,35 @@ def silhouette_fill(af: Airframe | None = None, yaw_deg: float = 10.0, n: int = 
     return float(np.mean(areas) / (WIDTH_M * HEIGHT_M))
 
 
-def side_and_top_areas(af: Airframe | None = None, z: float = 6.0) -> tuple[float, float]:
-    """Projected areas of the level airframe seen from the side (yaw 90 deg) and from above
-    (pitch 90 deg), m^2: the config's leader.side_area_m2 and leader.top_area_m2. Seen from
-    far (z = 6 m) so that perspective does not enlarge the near parts."""
+def apparent_area_model(af: Airframe | None = None) -> dict:
+    """The linear model of the level airframe's apparent area that range from area uses
+    (src/localise.rs): area(q) = front + side |q_x| + top |q_y| for a leader on the camera ray
+    q = (X/Z, Y/Z, 1), in m^2 at unit depth. Least squares over the views a follower has of
+    it: 1.5-4 m away, |q_x|, |q_y| up to 0.2, yaw -0.1, 0, 0.1 rad, drawn as the simulator and
+    the fixtures draw it (320 x 240, edge inset 0.5, area-averaged to 96 x 72). A convex box
+    would give its side and top areas; a quadcopter's parts overlap in projection, so the fit
+    gives less than the areas seen at 90 degrees (side 0.025, top 0.134 m^2 for the default
+    airframe). Returns front_m2, side_m2, top_m2, fill (front over the 0.50 x 0.15 m box) and
+    the median relative residual."""
     af = af or Airframe()
-    cam = Camera(960, 720)
+    cam, small = Camera(320, 240), Camera(96, 72)
     parts = build_parts(af)
-    out = []
-    for pose in (Pose((0.0, 0.0, z), yaw=math.pi / 2), Pose((0.0, 0.0, z), pitch=math.pi / 2)):
-        r = render(pose, cam, af, supersample=2, parts=parts)
-        out.append(float(r.mask.sum()) * (z / cam.fx) * (z / cam.fy))
-    return out[0], out[1]
+    rows, areas = [], []
+    for z in (1.5, 2.0, 3.0, 4.0):
+        for qx in np.linspace(-0.2, 0.2, 9):
+            for qy in np.linspace(-0.2, 0.2, 9):
+                for yaw in (-0.1, 0.0, 0.1):
+                    r = render(Pose((qx * z, qy * z, z), yaw=yaw), cam, af, supersample=2, parts=parts,
+                               edge_inset_px=0.5)
+                    px = float(cv2.resize(r.mask.astype(np.float32), (small.width, small.height),
+                                          interpolation=cv2.INTER_AREA).sum())
+                    rows.append((1.0, abs(qx), abs(qy)))
+                    areas.append(px * z * z / (small.fx * small.fy))
+    a, b = np.array(rows), np.array(areas)
+    coef = np.linalg.lstsq(a, b, rcond=None)[0]
+    resid = float(np.median(np.abs(a @ coef - b) / b))
+    return {"front_m2": float(coef[0]), "side_m2": float(coef[1]), "top_m2": float(coef[2]),
+            "fill": float(coef[0] / (WIDTH_M * HEIGHT_M)), "median_rel_residual": resid}
 
 
 def random_airframe(rng: np.random.Generator) -> Airframe:

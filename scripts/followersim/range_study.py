@@ -16,6 +16,10 @@ error and the median ratio of estimated to true range of the raw fixes. "Resolve
 detected on at least half of the frames with a median lateral error under 5 % of the
 distance; the script's last line names the farthest such distance for each model.
 
+The binary starts a new track only within ``track.acquire_max_range_m`` (default 5 m); to
+measure how far each model can see, this study lifts that limit to ``track.max_range_m``
+(``--acquire-max-range-m`` sets another).
+
 Exit code 0, 1 if a run failed or a command exceeded 0.2 m/s, 2 if the binary or a model is
 missing.
 """
@@ -92,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", action="append", default=[], metavar="WxH=PATH",
                     help="a model and its input size (default: the shipped 96x72 and 192x144)")
     ap.add_argument("--closed-loop", action="store_true", help="let the binary fly (default: hold)")
+    ap.add_argument("--acquire-max-range-m", type=float, default=12.0,
+                    help="the binary's track.acquire_max_range_m for these runs (default 12, its max_range_m)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
     if binmod.find_binary() is None:
@@ -115,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             sc = scenario_at(d, w, h, a.duration, closed_loop=a.closed_loop)
             run_dir = out / size / f"{d:g}m"
             try:
-                res = run(sc, run_dir, model=path, controller="binary", progress=False)
+                res = run(sc, run_dir, model=path, controller="binary", progress=False,
+                          config_extra={"track": {"acquire_max_range_m": a.acquire_max_range_m}})
                 doc = write_outputs(res, run_dir, plots=not a.no_plots)
             except SimError as e:
                 print(f"bench_range: {size} at {d:g} m: {e}", file=sys.stderr)

@@ -99,15 +99,17 @@ def test_transparent_props_leave_the_mask() -> None:
     assert solid.alpha.max() == pytest.approx(1.0)
 
 
-def test_side_and_top_areas_match_the_config_and_the_geometry() -> None:
+def test_apparent_area_model_matches_the_config_and_the_geometry() -> None:
     import tomllib
 
-    side, top = render.side_and_top_areas()
+    m = render.apparent_area_model()
     af = render.Airframe()
-    # From above: four propeller discs (some overlap of arms and body), about 4 pi r^2.
-    assert 0.8 * 4 * math.pi * af.prop_radius**2 < top < 1.3 * 4 * math.pi * af.prop_radius**2
-    # The X-frame is square: from the side about as much as from behind.
-    assert side == pytest.approx(render.silhouette_fill() * 0.5 * 0.15, rel=0.15)
+    # The front agrees with the silhouette seen straight from behind; the top grows with the
+    # four propeller discs (less than their whole 4 pi r^2: parts overlap in projection).
+    assert m["fill"] == pytest.approx(render.silhouette_fill(), rel=0.06)
+    assert 0.5 * 4 * math.pi * af.prop_radius**2 < m["top_m2"] < 1.1 * 4 * math.pi * af.prop_radius**2
+    assert 0.0 < m["side_m2"] < m["front_m2"] and m["median_rel_residual"] < 0.15
     cfg = tomllib.loads((Path(__file__).resolve().parents[2] / "config" / "follower.toml").read_text())
-    assert cfg["leader"]["side_area_m2"] == pytest.approx(side, abs=1e-3)
-    assert cfg["leader"]["top_area_m2"] == pytest.approx(top, abs=1e-3)
+    assert cfg["leader"]["silhouette_fill"] == pytest.approx(m["fill"], abs=1e-3)
+    assert cfg["leader"]["side_area_m2"] == pytest.approx(m["side_m2"], abs=1e-4)
+    assert cfg["leader"]["top_area_m2"] == pytest.approx(m["top_m2"], abs=1e-3)

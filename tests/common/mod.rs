@@ -157,17 +157,16 @@ pub struct Scores {
     pub frames: usize,
     pub visible: usize,
     pub detected_visible: usize,
-    /// |Z_est - Z| / Z of the raw fix (camera frame, before the filter) on visible frames where
-    /// the filter took it (`detected`): median and 90th percentile. Fixes the core refused
-    /// (gated, out of range) moved nothing and are not scored here.
+    /// |Z_est - Z| / Z of the raw fix (camera frame, before the filter) on every visible frame
+    /// with one, fixes the core then refused (gated, out of range) included: median and 90th
+    /// percentile.
     pub range_rel_median: f64,
     pub range_rel_p90: f64,
     /// Lateral (x, y) error of those fixes, metres: median and 90th percentile.
     pub lateral_median_m: f64,
     pub lateral_p90_m: f64,
-    /// The range error's 90th percentile over every raw fix on a visible frame, refused ones
-    /// included (for the record).
-    pub any_fix_range_rel_p90: f64,
+    /// The range error's 90th percentile over the fixes the filter took (`detected`) only.
+    pub accepted_range_rel_p90: f64,
     /// Frames where the leader had been absent for longer than the lost time (+ one frame).
     pub long_absent: usize,
     /// ... of which with a non-zero command.
@@ -186,7 +185,7 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
 
 pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> Scores {
     assert_eq!(tel.len(), truth.len(), "one telemetry line per frame");
-    let (mut range, mut lateral, mut any_range) = (vec![], vec![], vec![]);
+    let (mut range, mut lateral, mut accepted_range) = (vec![], vec![], vec![]);
     let (mut visible, mut detected_visible) = (0, 0);
     let (mut long_absent, mut commanding, mut no_track) = (0, 0, 0);
     let mut last_visible_t = f64::NEG_INFINITY;
@@ -202,10 +201,10 @@ pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> S
                 visible += 1;
                 detected_visible += v["detected"].as_bool().unwrap() as usize;
                 if let Some(e) = vec3(&v["leader_cam_m"]) {
-                    any_range.push((e[2] - p[2]).abs() / p[2]);
+                    range.push((e[2] - p[2]).abs() / p[2]);
+                    lateral.push(((e[0] - p[0]).powi(2) + (e[1] - p[1]).powi(2)).sqrt());
                     if v["detected"].as_bool().unwrap() {
-                        range.push((e[2] - p[2]).abs() / p[2]);
-                        lateral.push(((e[0] - p[0]).powi(2) + (e[1] - p[1]).powi(2)).sqrt());
+                        accepted_range.push((e[2] - p[2]).abs() / p[2]);
                     }
                 }
             }
@@ -226,7 +225,7 @@ pub fn score(tel: &[serde_json::Value], truth: &[Truth], lost_after_s: f64) -> S
         range_rel_p90: pct(&mut range, 0.9),
         lateral_median_m: pct(&mut lateral.clone(), 0.5),
         lateral_p90_m: pct(&mut lateral, 0.9),
-        any_fix_range_rel_p90: pct(&mut any_range, 0.9),
+        accepted_range_rel_p90: pct(&mut accepted_range, 0.9),
         long_absent,
         long_absent_commanding: commanding,
         long_absent_no_track: no_track,

@@ -46,7 +46,7 @@ ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
 W, H = 96, 72
 FX = (W / 2) / math.tan(math.radians(37.0) / 2)
 FY = (H / 2) / math.tan(math.radians(28.0) / 2)
-LEADER_AREA_M2 = 0.50 * 0.15 * 0.357
+LEADER_AREA_M2 = 0.50 * 0.15 * 0.344
 
 
 def now() -> float:
