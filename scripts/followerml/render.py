@@ -317,6 +317,20 @@ def apparent_area_model(af: Airframe | None = None) -> dict:
             "fill": float(coef[0] / (WIDTH_M * HEIGHT_M)), "median_rel_residual": resid}
 
 
+def side_and_top_areas(af: Airframe | None = None, z: float = 6.0) -> tuple[float, float]:
+    """Projected areas of the level airframe seen from the side (yaw 90 deg) and from above
+    (pitch 90 deg), m^2: what a box's side and top would contribute to apparent_area_model.
+    Seen from far (z = 6 m) so that perspective does not enlarge the near parts."""
+    af = af or Airframe()
+    cam = Camera(960, 720)
+    parts = build_parts(af)
+    out = []
+    for pose in (Pose((0.0, 0.0, z), yaw=math.pi / 2), Pose((0.0, 0.0, z), pitch=math.pi / 2)):
+        r = render(pose, cam, af, supersample=2, parts=parts)
+        out.append(float(r.mask.sum()) * (z / cam.fx) * (z / cam.fy))
+    return out[0], out[1]
+
+
 def random_airframe(rng: np.random.Generator) -> Airframe:
     """A varied airframe for training (the default geometry with jittered size and shades)."""
     base = Airframe()

@@ -109,6 +109,9 @@ def test_apparent_area_model_matches_the_config_and_the_geometry() -> None:
     assert m["fill"] == pytest.approx(render.silhouette_fill(), rel=0.06)
     assert 0.5 * 4 * math.pi * af.prop_radius**2 < m["top_m2"] < 1.1 * 4 * math.pi * af.prop_radius**2
     assert 0.0 < m["side_m2"] < m["front_m2"] and m["median_rel_residual"] < 0.15
+    # Below the areas seen at 90 degrees, which a box would give.
+    side90, top90 = render.side_and_top_areas()
+    assert m["side_m2"] < side90 and m["top_m2"] < top90
     cfg = tomllib.loads((Path(__file__).resolve().parents[2] / "config" / "follower.toml").read_text())
     assert cfg["leader"]["silhouette_fill"] == pytest.approx(m["fill"], abs=1e-3)
     assert cfg["leader"]["side_area_m2"] == pytest.approx(m["side_m2"], abs=1e-4)
