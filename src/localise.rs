@@ -218,6 +218,25 @@ mod tests {
         assert!(m.camera_point([48.0, 36.0], 0.0, None).is_none());
     }
 
+    proptest::proptest! {
+        /// Whatever the position in view, the mounting and the follower's attitude, the fix
+        /// from the pixels the leader covers is the leader's position.
+        #[test]
+        fn camera_point_inverts_the_forward_model(u in 0.0f64..96.0, v in 0.0f64..72.0, z in 0.5f64..12.0,
+                                                  roll in -0.5f64..0.5, pitch in -0.5f64..0.5,
+                                                  mount_pitch in -0.5f64..0.5, attitude in proptest::bool::ANY) {
+            let mut m = model();
+            m.body_from_camera = mount_rotation(0.0, mount_pitch, 0.0);
+            let p = Vector3::new((u - 48.0) * z / m.fx, (v - 36.0) * z / m.fy, z);
+            let level = level_from_body(roll, pitch);
+            let level = attitude.then_some(&level);
+            let n = m.leader_pixels(&p, level);
+            proptest::prop_assert!(n > 0.0 && n.is_finite());
+            let got = m.camera_point(m.project(&p), n / (96.0 * 72.0), level).unwrap();
+            proptest::prop_assert!((got - p).norm() < 1e-9 * z, "{} vs {}", got, p);
+        }
+    }
+
     #[test]
     fn an_off_axis_leader_shows_its_top_and_side() {
         let m = model();
