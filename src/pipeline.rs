@@ -264,7 +264,6 @@ impl Pipeline {
         r.stage_us = StageTimes::default();
     }
 
-    /// Runs the tracker with a fix (or none) and records its outcome.
     /// The farthest fix the tracker may take now: `track.max_range_m` while it holds a
     /// confirmed track, `track.acquire_max_range_m` while it has none (a new track starts
     /// only within it).
@@ -276,6 +275,7 @@ impl Pipeline {
         }
     }
 
+    /// Runs the tracker with a fix (or none) and records its outcome.
     fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, nalgebra::Matrix3<f64>)>) {
         let outcome = self.tracker.step(t, fix);
         let r = &mut self.record;
