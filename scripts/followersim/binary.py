@@ -108,11 +108,12 @@ def dump_toml(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def merge_config(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """`over` on top of `base`, table by table."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = merge_config(out[k], v)
         else:
             out[k] = v
     return out
@@ -148,9 +149,9 @@ def write_config(sc: Scenario, out_dir: Path, model: Path, link: str,
         over["link"] = {"address": link}
     if "recorder" in cfg or _binary_knows("recorder"):
         over["recorder"] = {"dir": str((out_dir / "recorder").resolve())}
-    cfg = _merge(cfg, over)
+    cfg = merge_config(cfg, over)
     if extra:
-        cfg = _merge(cfg, extra)
+        cfg = merge_config(cfg, extra)
     p = out_dir / "follower.toml"
     p.write_text("# Written by the simulator for one run (scripts/followersim/binary.py).\n" + dump_toml(cfg))
     return p

@@ -40,7 +40,7 @@ from .geometry import rot_z
 from .leader import Leader
 from .oracle import Oracle
 from .scenario import Scenario
-from .scene import CameraSim
+from .scene import CameraSim, GreenscreenLeader
 from .y4m import Y4mWriter
 
 
@@ -198,8 +198,12 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
     driver: _BinaryDriver | None = None
     oracle: Oracle | None = None
     if controller == "binary":
-        driver = _BinaryDriver(sc, out_dir, core, binmod.resolve_model(str(model) if model else None),
-                               config_extra, fly_args)
+        model_path = binmod.resolve_model(str(model) if model else None)
+        if isinstance(camera.leader, GreenscreenLeader):
+            # The real quadcopter, not the procedural airframe the project config describes:
+            # configure the binary for it, as its pilot would (the caller's extra still wins).
+            config_extra = binmod.merge_config(camera.leader.leader_config(model_path), config_extra or {})
+        driver = _BinaryDriver(sc, out_dir, core, model_path, config_extra, fly_args)
     elif controller == "oracle":
         oracle = Oracle(offset)
     else:

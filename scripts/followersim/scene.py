@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -399,6 +400,23 @@ class GreenscreenLeader:
         self.good = good
         self.start = int(rng.integers(len(good)))
         self.cam = cam
+        # Each cut-out is drawn WIDTH_M wide: its silhouette is then mask px * (WIDTH_M / w)^2.
+        self.front_area_m2 = float(np.mean([kv.mask[i].sum() * (self.WIDTH_M / self.boxes[i][2]) ** 2
+                                            for i in good]))
+
+    def leader_config(self, model: Path | None) -> dict:
+        """What a user flying this quadcopter would put in the binary's config: its frontal area
+        (as silhouette_fill of the 0.50 x 0.15 m box), no side or top growth (the cut-outs are
+        flat: they look the same from any elevation), and the model's blob area gain measured
+        on the real quadcopter (its follower.blob_area_gain_greenscreen, when the file has it)."""
+        from followerml import calibrate
+
+        cfg: dict = {"leader": {"silhouette_fill": min(1.0, self.front_area_m2 / (0.50 * 0.15)),
+                                "side_area_m2": 0.0, "top_area_m2": 0.0}}
+        gain = calibrate.read_gain(model, calibrate.GREENSCREEN_KEY) if model and Path(model).suffix == ".onnx" else None
+        if gain is not None:
+            cfg["inference"] = {"blob_area_gain": gain}
+        return cfg
 
     def draw(self, p_cam: np.ndarray, euler: tuple[float, float, float], k: int) -> LeaderImage | None:
         n = len(self.good)

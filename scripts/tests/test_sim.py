@@ -561,3 +561,31 @@ def test_inset_convex_removes_cv2_fill_bias() -> None:
     poly = np.stack([30 + 8 * np.cos(a), 30 + 0.8 * np.sin(a)], 1).astype(np.float32)
     q = inset_convex(poly, 0.3)
     assert q is not None and q[:, 0].max() < 38 and q[:, 1].max() < 30.8
+
+
+def test_greenscreen_leader_configures_the_binary_for_the_real_quadcopter(tmp_path: Path) -> None:
+    """With the authors' cut-outs as the leader, the binary gets that quadcopter's frontal
+    area (what the simulator draws: each cut-out WIDTH_M wide), no growth off the axis (flat
+    cut-outs), and the model's greenscreen gain."""
+    from followerml import calibrate
+    from followerml.camera import Camera
+    from followersim import scene
+
+    if not scene.data_present():
+        pytest.skip("the authors' greenscreen video is not under ../shared/data")
+    gl = scene.GreenscreenLeader(Camera(320, 240), np.random.default_rng(0))
+    model = Path(__file__).resolve().parents[2] / "models" / "follower_siamese_96x72.onnx"
+    cfg = gl.leader_config(model)
+    # Drawn at 3 m straight ahead, a cut-out covers the area the config gives it.
+    li = gl.draw(np.array([0.0, 0.0, 3.0]), (0.0, 0.0, 0.0), 0)
+    cam = gl.cam
+    drawn_m2 = float(li.mask.sum()) * (3.0 / cam.fx) ** 2 * (cam.fx / cam.fy)
+    idx = gl.good[gl.start]
+    expected = gl.mask[idx].sum() * (gl.WIDTH_M / gl.boxes[idx][2]) ** 2
+    assert drawn_m2 == pytest.approx(expected, rel=0.05)
+    fill = cfg["leader"]["silhouette_fill"]
+    assert fill == pytest.approx(gl.front_area_m2 / 0.075) and 0.2 < fill < 0.8
+    assert cfg["leader"]["side_area_m2"] == 0.0 and cfg["leader"]["top_area_m2"] == 0.0
+    if model.is_file():
+        assert cfg["inference"]["blob_area_gain"] == calibrate.read_gain(model, calibrate.GREENSCREEN_KEY)
+    assert "inference" not in gl.leader_config(None)
