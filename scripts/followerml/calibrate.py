@@ -73,7 +73,7 @@ def procedural_frames(n: int, width: int, height: int, seed: int = PROCEDURAL_SE
     half_w, half_h = math.tan(math.radians(cam.hfov_deg) / 2), math.tan(math.radians(cam.vfov_deg) / 2)
     af = render.Airframe()
     parts = render.build_parts(af)
-    for k in range(n):
+    for _ in range(n):
         img = backgrounds.random_photo_pan(rng)(0).astype(np.float32) / 255.0
         for item in clutter.random_clutter(rng, 0):
             item.draw(img, 0)
