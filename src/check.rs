@@ -37,7 +37,7 @@ use crate::camera::{CaptureRequest, SourceSpec, V4lCamera};
 use crate::config::Config;
 use crate::link::{autopilot, messages, LinkParams};
 use crate::recorder::{FramesKind, RecorderParams};
-use crate::segment::{self, Segmenter};
+use crate::segment::{self, GainSource, Segmenter};
 use crate::source::FrameSource;
 
 /// The build time of this binary (Unix seconds), from build.rs (`SOURCE_DATE_EPOCH` when set).
@@ -354,10 +354,10 @@ fn check_model(cfg: &Config) -> Line {
     let mut line = finite_verdict(&cfg.inference.model, w, h, &heat, load_ms, run_ms);
     if line.status == Status::Pass {
         // The gain changes every range: the pilot should see which one flies.
-        let gain = match (cfg.inference.blob_area_gain, seg.blob_area_gain()) {
-            (Some(g), _) => format!("blob area gain {g} (config)"),
-            (None, Some(g)) => format!("blob area gain {g} (model metadata)"),
-            (None, None) => "blob area gain 1 (the model declares none)".to_string(),
+        let gain = match segment::blob_area_gain(cfg.inference.blob_area_gain, &seg) {
+            (g, GainSource::Config) => format!("blob area gain {g} (config)"),
+            (g, GainSource::Model) => format!("blob area gain {g} (model metadata)"),
+            (_, GainSource::Default) => "blob area gain 1 (the model declares none)".to_string(),
         };
         line.detail = format!("{}; {gain}", line.detail);
     }

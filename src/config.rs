@@ -376,8 +376,8 @@ impl LeaderConfig {
         self.width_m * self.height_m * self.silhouette_fill
     }
 
-    /// Projected areas seen from behind, from the side and from above, m^2 (normals forward,
-    /// right, down): see [`crate::localise`].
+    /// The apparent-area model's coefficients, m^2: front (width * height * fill), side and
+    /// top (the growth per unit |q| of the ray right and down): see [`crate::localise`].
     pub fn face_areas_m2(&self) -> Vector3<f64> {
         Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
     }

@@ -328,7 +328,8 @@ impl BlobFinder {
     }
 
     /// Every component of the last labelling, in label (row-major first pixel) order.
-    pub fn components_found(&self) -> &[Component] {
+    #[cfg(test)]
+    fn components_found(&self) -> &[Component] {
         &self.found
     }
 

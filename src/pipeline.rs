@@ -21,14 +21,14 @@
 
 use std::time::Instant;
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
-use crate::config::Config;
+use crate::config::{Config, TrackConfig};
 use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
-use crate::localise::{level_from_body, CameraModel};
+use crate::localise::{level_from_body, CameraModel, Fix};
 use crate::measure::{Blob, BlobFinder, Measurement};
-use crate::segment::{OrtSegmenter, SegmentError, Segmenter};
+use crate::segment::{GainSource, OrtSegmenter, SegmentError, Segmenter};
 use crate::track::{FixOutcome, TrackState, Tracker};
 
 /// Why a frame gave no detection (an ordinary value, not an error).
@@ -172,6 +172,34 @@ fn us(since: Instant) -> f64 {
     (since.elapsed().as_secs_f64() * 1e7).round() / 10.0
 }
 
+/// What the filter is offered for one blob; see [`locate`].
+struct Located {
+    fix: Fix,
+    /// The leader position in the filter's frame (level when the attitude is known, else body), m.
+    filter_m: Vector3<f64>,
+    /// Its covariance in that frame, or why the fix is refused.
+    cov: Result<Matrix3<f64>, Rejection>,
+}
+
+/// Localises a blob (centroid px, area fraction) for the filter, with `level` (level_from_body
+/// of the follower's attitude) when known. The range is refused outside
+/// [track.min_range_m, track.max_range_m], and beyond `usable_max_range_m` (the acquisition
+/// limit while no track is confirmed). One definition for the chosen blob and for the blobs
+/// "track" mode scores; None when the area is not positive.
+fn locate(camera: &CameraModel, track: &TrackConfig, usable_max_range_m: f64, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Located> {
+    let fix = camera.fix(centroid_px, area_frac, level)?;
+    let z = fix.cam_m.z;
+    let cov = if z < track.min_range_m || z > track.max_range_m {
+        Err(Rejection::RangeOutOfBounds)
+    } else if z > usable_max_range_m {
+        Err(Rejection::BeyondAcquireRange)
+    } else {
+        let c = camera.measurement_cov(&fix.cam_m, track);
+        Ok(level.map_or(c, |r| r * c * r.transpose()))
+    };
+    Some(Located { fix, filter_m: level.map_or(fix.body_m, |r| r * fix.body_m), cov })
+}
+
 impl Pipeline {
     /// Builds the core with the ONNX Runtime segmenter named by the config.
     pub fn from_config(cfg: &Config) -> Result<Self, PipelineError> {
@@ -187,12 +215,13 @@ impl Pipeline {
             return Err(PipelineError::SizeMismatch { got, want });
         }
         let (w, h) = want;
-        let gain = cfg.inference.blob_area_gain.or(segmenter.blob_area_gain()).unwrap_or(1.0);
-        tracing::info!(
-            gain,
-            source = if cfg.inference.blob_area_gain.is_some() { "config" } else if segmenter.blob_area_gain().is_some() { "model" } else { "default" },
-            "blob area gain (range from area divides the blob area by it)"
-        );
+        let (gain, source) = crate::segment::blob_area_gain(cfg.inference.blob_area_gain, segmenter.as_ref());
+        let source = match source {
+            GainSource::Config => "config",
+            GainSource::Model => "model",
+            GainSource::Default => "default",
+        };
+        tracing::info!(gain, source, "blob area gain (range from area divides the blob area by it)");
         Ok(Self {
             resizer: AreaResizer::new(w, h),
             segmenter,
@@ -276,7 +305,7 @@ impl Pipeline {
     }
 
     /// Runs the tracker with a fix (or none) and records its outcome.
-    fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, nalgebra::Matrix3<f64>)>) {
+    fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, Matrix3<f64>)>) {
         let outcome = self.tracker.step(t, fix);
         let r = &mut self.record;
         match outcome {
@@ -316,31 +345,25 @@ impl Pipeline {
             self.record.refusal = Some(Refusal::InferenceFailed);
         }
 
+        // Into the level, yaw-only frame when the frame carries the follower's attitude (a 3x3 on
+        // the stack: nothing allocated); the range limit of this frame's tracker state.
+        let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+        let max_range_m = self.usable_max_range_m();
         let mut fix = None;
         if self.record.refusal.is_none() {
             // "track" mode: score each blob by where it would put the leader against the
-            // track's prediction (the same localisation and covariance as the chosen fix below).
-            // The track is predicted once per frame, and only when there is one.
-            let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
+            // track's prediction (`locate`, as for the chosen blob below). The track is
+            // predicted once per frame, and only when there is one.
             let prediction = match self.measure_cfg.blob {
                 crate::measure::BlobMode::Track => self.tracker.prediction_at(t),
                 _ => None,
             };
             let (camera, track_cfg) = (&self.camera, &self.track_cfg);
-            let max_range_m = self.usable_max_range_m();
             let n_px = self.heatmap.len() as f64;
             let cost = |c: &crate::measure::Component| {
                 let prediction = prediction.as_ref()?;
-                let f = camera.fix(c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
-                if f.cam_m.z < track_cfg.min_range_m || f.cam_m.z > max_range_m {
-                    return None;
-                }
-                let cov = camera.measurement_cov(&f.cam_m, track_cfg);
-                let (z, r) = match level {
-                    Some(l) => (l * f.body_m, l * cov * l.transpose()),
-                    None => (f.body_m, cov),
-                };
-                prediction.gated_distance_sq(&z, &r)
+                let l = locate(camera, track_cfg, max_range_m, c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
+                prediction.gated_distance_sq(&l.filter_m, &l.cov.ok()?)
             };
             match self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost) {
                 Measurement::NonFinite { index } => {
@@ -366,20 +389,12 @@ impl Pipeline {
 
         let mut body_fix = None;
         if let Some((c, a)) = fix {
-            // Into the level, yaw-only frame when the frame carries the follower's attitude
-            // (a 3x3 on the stack: nothing allocated).
-            let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
-            if let Some(f) = self.camera.fix(c, a, level.as_ref()) {
-                let body_m = level.map_or(f.body_m, |r| r * f.body_m);
-                self.record.leader_cam_m = Some(f.cam_m);
-                self.record.leader_meas_body_m = Some(body_m);
-                if f.cam_m.z < self.track_cfg.min_range_m || f.cam_m.z > self.track_cfg.max_range_m {
-                    self.record.rejection = Some(Rejection::RangeOutOfBounds);
-                } else if f.cam_m.z > self.usable_max_range_m() {
-                    self.record.rejection = Some(Rejection::BeyondAcquireRange);
-                } else {
-                    let cov = self.camera.measurement_cov(&f.cam_m, &self.track_cfg);
-                    body_fix = Some((body_m, level.map_or(cov, |r| r * cov * r.transpose())));
+            if let Some(l) = locate(&self.camera, &self.track_cfg, max_range_m, c, a, level.as_ref()) {
+                self.record.leader_cam_m = Some(l.fix.cam_m);
+                self.record.leader_meas_body_m = Some(l.filter_m);
+                match l.cov {
+                    Ok(r) => body_fix = Some((l.filter_m, r)),
+                    Err(rejection) => self.record.rejection = Some(rejection),
                 }
             }
         }
@@ -414,7 +429,6 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::Matrix3;
     use std::path::Path;
 
     /// heatmap = luma / 255: a bright disc in the frame is the leader, exactly.

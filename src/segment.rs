@@ -48,6 +48,27 @@ pub trait Segmenter: Send {
 /// The ONNX metadata key under which the export stores the model's blob area gain.
 pub const BLOB_AREA_GAIN_KEY: &str = "follower.blob_area_gain";
 
+/// Where the blob area gain that flies comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GainSource {
+    /// `inference.blob_area_gain` is a number.
+    Config,
+    /// The model file's metadata.
+    Model,
+    /// Neither: 1.
+    Default,
+}
+
+/// The blob area gain that flies: the config's number (`configured`), else the model's own,
+/// else 1; with where it came from.
+pub fn blob_area_gain(configured: Option<f64>, segmenter: &dyn Segmenter) -> (f64, GainSource) {
+    match (configured, segmenter.blob_area_gain()) {
+        (Some(g), _) => (g, GainSource::Config),
+        (None, Some(g)) => (g, GainSource::Model),
+        (None, None) => (1.0, GainSource::Default),
+    }
+}
+
 /// Why the segmenter could not start or run.
 #[derive(Debug, thiserror::Error)]
 pub enum SegmentError {

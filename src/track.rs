@@ -116,10 +116,16 @@ impl Prediction {
     /// prediction, when it is inside the gate (`track.gate_mahalanobis_sq`), as the filter's
     /// update would compute it; None when it would be gated. Changes nothing.
     pub fn gated_distance_sq(&self, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
-        let y = z - self.position_m;
-        let d2 = (y.transpose() * (self.covariance + r).try_inverse()? * y)[(0, 0)];
+        let (d2, _) = mahalanobis_sq(&(z - self.position_m), &(self.covariance + r))?;
         (d2 <= self.gate_sq).then_some(d2)
     }
+}
+
+/// The squared Mahalanobis distance y^T S^-1 y of an innovation `y` with covariance `s`, and
+/// S^-1; None when S is singular.
+fn mahalanobis_sq(y: &Vector3<f64>, s: &Matrix3<f64>) -> Option<(f64, Matrix3<f64>)> {
+    let s_inv = s.try_inverse()?;
+    Some(((y.transpose() * s_inv * y)[(0, 0)], s_inv))
 }
 
 impl Tracker {
@@ -205,12 +211,6 @@ impl Tracker {
         })
     }
 
-    /// The squared Mahalanobis distance at which a fix (body position, covariance) would meet
-    /// the track predicted to time `t`, when it is inside the gate; see [`Prediction`].
-    pub fn gated_distance_sq(&self, t: f64, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<f64> {
-        self.prediction_at(t)?.gated_distance_sq(z, r)
-    }
-
     fn confirmed_or_confirming(&self) -> TrackState {
         if self.confirmations >= self.cfg.confirm_fixes {
             TrackState::Tracking
@@ -263,8 +263,7 @@ impl Tracker {
         h.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
         let y = z - h * self.x;
         let s = h * self.p * h.transpose() + r;
-        let Some(s_inv) = s.try_inverse() else { return FixOutcome::Gated { mahalanobis_sq: f64::INFINITY } };
-        let d2 = (y.transpose() * s_inv * y)[(0, 0)];
+        let Some((d2, s_inv)) = mahalanobis_sq(&y, &s) else { return FixOutcome::Gated { mahalanobis_sq: f64::INFINITY } };
         if d2.is_nan() || d2 > self.cfg.gate_mahalanobis_sq {
             return FixOutcome::Gated { mahalanobis_sq: d2 };
         }
@@ -302,14 +301,15 @@ mod tests {
     fn gated_distance_predicts_without_changing_the_track() {
         let mut t = Tracker::new(cfg());
         let z = Vector3::new(2.0, 0.0, 0.0);
-        assert_eq!(t.gated_distance_sq(0.0, &z, &r(0.1)), None, "no track: nothing to compare with");
+        assert_eq!(t.prediction_at(0.0), None, "no track: nothing to compare with");
         t.step(0.0, Some((z, r(0.1))));
         t.step(0.1, Some((Vector3::new(2.0, 0.1, 0.0), r(0.1))));
         let before = t.clone();
-        let near = t.gated_distance_sq(0.2, &Vector3::new(2.0, 0.2, 0.0), &r(0.1)).expect("inside the gate");
-        let nearer = t.gated_distance_sq(0.2, &Vector3::new(2.0, 0.15, 0.0), &r(0.1)).expect("inside the gate");
+        let predicted = t.prediction_at(0.2).expect("a track");
+        let near = predicted.gated_distance_sq(&Vector3::new(2.0, 0.2, 0.0), &r(0.1)).expect("inside the gate");
+        let nearer = predicted.gated_distance_sq(&Vector3::new(2.0, 0.15, 0.0), &r(0.1)).expect("inside the gate");
         assert!(near >= 0.0 && nearer >= 0.0 && near.min(nearer) < 1.0, "{near} {nearer}");
-        assert_eq!(t.gated_distance_sq(0.2, &Vector3::new(2.0, 5.0, 0.0), &r(0.1)), None, "5 m away is gated");
+        assert_eq!(predicted.gated_distance_sq(&Vector3::new(2.0, 5.0, 0.0), &r(0.1)), None, "5 m away is gated");
         // The same d2 as the update would compute, and the filter is untouched.
         let mut probe = t.clone();
         let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, Some((Vector3::new(2.0, 0.2, 0.0), r(0.1)))) else { panic!() };
