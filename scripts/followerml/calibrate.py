@@ -88,41 +88,52 @@ def procedural_frames(n: int, width: int, height: int, seed: int = PROCEDURAL_SE
         yield np.clip(np.round(small * 255), 0, 255).astype(np.uint8), cover
 
 
-def procedural_gain(onnx_path: Path | str, n_frames: int = PROCEDURAL_FRAMES, min_mask_px: int = 6,
-                    threshold: float = THRESHOLD, seed: int = PROCEDURAL_SEED) -> dict:
-    """The median gain on the procedural airframe at the model's input size, with the
-    quartiles, the frames it counts and the fraction of frames where the blob touched the mask."""
+def _heatmap_fn(onnx_path: Path | str):
+    """onnxruntime on the exported model: (frame uint8 [H, W] -> heatmap [H, W], (W, H))."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     inp = sess.get_inputs()[0]
-    h, w = int(inp.shape[2]), int(inp.shape[3])
-    gains: list[float] = []
-    eligible = 0
-    for frame, cover in procedural_frames(n_frames, w, h, seed):
-        if cover.sum() < min_mask_px:
+    size = (int(inp.shape[3]), int(inp.shape[2]))
+    return (lambda frame: sess.run(None, {inp.name: (frame.astype(np.float32) / 255.0)[None, None]})[0][0, 0]), size
+
+
+def _frame_gains(heatmap_of, frames_and_masks, min_mask_px: int, threshold: float) -> tuple[list[float], int]:
+    """The per-frame gains over the frames whose mask has at least ``min_mask_px`` pixels, and
+    how many such frames there were."""
+    gains, eligible = [], 0
+    for frame, mask in frames_and_masks:
+        if mask.sum() < min_mask_px:
             continue
         eligible += 1
-        heat = sess.run(None, {inp.name: (frame.astype(np.float32) / 255.0)[None, None]})[0][0, 0]
-        g = frame_gain(heat, cover, threshold)
+        g = frame_gain(heatmap_of(frame), mask, threshold)
         if g is not None:
             gains.append(g)
+    return gains, eligible
+
+
+def _summary(gains: list[float], onnx_path: Path | str, where: str, **extra) -> dict:
     if not gains:
-        raise RuntimeError(f"{onnx_path}: the model's blob touches the procedural airframe on no frame")
-    return {"gain": float(np.median(gains)), "frames": len(gains), "touched": len(gains) / max(eligible, 1),
-            "p25": float(np.quantile(gains, 0.25)), "p75": float(np.quantile(gains, 0.75)),
-            "threshold": threshold, "seed": seed, "airframe": "procedural"}
+        raise RuntimeError(f"{onnx_path}: the model's blob touches {where} on no frame")
+    return {"gain": float(np.median(gains)), "frames": len(gains),
+            "p25": float(np.quantile(gains, 0.25)), "p75": float(np.quantile(gains, 0.75)), **extra}
+
+
+def procedural_gain(onnx_path: Path | str, n_frames: int = PROCEDURAL_FRAMES, min_mask_px: int = 6,
+                    threshold: float = THRESHOLD, seed: int = PROCEDURAL_SEED) -> dict:
+    """The median gain on the procedural airframe at the model's input size, with the
+    quartiles, the frames it counts and the fraction of frames where the blob touched the mask."""
+    heatmap_of, (w, h) = _heatmap_fn(onnx_path)
+    gains, eligible = _frame_gains(heatmap_of, procedural_frames(n_frames, w, h, seed), min_mask_px, threshold)
+    return _summary(gains, onnx_path, "the procedural airframe", touched=len(gains) / max(eligible, 1),
+                    threshold=threshold, seed=seed, airframe="procedural")
 
 
 def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int = 6,
                    threshold: float = THRESHOLD) -> dict:
     """The median gain over the 4 greenscreen test banks at the model's input size, with the
     per-block medians and the frame count. Needs the authors' data (the test banks)."""
-    import onnxruntime as ort
-
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    shape = sess.get_inputs()[0].shape
-    h, w = int(shape[2]), int(shape[3])
+    heatmap_of, (w, h) = _heatmap_fn(onnx_path)
     gains: list[float] = []
     per_block: dict[str, float | None] = {}
     for block in range(inject.N_FOLDS):
@@ -130,23 +141,12 @@ def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int =
         if (w, h) != (spec.out_w, spec.out_h):
             spec = dataclasses.replace(spec, out_w=w, out_h=h)
         bank = inject.load_or_build(spec, progress=False)
-        g_block = []
-        for i in range(len(bank)):
-            mask = bank.masks[i, 0]
-            if mask.sum() < min_mask_px:
-                continue
-            x = bank.frames[i, 0].astype(np.float32)[None, None] / 255.0
-            heat = sess.run(None, {sess.get_inputs()[0].name: x})[0][0, 0]
-            g = frame_gain(heat, mask, threshold)
-            if g is not None:
-                g_block.append(g)
+        pairs = ((bank.frames[i, 0], bank.masks[i, 0]) for i in range(len(bank)))
+        g_block, _ = _frame_gains(heatmap_of, pairs, min_mask_px, threshold)
         per_block[str(block)] = float(np.median(g_block)) if g_block else None
         gains += g_block
-    if not gains:
-        raise RuntimeError(f"{onnx_path}: the model's blob touches the mask on no test frame")
-    return {"gain": float(np.median(gains)), "frames": len(gains), "per_block": per_block,
-            "p25": float(np.quantile(gains, 0.25)), "p75": float(np.quantile(gains, 0.75)),
-            "threshold": threshold, "n_pairs_per_block": n_pairs, "airframe": "greenscreen"}
+    return _summary(gains, onnx_path, "the mask", per_block=per_block, threshold=threshold,
+                    n_pairs_per_block=n_pairs, airframe="greenscreen")
 
 
 def write_gain(onnx_path: Path | str, gain: float, key: str = METADATA_KEY) -> None:

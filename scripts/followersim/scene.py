@@ -35,7 +35,7 @@ from followerml import backgrounds as fml_backgrounds
 from followerml import clutter as fml_clutter
 from followerml import paths as fml_paths
 from followerml import render as fml_render
-from followerml.camera import Camera
+from followerml.camera import HEIGHT_M, WIDTH_M, Camera
 
 from .geometry import camera_from_body, matrix_to_euler
 from .scenario import Scenario
@@ -371,7 +371,7 @@ class GreenscreenLeader:
     """Real quadcopter cut-outs from the authors' greenscreen video (never written to the repo)."""
 
     MIN_AREA_PX = 300
-    WIDTH_M = 0.50
+    WIDTH_M = WIDTH_M  # each cut-out is drawn as wide as the config's leader.width_m default
 
     def __init__(self, cam: Camera, rng: np.random.Generator) -> None:
         from followerml import keying
@@ -411,7 +411,7 @@ class GreenscreenLeader:
         on the real quadcopter (its follower.blob_area_gain_greenscreen, when the file has it)."""
         from followerml import calibrate
 
-        cfg: dict = {"leader": {"silhouette_fill": min(1.0, self.front_area_m2 / (0.50 * 0.15)),
+        cfg: dict = {"leader": {"silhouette_fill": min(1.0, self.front_area_m2 / (WIDTH_M * HEIGHT_M)),
                                 "side_area_m2": 0.0, "top_area_m2": 0.0}}
         gain = calibrate.read_gain(model, calibrate.GREENSCREEN_KEY) if model and Path(model).suffix == ".onnx" else None
         if gain is not None:
