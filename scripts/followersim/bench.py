@@ -36,6 +36,7 @@ from . import ideal
 from . import scenario as scmod
 from .__main__ import write_outputs
 from .metrics import GOAL, PAPER
+from .range_study import fix_errors
 from .runner import SimError, run
 
 SCEN_DIR = Path(__file__).resolve().parents[1] / "scenarios"
@@ -49,11 +50,16 @@ COLUMNS = [  # key, header, scale, format
     ("max_cmd_mps", "max cmd m/s", 1, "{:.3f}"),
     ("chatter_mps", "chatter mm/s", 1000, "{:.1f}"),
     ("reacquire_mean_s", "reacq s", 1, "{:.2f}"),
+    # The binary's raw per-frame fixes against the truth (range_study.fix_errors): bearing from
+    # the centroid and range from the area, shown apart.
+    ("lateral_median_m", "raw fix lateral median cm", 100, "{:.1f}"),
+    ("range_ratio_median", "raw fix range ratio median", 1, "{:.2f}"),
 ]
 
 
 # Figures that need the binary's estimate: the ground-truth controller has none.
-PERCEPTION = ("localization_error_mean_m", "detection_rate", "false_lock_frac", "reacquire_mean_s")
+PERCEPTION = ("localization_error_mean_m", "detection_rate", "false_lock_frac", "reacquire_mean_s",
+              "lateral_median_m", "range_ratio_median")
 
 
 def _fmt(v: Any, scale: float, fmt: str) -> str:
@@ -150,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"bench_sim: {sc.name} / {label}: {e}", file=sys.stderr)
                 rows.append({"scenario": sc.name, "model": label, "error": str(e)})
                 continue
+            doc = {**doc, **(fix_errors(d) if ctl == "binary" else {})}
             row = {"scenario": sc.name, "model": label, **{k: doc.get(k) for k, *_ in COLUMNS},
                    "range_m": doc.get("range_m"), "cmd_limit_ok": doc.get("cmd_limit_ok"),
                    "airframe": doc["info"].get("airframe"), "background": doc["info"].get("background"),
