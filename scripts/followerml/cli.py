@@ -12,6 +12,7 @@ Commands:
   inspect   PNG grid of injected pairs with mask outlines, in out/inspect/
   fixtures  replay clip (procedural quadcopter only) and golden frames for the Rust side
   fill      print the procedural airframe's [leader] silhouette_fill, side and top areas
+  label     hand labels of the webcam clip: contact sheets, check sheets, metrics (labels.py)
 """
 
 from __future__ import annotations
@@ -63,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
 
     sub.add_parser("fill", help="print silhouette_fill of the procedural airframe")
 
+    from . import labels
+
+    labels.add_args(sub.add_parser("label", help="webcam hand labels: sheets, check, eval"))
+
     args = p.parse_args(argv)
     if args.cmd == "train":
         return train.run(args)
@@ -90,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         from . import fixtures
 
         return fixtures.run(args)
+    if args.cmd == "label":
+        return labels.run(args)
     if args.cmd == "fill":
         from . import render
 

@@ -103,7 +103,55 @@ class Blob:
         _blend(img, layer, self.gray, max(0.5, 0.2 * min(self.rx, self.ry)))
 
 
-Item = Robot | Hand | Blob
+@dataclass
+class Person:
+    """A person in the room: head, torso, arms and legs, walking slowly (a large dark distractor)."""
+
+    x: float
+    y: float  # feet
+    vx: float
+    height: float  # px
+    gray: float
+    arm_angle: float
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        x, y, s = self.x + self.vx * k, self.y, self.height
+        layer = np.zeros(img.shape, np.float32)
+        cv2.circle(layer, (int(x), int(y - s * 0.92)), max(1, int(s * 0.07)), 1.0, -1)
+        cv2.rectangle(layer, (int(x - s * 0.11), int(y - s * 0.83)), (int(x + s * 0.11), int(y - s * 0.45)), 1.0, -1)
+        for side in (-1, 1):
+            cv2.line(layer, (int(x + side * s * 0.06), int(y - s * 0.47)), (int(x + side * s * 0.08), int(y)), 1.0,
+                     max(1, int(s * 0.07)))
+            a = self.arm_angle * side
+            cv2.line(layer, (int(x + side * s * 0.11), int(y - s * 0.8)),
+                     (int(x + side * s * (0.11 + 0.3 * math.sin(abs(a)))), int(y - s * (0.8 - 0.3 * math.cos(a)))),
+                     1.0, max(1, int(s * 0.05)))
+        _blend(img, layer, self.gray, 1.0)
+
+
+@dataclass
+class StaticShape:
+    """A dark static object (a box, a bag, a monitor, a chair back): identical in both frames."""
+
+    x: float
+    y: float
+    w: float
+    h: float
+    gray: float
+    round: bool
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        layer = np.zeros(img.shape, np.float32)
+        if self.round:
+            cv2.ellipse(layer, (int(self.x), int(self.y)), (max(1, int(self.w / 2)), max(1, int(self.h / 2))),
+                        0, 0, 360, 1.0, -1)
+        else:
+            cv2.rectangle(layer, (int(self.x - self.w / 2), int(self.y - self.h / 2)),
+                          (int(self.x + self.w / 2), int(self.y + self.h / 2)), 1.0, -1)
+        _blend(img, layer, self.gray, 0.7)
+
+
+Item = Robot | Hand | Blob | Person | StaticShape
 
 
 def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
@@ -127,4 +175,19 @@ def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
                               r * float(rng.uniform(0.3, 1.0)), float(rng.uniform(0, math.pi)),
                               float(rng.choice([rng.uniform(0.0, 0.15), rng.uniform(0.85, 1.0)])),
                               int(rng.choice([0, d]))))
+    return items
+
+
+def hard_negatives(rng: np.random.Generator) -> list[Item]:
+    """People and dark static objects: what the first models fired on in real rooms."""
+    items: list[Item] = []
+    if rng.random() < 0.25:
+        items.append(Person(float(rng.uniform(0, W)), float(rng.uniform(H * 0.6, H * 1.3)),
+                            float(rng.normal(0, 2)), float(rng.uniform(80, 400)),
+                            float(rng.uniform(0.0, 0.5)), float(rng.uniform(0.1, 1.2))))
+    if rng.random() < 0.5:
+        for _ in range(int(rng.integers(1, 4))):
+            items.append(StaticShape(float(rng.uniform(0, W)), float(rng.uniform(0, H)),
+                                     float(rng.uniform(5, 60)), float(rng.uniform(5, 60)),
+                                     float(rng.uniform(0.0, 0.2)), bool(rng.integers(2))))
     return items

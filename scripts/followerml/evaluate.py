@@ -30,13 +30,22 @@ FAR_PX = 10.0
 RECALL_LEVELS = (0.3, 0.5, 0.7, 0.8, 0.9)
 
 
-def heatmaps(model: torch.nn.Module | str | Path, frames: np.ndarray, batch: int = 256) -> np.ndarray:
-    """P = min(H, 1) for uint8 frames [N, H, W] -> float32 [N, H, W]."""
+def heatmaps(model: torch.nn.Module | str | Path, frames: np.ndarray, batch: int = 256,
+             threads: int | None = None) -> np.ndarray:
+    """P = min(H, 1) for uint8 frames [N, H, W] -> float32 [N, H, W].
+
+    threads: onnxruntime intra-op threads for an ONNX file (None: its default; torch models use
+    torch's global setting).
+    """
     out = []
     if isinstance(model, (str, Path)):
         import onnxruntime as ort
 
-        sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
+        sess = ort.InferenceSession(str(model), sess_options=opts, providers=["CPUExecutionProvider"])
         for f in frames:
             x = (f.astype(np.float32) / 255.0)[None, None]
             out.append(sess.run(["heatmap"], {"frame": x})[0][0, 0])

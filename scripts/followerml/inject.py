@@ -7,8 +7,18 @@ A pair is frame t and its neighbour t+d, d = +-1 from an unbiased coin. Two sour
 - the procedural renderer (about 30 %): a random airframe and pose, moved slightly for t+d.
 Every random choice of a sample comes from ``np.random.default_rng([seed, i])``, so a sample
 depends only on (seed, i): banks are reproducible, order-free and can be built in parallel.
-Work happens at 320x240; frames are then area-averaged to 96x72 (uint8) and the mask coverage
-is thresholded at 0.5.
+Work happens at 320x240; the mask coverage is area-averaged to the model input (96x72) and
+thresholded at 0.5. Version 3 banks make the data look like the follower's camera and its rooms:
+- a random camera look (``augment.py``: resolution round trip, JPEG, blur, noise, tone curve,
+  exposure, white clipping, vignetting), the same for both frames of a pair;
+- procedural indoor scenes beside the laboratory video and the photographs;
+- hard negatives labelled background: the hand and forearm of the greenscreen video kept in the
+  image (as in the real footage, where a person holds the leader), people, dark static objects;
+- exact procedural masks: the renderer insets each outline by half a pixel, as the simulator,
+  calibration and fixtures do (without it cv2's fill covers every pixel an edge touches and the
+  silhouette is ~25 % too large at 320x240).
+The held-out test banks (:func:`test_spec`) keep the plain version-2 look: the authors' injected
+quadcopter with the skin removed, over their laboratory and the photographs.
 
 Folds: 4 contiguous blocks of raw greenscreen frame index, with boundaries at the quartiles of
 the frames that contain the quadcopter (half of the video is empty greenscreen, so equal index
@@ -27,14 +37,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import backgrounds, clutter, keying, paths, render
+from . import augment, backgrounds, clutter, keying, paths, render
 from .camera import Camera
 
 OUT_W, OUT_H = 96, 72
 PairOut = tuple[list[np.ndarray], list[np.ndarray], int, int]  # frames, masks, gs index, d
 WORK_W, WORK_H = 320, 240
 N_FOLDS = 4
-BANK_VERSION = 2
+BANK_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -47,7 +57,12 @@ class BankSpec:
     frac_empty: float = 0.08  # greenscreen samples taken from empty frames (pure negatives)
     frac_lab: float = 0.35  # backgrounds from the laboratory video (rest: photographs)
     block: int = -1  # -1: all greenscreen blocks; K: only block K (test banks)
-    noise_sigma: float = 3.0  # sensor noise, gray levels (independent per frame)
+    noise_sigma: float = 3.0  # sensor noise, gray levels (independent per frame; without camera looks)
+    frac_indoor: float = 0.25  # backgrounds from the procedural indoor scenes
+    frac_hand: float = 0.5  # greenscreen samples that keep the holding hand, labelled background
+    hard_negatives: bool = True  # people and dark static objects among the clutter
+    camera_looks: bool = True  # augment.random_look on every pair (else contrast, brightness, noise)
+    exact_masks: bool = True  # procedural outlines inset by half a pixel
     version: int = BANK_VERSION
     keying_version: int = keying.KEY_VERSION
     out_w: int = OUT_W  # output size, pixels: the model input (96x72, or 192x144 for the finer one)
@@ -183,13 +198,17 @@ class PairMaker:
 
     # -- backgrounds and clutter ---------------------------------------------------------------
     def _background(self, rng: np.random.Generator) -> backgrounds.Background:
-        if self.lab is not None and rng.random() < self.spec.frac_lab:
+        r = rng.random()
+        if self.lab is not None and r < self.spec.frac_lab:
             return backgrounds.random_lab_clip(rng, self.lab)
+        if r < self.spec.frac_lab + self.spec.frac_indoor:
+            return backgrounds.random_indoor_pan(rng)
         return backgrounds.random_photo_pan(rng)
 
     def _scene(self, rng: np.random.Generator, d: int) -> list[np.ndarray]:
         bg = self._background(rng)
-        items = clutter.random_clutter(rng, d)
+        items = clutter.hard_negatives(rng) if self.spec.hard_negatives else []
+        items += clutter.random_clutter(rng, d)
         out = []
         for k in (0, d):
             img = bg(k).astype(np.float32) / 255.0
@@ -212,12 +231,14 @@ class PairMaker:
         else:
             centre = (WORK_W / 2, WORK_H / 2)
         tr = random_similarity(rng, centre)
+        keep_hand = self.spec.frac_hand > 0 and rng.random() < self.spec.frac_hand
         scene = self._scene(rng, d)
         frames, masks = [], []
         for img, tt in zip(scene, (t, t + d)):
             quad = tr.photometric(tr.warp(self.keyed.gray[tt]).astype(np.float32) / 255.0)
             cov = tr.warp(self.keyed.mask[tt].astype(np.float32))
-            frames.append(img * (1 - cov) + quad * cov)
+            shown = tr.warp((self.keyed.mask[tt] | self.keyed.hand[tt]).astype(np.float32)) if keep_hand else cov
+            frames.append(img * (1 - shown) + quad * shown)
             masks.append(cov)
         return frames, masks, t, d
 
@@ -238,7 +259,7 @@ class PairMaker:
             p = pos + vel * k
             a = att + rate * k
             r = render.render(render.Pose(tuple(p), float(a[0]), float(a[1]), float(a[2])), self.cam, af,
-                              supersample=1, parts=parts)
+                              supersample=1, parts=parts, edge_inset_px=0.5 if self.spec.exact_masks else 0.0)
             frames.append(r.over(img))
             masks.append(r.mask)
         return frames, masks, -1, d
@@ -248,10 +269,14 @@ class PairMaker:
         rng = np.random.default_rng([self.spec.seed, i])
         procedural = self.keyed is None or rng.random() < self.spec.frac_procedural
         frames, masks, t, d = (self.procedural_pair(rng) if procedural else self.greenscreen_pair(rng))
-        gc, gb = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-0.08, 0.08))
         noise = np.random.default_rng([self.spec.seed, i, 1])
         size = (self.spec.out_w, self.spec.out_h)
-        f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size) for x in frames])
+        if self.spec.camera_looks:
+            look = augment.random_look(rng, size)
+            f = np.stack([augment.apply(x, look, noise, size) for x in frames])
+        else:
+            gc, gb = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-0.08, 0.08))
+            f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size) for x in frames])
         m = np.stack([_mask_small(x, size) for x in masks])
         return f, m, t, d
 
@@ -303,4 +328,5 @@ def load_or_build(spec: BankSpec, progress: bool = True, need_greenscreen: bool 
 
 def test_spec(block: int, n_pairs: int = 2000) -> BankSpec:
     """The held-out test bank of one fold block: real quadcopter only, a fixed separate seed."""
-    return BankSpec(n_pairs=n_pairs, seed=1_000_003 + block, frac_procedural=0.0, block=block)
+    return BankSpec(n_pairs=n_pairs, seed=1_000_003 + block, frac_procedural=0.0, block=block,
+                    frac_indoor=0.0, frac_hand=0.0, hard_negatives=False, camera_looks=False)

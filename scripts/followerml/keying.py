@@ -30,7 +30,8 @@ SKIN_HUE_WRAP = 165
 SKIN_DILATE_PX = 2  # skin edges are blurred by motion; eat a thin rim around them
 MIN_COMPONENT_FRAC = 0.05  # components smaller than this fraction of the largest are specks
 MIN_MASK_PX = 40  # below this the frame counts as "no quadcopter" (at 320x240)
-KEY_VERSION = 2  # bump when the keying code changes (part of the cache key)
+KEY_VERSION = 3  # bump when the keying code changes (part of the cache key)
+HAND_OPEN_PX = 3  # opening of the held-in-hand mask: drops the keyed screen's edge fringe
 
 
 def green_mask(bgr: np.ndarray) -> np.ndarray:
@@ -76,12 +77,22 @@ def quad_mask(bgr: np.ndarray) -> np.ndarray:
     return out
 
 
+def hand_mask(bgr: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """Boolean mask of what holds the quadcopter: neither greenscreen nor quadcopter, opened so
+    the screen's edge fringe and compression specks drop out. Training keeps these pixels in the
+    image, labelled background: in the real footage a person's hand and arm hold the leader."""
+    rest = (~green_mask(bgr) & ~quad).astype(np.uint8)
+    k = np.ones((HAND_OPEN_PX, HAND_OPEN_PX), np.uint8)
+    return cv2.morphologyEx(rest, cv2.MORPH_OPEN, k) > 0
+
+
 @dataclass
 class KeyedVideo:
-    """The greenscreen video keyed once: gray frames, masks and the per-frame fold block."""
+    """The greenscreen video keyed once: gray frames, the quadcopter's and the hand's masks."""
 
     gray: np.ndarray  # uint8 [N, 240, 320]
-    mask: np.ndarray  # bool [N, 240, 320]
+    mask: np.ndarray  # bool [N, 240, 320]: the quadcopter
+    hand: np.ndarray  # bool [N, 240, 320]: hand and forearm (and anything else held in view)
 
     @property
     def n(self) -> int:
@@ -103,16 +114,18 @@ def keyed_greenscreen() -> KeyedVideo:
     src = paths.require_data(paths.GREENSCREEN_NAME)
     tag = hashlib.sha1(
         repr((KEY_VERSION, GREEN_H, GREEN_S_MIN, GREEN_V_MIN, SKIN_CR, SKIN_CB, SKIN_HUE_MAX, SKIN_HUE_WRAP,
-              SKIN_DILATE_PX, MIN_COMPONENT_FRAC, MIN_MASK_PX, src.stat().st_size)).encode()
+              SKIN_DILATE_PX, MIN_COMPONENT_FRAC, MIN_MASK_PX, HAND_OPEN_PX, src.stat().st_size)).encode()
     ).hexdigest()[:12]
     cache = paths.ensure_dir(paths.CACHE_DIR) / f"keyed_{tag}.npz"
     if cache.is_file():
         z = np.load(cache)
-        return KeyedVideo(gray=z["gray"], mask=np.unpackbits(z["mask"], axis=-1).astype(bool))
+        return KeyedVideo(gray=z["gray"], mask=np.unpackbits(z["mask"], axis=-1).astype(bool),
+                          hand=np.unpackbits(z["hand"], axis=-1).astype(bool))
     frames = video.greenscreen_frames()
     gray = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames])
     mask = np.stack([quad_mask(f) for f in frames])
+    hand = np.stack([hand_mask(f, m) for f, m in zip(frames, mask)])
     tmp = cache.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, gray=gray, mask=np.packbits(mask, axis=-1))
+    np.savez_compressed(tmp, gray=gray, mask=np.packbits(mask, axis=-1), hand=np.packbits(hand, axis=-1))
     tmp.replace(cache)
-    return KeyedVideo(gray=gray, mask=mask)
+    return KeyedVideo(gray=gray, mask=mask, hand=hand)

@@ -3,6 +3,13 @@
 P = min(H, 1) (eq. 1); M = 1 on target pixels and -w on background (eq. 2);
 L_H = -mean(P * M) (eq. 3); L_S = mean((P_t - P_t+-1)^2) (eq. 4); L = L_H + w_s * L_S (eq. 5).
 Means are over every pixel of the batch.
+
+A warm-up loss (not the paper's; the model card says when a recipe used it) trains the same
+network before eqs. 1-5 take over: a weighted logistic loss on the last layer's pre-ReLU output
+z, with the logit ``WARMUP_GAIN * (z - 0.5)`` (0.5 is the boundary, H = 1 reads p = 0.95).
+Eq. 3 has no gradient where P = min(H, 1) is clipped or the last ReLU is off, so a network that
+starts with most pixels on one side of those edges learns slowly or not at all (the dead-ReLU
+and all-on traps ``train.py`` watches for); the logistic loss has a gradient everywhere.
 """
 
 from __future__ import annotations
@@ -60,3 +67,24 @@ def balanced_w(target_frac: float) -> float:
     """The w at which sum(M) = 0 for the given target pixel fraction: target / background."""
     t = min(max(target_frac, 0.0), 0.5)
     return t / (1.0 - t)
+
+
+WARMUP_GAIN = 6.0
+
+
+def warmup_logistic_loss(z: torch.Tensor, target: torch.Tensor, w: float) -> torch.Tensor:
+    """Mean over pixels of the logistic loss of ``WARMUP_GAIN * (z - 0.5)`` against the mask,
+    target pixels weighted 1 and background w (the pixel weights of eq. 2, without the sign)."""
+    t = target.to(z.dtype)
+    per_px = torch.nn.functional.binary_cross_entropy_with_logits(
+        WARMUP_GAIN * (z - 0.5), t, reduction="none")
+    return (per_px * (t + w * (1.0 - t))).mean()
+
+
+def warmup_total_loss(z_t: torch.Tensor, z_n: torch.Tensor, m_t: torch.Tensor, m_n: torch.Tensor,
+                      w: float, ws: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The warm-up counterpart of :func:`total_loss`: (logistic + w_s * L_S, logistic, L_S), with
+    L_S of eq. 4 on P = min(relu(z), 1), so the Siamese term is the same in both phases."""
+    lg = 0.5 * (warmup_logistic_loss(z_t, m_t, w) + warmup_logistic_loss(z_n, m_n, w))
+    ls = siamese_loss(torch.relu(z_t), torch.relu(z_n))
+    return lg + ws * ls, lg, ls

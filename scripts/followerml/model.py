@@ -8,7 +8,10 @@ transposed-convolution paddings make a 72x96 input give a 72x96 heatmap (H, W mu
 
 from __future__ import annotations
 
+import functools
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 # The layer list of Table I, as (kind, in, out, kernel, stride); tests compare against it.
@@ -59,3 +62,90 @@ def layer_list(model: FollowerNet) -> list[tuple[str, int, int, int, int]]:
         ("deconv", m.deconv2.in_channels, m.deconv2.out_channels, m.deconv2.kernel_size[0],
          m.deconv2.stride[0]),
     ]
+
+
+# -- The same network, laid out for fast training on a CPU ---------------------------------------
+#
+# ``train_forward`` computes exactly FollowerNet's function from FollowerNet's own parameters
+# (so checkpoints, export and Table I are untouched), but in the shapes a CPU does quickly. The
+# profile of the plain modules on this 2-core machine (batch 32 pairs) put 60 % of a step outside
+# conv2: conv1 with one input channel runs at ~3 GMAC/s (its weight gradient alone 127 ms), and the
+# two transposed convolutions' backward passes were slower than conv2's. Three rewrites:
+# - conv1 + ReLU + 4x4 max-pool: every 4x4 pooling cell reads one 8x8 input window, so the 16
+#   conv outputs of a cell are one GEMM row (64 window pixels x 512 = 16 positions x 32 channels)
+#   against a fixed expansion of the 5x5 kernel; the pool is a max over the 16 positions, and the
+#   bias and ReLU come after it (both commute with the max);
+# - each transposed convolution (stride s, kernel k, padding p, output padding s - 1) is a 2x2
+#   convolution to s*s*C_out channels followed by a pixel shuffle: output phase r of a stride-s
+#   transposed conv takes input q with tap r + p and input q + 1 with tap r + p - s;
+# - channels-last activations for conv2 (oneDNN's fast layout on AVX2).
+# ``tests/test_model.py`` checks the output and every parameter gradient against FollowerNet.
+
+
+@functools.lru_cache(maxsize=None)
+def _conv1_pool_taps() -> torch.Tensor:
+    """[16, 64] index into the 5x5 kernel (25 = an appended zero) for each (pool position, window pixel)."""
+    idx = torch.full((16, 64), 25, dtype=torch.long)
+    for a in range(4):
+        for b in range(4):
+            for r in range(8):
+                for s in range(8):
+                    if 0 <= r - a < 5 and 0 <= s - b < 5:
+                        idx[a * 4 + b, r * 8 + s] = (r - a) * 5 + (s - b)
+    return idx
+
+
+@functools.lru_cache(maxsize=None)
+def _subpixel_taps(stride: int, kernel: int, padding: int) -> torch.Tensor:
+    """[stride, 2] kernel index (``kernel`` = an appended zero) for each (output phase, input tap)."""
+    idx = torch.full((stride, 2), kernel, dtype=torch.long)
+    for r in range(stride):
+        for t in range(2):
+            k = r + padding - stride * t
+            if 0 <= k < kernel:
+                idx[r, t] = k
+    return idx
+
+
+def _subpixel_weight(w: torch.Tensor, stride: int, padding: int) -> torch.Tensor:
+    """Transposed-conv weight [C_in, C_out, k, k] -> 2x2 conv weight [C_out*s*s, C_in, 2, 2]."""
+    c_in, c_out, k, _ = w.shape
+    idx = _subpixel_taps(stride, k, padding)
+    wp = F.pad(w, (0, 1, 0, 1))  # index k reads zero
+    wyx = wp[:, :, idx][..., idx]  # [C_in, C_out, s(ry), 2(ty), s(rx), 2(tx)]
+    return wyx.permute(1, 2, 4, 0, 3, 5).reshape(c_out * stride * stride, c_in, 2, 2)
+
+
+def _transposed_as_subpixel(x: torch.Tensor, conv: nn.ConvTranspose2d) -> torch.Tensor:
+    s = conv.stride[0]
+    y = F.conv2d(F.pad(x, (0, 1, 0, 1)), _subpixel_weight(conv.weight, s, conv.padding[0]))
+    return F.pixel_shuffle(y, s) + conv.bias.view(1, -1, 1, 1)
+
+
+def train_forward(model: FollowerNet, x: torch.Tensor, pre_relu: bool = False) -> torch.Tensor:
+    """FollowerNet's heatmap H for ``x`` [N, 1, H, W] (H, W multiples of 8), in the fast layout;
+    with ``pre_relu``, the last layer's input to its ReLU (H = relu of it), for the warm-up loss."""
+    n, _, h, w = x.shape
+    cells = (h // 4) * (w // 4)
+    windows = F.unfold(x, 8, padding=2, stride=4).transpose(1, 2).reshape(n * cells, 64)
+    w1 = model.conv1.weight.view(32, 25)
+    w1 = torch.cat([w1, w1.new_zeros(32, 1)], 1)[:, _conv1_pool_taps()]  # [32, 16, 64]
+    y = torch.mm(windows, w1.permute(1, 0, 2).reshape(512, 64).t()).view(n, cells, 16, 32)
+    l1 = torch.relu(y.max(2).values + model.conv1.bias)
+    l1 = l1.view(n, h // 4, w // 4, 32).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
+    l2 = model.pool2(torch.relu(F.conv2d(l1, model.conv2.weight, model.conv2.bias, padding=2)))
+    l3 = torch.relu(_transposed_as_subpixel(l2, model.deconv1))
+    z = _transposed_as_subpixel(torch.cat([l3, l1], 1), model.deconv2)
+    return z if pre_relu else torch.relu(z)
+
+
+class TrainView(nn.Module):
+    """FollowerNet seen through :func:`train_forward` (a module, so DDP can wrap it); it owns no
+    parameters of its own: ``net``'s are the ones trained, saved and exported."""
+
+    def __init__(self, net: FollowerNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor, pre_relu: bool = False) -> torch.Tensor:
+        return train_forward(self.net, x, pre_relu=pre_relu)

@@ -16,6 +16,16 @@ through the same network (the two Siamese branches share weights), so one step c
   raises :class:`DeadOutput` (exit status 3) and no final.pt is written.
 - Data order is a pure function of (seed, epoch, rank), and the checkpoint stores the position
   (epoch, pair offset) plus model, optimizer and RNG state: ``--resume`` continues exactly.
+- ``--engine fast`` (default) computes the network in a CPU-friendly layout
+  (:func:`model.train_forward`: the same function and gradients from the same parameters, so
+  checkpoints and export are unchanged); ``reference`` runs the plain modules, as every run before
+  it did. ``scripts/bench_train`` times the two.
+- ``--warmup P``: the first P image passes use the logistic warm-up loss of ``losses.py`` instead
+  of eq. 3 (eq. 4 throughout); the meta and the model card record it.
+- ``--bank-every P``: a fresh data bank every P image passes (bank seed ``bank_seed + k`` for the
+  k-th), so a long run does not repeat the same pairs; the next bank is rendered in a niced
+  background process while the current one trains. The bank index follows from the step, so
+  ``--resume`` stays exact.
 - Under ``torchrun`` (WORLD_SIZE > 1): DistributedDataParallel (gloo on CPU, nccl on CUDA), each
   rank a disjoint shard of the bank, rank 0 alone writes checkpoints and logs.
 """
@@ -38,7 +48,7 @@ import torch
 import torch.distributed as dist
 
 from . import inject, losses, paths
-from .model import FollowerNet
+from .model import FollowerNet, TrainView
 
 EXIT_DEAD = 3
 DEAD_RECALL = 0.005  # recall at P >= 0.5 below this after the ramp counts as dead
@@ -63,6 +73,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--accum", type=int, default=1, help="micro-batches per optimizer step")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-final", type=float, default=None,
+                   help="cosine decay of the learning rate from --lr to this over --passes "
+                        "(default: constant --lr)")
     p.add_argument("--ramp", type=int, default=300, help="optimizer steps of the w ramp")
     p.add_argument("--w-start", default=W_START_DEFAULT,
                    help="w at step 0 of the ramp: a number, or 'balanced' (target/background "
@@ -84,6 +97,13 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="start from the weights of a trained run (final.pt or checkpoint.pt) "
                         "with a fresh optimizer: a fine-tune, e.g. towards a larger --w")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--engine", choices=("fast", "reference"), default="fast",
+                   help="fast: the CPU-friendly layout of the same network (model.train_forward); "
+                        "reference: the plain modules")
+    p.add_argument("--warmup", type=int, default=0,
+                   help="image passes of the logistic warm-up loss before eqs. 1-5 (0: none)")
+    p.add_argument("--bank-every", type=int, default=0,
+                   help="image passes per data bank; a new bank seed after each (0: one bank)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -105,12 +125,81 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def bank_spec(args: argparse.Namespace) -> inject.BankSpec:
-    seed = args.seed if args.bank_seed is None else args.bank_seed
+def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
+    """The spec of the run's ``index``-th bank (seed ``bank_seed + index``)."""
+    seed = (args.seed if args.bank_seed is None else args.bank_seed) + index
     w, h = getattr(args, "size", (inject.OUT_W, inject.OUT_H))
     if args.procedural_only:
         return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0, out_w=w, out_h=h)
     return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h)
+
+
+def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = False) -> inject.Bank:
+    """The bank from the cache, rendered once among the runs that share it (the Siamese model
+    and its baseline): the first takes a lock file next to the cache file, the others wait for
+    the bank to appear. A lock older than three hours is a killed build's and is taken over."""
+    target = inject.bank_path(spec)
+    if not need_greenscreen or target.is_file():
+        return inject.load_or_build(spec, progress=progress, need_greenscreen=need_greenscreen)
+    paths.ensure_dir(target.parent)
+    lock = target.with_name(target.name + ".lock")
+    while True:
+        try:
+            os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            break
+        except FileExistsError:
+            try:
+                stale = time.time() - lock.stat().st_mtime > 3 * 3600
+            except FileNotFoundError:
+                continue
+            if stale:
+                lock.unlink(missing_ok=True)
+                continue
+            while lock.exists() and not target.is_file():
+                time.sleep(5)
+            if target.is_file():
+                return inject.load_or_build(spec, progress=False, need_greenscreen=need_greenscreen)
+    try:
+        return inject.load_or_build(spec, progress=progress, need_greenscreen=need_greenscreen)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _prefetch_bank(spec: inject.BankSpec, need_greenscreen: bool) -> None:
+    """Child-process body: render a bank into the cache at low priority."""
+    os.nice(10)
+    torch.set_num_threads(1)
+    shared_bank(spec, need_greenscreen)
+
+
+class BankPrefetch:
+    """Renders the next bank in a background process (spawned, so no torch state is forked)."""
+
+    def __init__(self) -> None:
+        self.proc = None
+        self.spec: inject.BankSpec | None = None
+
+    def start(self, spec: inject.BankSpec, need_greenscreen: bool) -> None:
+        if not need_greenscreen or inject.bank_path(spec).is_file() or self.spec == spec:
+            return  # procedural-only banks are not cached: nothing to prefetch
+        import multiprocessing as mp
+
+        self.stop()
+        self.spec = spec
+        self.proc = mp.get_context("spawn").Process(target=_prefetch_bank, args=(spec, need_greenscreen),
+                                                    daemon=True)
+        self.proc.start()
+
+    def wait(self, spec: inject.BankSpec) -> None:
+        if self.proc is not None and self.spec == spec:
+            self.proc.join()
+            self.proc, self.spec = None, None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join()
+        self.proc, self.spec = None, None
 
 
 def _to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -186,22 +275,33 @@ def run(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int,
            is_main: bool, out: Path) -> int:
     distributed = world > 1
-    spec = bank_spec(args)
     need_gs = not args.procedural_only
-    # Rank 0 builds (or loads) the cached bank first; the others then load the cache.
-    if is_main:
-        bank = inject.load_or_build(spec, progress=not args.no_progress, need_greenscreen=need_gs)
-    if distributed:
-        dist.barrier()
-    if not is_main:
-        bank = inject.load_or_build(spec, progress=False, need_greenscreen=need_gs)
 
+    def load_bank(index: int) -> inject.Bank:
+        spec_k = bank_spec(args, index)
+        # Rank 0 builds (or loads) the cached bank first; the others then load the cache.
+        if is_main:
+            prefetch.wait(spec_k)
+            b = shared_bank(spec_k, need_gs, progress=not args.no_progress)
+        if distributed:
+            dist.barrier()
+        if not is_main:
+            b = inject.load_or_build(spec_k, progress=False, need_greenscreen=need_gs)
+        return b
+
+    prefetch = BankPrefetch()
+    bank = load_bank(0)
+    first_bank = bank.describe()
     train_idx = bank.train_indices(args.fold)
     shard = train_idx[rank::world]
     if len(shard) < args.batch:
         raise SystemExit(f"shard of {len(shard)} pairs is smaller than --batch {args.batch}")
+    # Validation pairs come from the first bank whatever bank trains, so the figures of a long
+    # run stay comparable from checkpoint to checkpoint.
     val = _val_indices(bank, args.fold, args.seed)
     val_frames, val_masks = bank.frames[val], bank.masks[val]
+    if args.warmup > 0 and args.engine != "fast":
+        raise SystemExit("--warmup needs --engine fast (the warm-up loss reads the pre-ReLU output)")
 
     torch.manual_seed(args.seed)
     random.seed(args.seed)
@@ -213,6 +313,10 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     pairs_per_step = args.batch * args.accum * world
     passes_per_step = 2 * pairs_per_step
     total_steps = max(1, math.ceil(args.passes / passes_per_step))
+    warmup_steps = math.ceil(args.warmup / passes_per_step) if args.warmup > 0 else 0
+
+    def bank_index(at_step: int) -> int:
+        return (at_step * passes_per_step) // args.bank_every if args.bank_every > 0 else 0
 
     step, epoch, pos = 0, 0, 0
     init_meta: dict = {}
@@ -236,13 +340,25 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     elif args.resume and is_main:
         print(f"--resume: no checkpoint at {ckpt_path}, starting fresh", flush=True)
 
-    net: torch.nn.Module = model
+    current_bank = bank_index(step)
+    if args.resume and ckpt_path.is_file() and ck.get("bank", 0) != current_bank:
+        epoch, pos = 0, 0  # saved on the last step of the previous bank: the new one starts fresh
+    if current_bank != 0:
+        bank = load_bank(current_bank)
+        shard = bank.train_indices(args.fold)[rank::world]
+    if is_main and args.bank_every > 0:
+        prefetch.start(bank_spec(args, current_bank + 1), need_gs)
+
+    trained: torch.nn.Module = TrainView(model) if args.engine == "fast" else model
+    net: torch.nn.Module = trained
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
+            trained, device_ids=[device.index] if device.type == "cuda" else None)
 
     def order(ep: int) -> np.ndarray:
-        return shard[np.random.default_rng([args.seed, ep, rank]).permutation(len(shard))]
+        # Bank 0 keeps the order of runs made before banks rotated.
+        key = [args.seed, ep, rank] if current_bank == 0 else [args.seed, ep, rank, current_bank]
+        return shard[np.random.default_rng(key).permutation(len(shard))]
 
     perm = order(epoch)
 
@@ -255,11 +371,22 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         pos += args.batch
         return idx
 
+    def switch_bank(index: int) -> None:
+        nonlocal bank, shard, current_bank, epoch, pos, perm
+        bank = load_bank(index)
+        shard = bank.train_indices(args.fold)[rank::world]
+        current_bank, epoch, pos = index, 0, 0
+        perm = order(0)
+        if is_main:
+            prefetch.start(bank_spec(args, index + 1), need_gs)
+
     meta = {
         "ws": args.ws, "w": args.w, "w_start": w_start, "target_pixel_frac": target_frac,
-        "seed": args.seed, "fold": args.fold, "lr": args.lr,
+        "seed": args.seed, "fold": args.fold, "lr": args.lr, "lr_final": args.lr_final,
         "batch": args.batch, "accum": args.accum, "world": world, "ramp_steps": args.ramp,
-        "passes_target": args.passes, "bank": bank.describe(), "train_pairs": int(len(train_idx)),
+        "passes_target": args.passes, "bank": first_bank, "train_pairs": int(len(train_idx)),
+        "engine": args.engine, "warmup_passes": warmup_steps * passes_per_step,
+        "bank_every": args.bank_every,
         "device": str(device), "torch": torch.__version__,
         "input_size": [int(bank.frames.shape[-1]), int(bank.frames.shape[-2])],
     }
@@ -283,7 +410,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
             return
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                    "epoch": epoch, "pos": positions, "world": world,
+                    "epoch": epoch, "pos": positions, "world": world, "bank": current_bank,
                     "torch_rng": torch.get_rng_state(), "py_rng": random.getstate(),
                     "meta": meta}, tmp)
         tmp.replace(ckpt_path)
@@ -300,12 +427,20 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     images_per_s = 0.0
     lh_v = ls_v = float("nan")
     stats: dict = {}
-    checked_ramp = step >= args.ramp
+    # The dead-output checks wait for the end of the w ramp and of the warm-up loss.
+    settle = max(args.ramp, warmup_steps)
+    checked_ramp = step >= settle
     strikes = 0
     net.train()
     try:
         while step < total_steps:
+            if bank_index(step) != current_bank:
+                switch_bank(bank_index(step))
             w = losses.ramped_w(step, args.ramp, args.w, w_start)
+            warming = step < warmup_steps
+            if args.lr_final is not None:
+                for g in opt.param_groups:
+                    g["lr"] = cosine_lr(step, total_steps, args.lr, args.lr_final)
             opt.zero_grad(set_to_none=True)
             lh_acc = ls_acc = 0.0
             for a in range(args.accum):
@@ -317,8 +452,13 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 if distributed and a < args.accum - 1:
                     sync = net.no_sync()
                 with sync:
-                    h = net(x).reshape(fr.shape)
-                    loss, lh, ls = losses.total_loss(h[:, 0], h[:, 1], mk[:, 0], mk[:, 1], w, args.ws)
+                    if warming:
+                        z = net(x, pre_relu=True).reshape(fr.shape)
+                        loss, lh, ls = losses.warmup_total_loss(z[:, 0], z[:, 1], mk[:, 0], mk[:, 1], w,
+                                                                args.ws)
+                    else:
+                        h = net(x).reshape(fr.shape)
+                        loss, lh, ls = losses.total_loss(h[:, 0], h[:, 1], mk[:, 0], mk[:, 1], w, args.ws)
                     (loss / args.accum).backward()
                 lh_acc += float(lh.detach()) / args.accum
                 ls_acc += float(ls.detach()) / args.accum
@@ -340,9 +480,10 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                     images_per_s = passes_rate / (now - t_rate)
                 log_f.write(json.dumps({"step": step, "passes": step * passes_per_step, "L_H": lh_v,
                                         "L_S": ls_v, "w": w, "images_per_s": images_per_s,
-                                        "time": now}) + "\n")
+                                        "loss": "warmup_logistic" if warming else "eq3",
+                                        "bank": current_bank, "time": now}) + "\n")
                 log_f.flush()
-            if not checked_ramp and step >= args.ramp:
+            if not checked_ramp and step >= settle:
                 checked_ramp = True
                 stats = check_alive(model, val_frames, val_masks, device, True)
             want_ckpt = now - t_last_ckpt >= args.checkpoint_every
@@ -351,9 +492,9 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 dist.broadcast(flag, 0)
                 want_ckpt = bool(flag.item())
             if want_ckpt:
-                stats = check_alive(model, val_frames, val_masks, device, step >= args.ramp)
+                stats = check_alive(model, val_frames, val_masks, device, step >= settle)
                 # Saturation fluctuates while the model learns: only a persistent one is fatal.
-                saturated = step >= args.ramp and stats["bg_saturated"] >= args.max_saturated
+                saturated = step >= settle and stats["bg_saturated"] >= args.max_saturated
                 strikes = strikes + 1 if saturated else 0
                 if strikes >= SATURATED_STRIKES:
                     check_alive(model, val_frames, val_masks, device, True, args.max_saturated)
@@ -364,8 +505,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 save_checkpoint()
                 t_last_ckpt = now
         save_checkpoint()
-        stats = check_alive(model, val_frames, val_masks, device, step >= args.ramp,
-                            args.max_saturated)
+        stats = check_alive(model, val_frames, val_masks, device, step >= settle, args.max_saturated)
     except DeadOutput as e:
         if is_main:
             print(f"\nERROR: {e}\nNo final model was written. Lower --lr, lengthen --ramp or "
@@ -374,6 +514,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 log_f.write(json.dumps({"step": step, "dead": str(e)}) + "\n")
         return EXIT_DEAD
     finally:
+        prefetch.stop()
         if bar is not None:
             bar.close()
         if log_f:
@@ -394,6 +535,12 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         (out / "final.json").write_text(json.dumps(meta, indent=2) + "\n")
         print(f"wrote {final} ({step * passes_per_step} image passes, val {stats})", flush=True)
     return 0
+
+
+def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:
+    """Learning rate at ``step`` of a cosine decay from ``lr`` (step 0) to ``lr_final`` (the end)."""
+    a = min(1.0, step / max(1, total_steps))
+    return lr_final + 0.5 * (lr - lr_final) * (1.0 + math.cos(math.pi * a))
 
 
 def load_final(path: Path | str) -> tuple[FollowerNet, dict]:

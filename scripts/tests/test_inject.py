@@ -26,7 +26,8 @@ def test_bank_offsets_are_balanced() -> None:
 
 def _static_maker() -> inject.PairMaker:
     """A maker whose greenscreen 'video' is one frame repeated and whose scene is static."""
-    spec = inject.BankSpec(n_pairs=10, seed=1, frac_procedural=0.0, noise_sigma=0.0, frac_empty=0.0)
+    spec = inject.BankSpec(n_pairs=10, seed=1, frac_procedural=0.0, noise_sigma=0.0, frac_empty=0.0,
+                            camera_looks=False)
     mk = inject.PairMaker(spec, need_greenscreen=False)
     gray = np.full((240, 320), 120, np.uint8)
     mask = np.zeros((240, 320), bool)
@@ -34,7 +35,8 @@ def _static_maker() -> inject.PairMaker:
     gray[mask] = 30
     gray[110:120, 130:150] = 250  # asymmetric detail, so a flip or rotation would show
     n = 12
-    mk.keyed = keying.KeyedVideo(gray=np.repeat(gray[None], n, 0), mask=np.repeat(mask[None], n, 0))
+    mk.keyed = keying.KeyedVideo(gray=np.repeat(gray[None], n, 0), mask=np.repeat(mask[None], n, 0),
+                                   hand=np.zeros((n, *mask.shape), bool))
     mk.blocks = np.zeros(n, int)
     mk.full = np.arange(1, n - 1)
     mk.empty = np.array([], int)

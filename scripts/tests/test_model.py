@@ -35,3 +35,37 @@ def test_parameter_count() -> None:
 def test_skip_connection_uses_layer1() -> None:
     net = FollowerNet()
     assert net.deconv2.in_channels == net.deconv1.out_channels + net.conv1.out_channels
+
+
+@pytest.mark.parametrize("hw", [(72, 96), (144, 192), (8, 16)])
+def test_train_forward_is_the_same_function(hw: tuple[int, int]) -> None:
+    """The fast training layout gives FollowerNet's output and parameter gradients."""
+    from followerml.model import train_forward
+
+    torch.manual_seed(3)
+    net = FollowerNet()
+    with torch.no_grad():  # a live final layer, so that gradients reach every parameter
+        net.deconv2.bias.fill_(0.05)
+    x = torch.rand(4, 1, *hw)
+    ref = net(x)
+    g = torch.randn_like(ref)
+    ref_grads = torch.autograd.grad((ref * g).sum(), list(net.parameters()))
+    got = train_forward(net, x)
+    got_grads = torch.autograd.grad((got * g).sum(), list(net.parameters()))
+    assert got.shape == ref.shape
+    assert (got - ref).abs().max() <= 1e-5 * max(1.0, float(ref.abs().max()))
+    for (name, _), a, b in zip(net.named_parameters(), ref_grads, got_grads):
+        assert (a - b).abs().max() <= 1e-4 * max(1.0, float(a.abs().max())), name
+
+
+def test_train_forward_differs_from_a_different_net() -> None:
+    """The parity above can fail: another network's weights give another output."""
+    from followerml.model import train_forward
+
+    a, b = FollowerNet(), FollowerNet()
+    x = torch.rand(2, 1, 72, 96)
+    with torch.no_grad():
+        b.conv1.weight[0, 0, 0, 0] += 1.0
+        b.deconv2.bias.fill_(0.2)
+        a.deconv2.bias.fill_(0.2)
+        assert (train_forward(b, x) - a(x)).abs().max() > 1e-3

@@ -74,14 +74,20 @@ def test_parity_detects_a_wrong_model(tmp_path: Path) -> None:
         export.parity(b, p, [(72, 96)])
 
 
-def test_resume_is_exact(tmp_path: Path) -> None:
+def _stopped_and_resumed_matches_straight(tmp_path: Path, args: list[str]) -> Path:
+    """Trains 128 passes straight (in a/) and 64 + a resume to 128 (in b/); asserts equal weights."""
     a, b = tmp_path / "a", tmp_path / "b"
-    assert cli.main(["train", "--passes", "128", "--out", str(a), *TINY]) == 0
-    assert cli.main(["train", "--passes", "64", "--out", str(b), *TINY]) == 0
-    assert cli.main(["train", "--passes", "128", "--out", str(b), "--resume", *TINY]) == 0
+    assert cli.main(["train", "--passes", "128", "--out", str(a), *args]) == 0
+    assert cli.main(["train", "--passes", "64", "--out", str(b), *args]) == 0
+    assert cli.main(["train", "--passes", "128", "--out", str(b), "--resume", *args]) == 0
     sa = torch.load(a / "final.pt", weights_only=False)["state_dict"]
     sb = torch.load(b / "final.pt", weights_only=False)["state_dict"]
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    return a
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    _stopped_and_resumed_matches_straight(tmp_path, TINY)
 
 
 def test_dead_output_aborts_without_final(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -149,3 +155,33 @@ def test_fine_tune_at_another_size(tmp_path: Path) -> None:
         cli.main(["train", "--passes", "32", "--out", str(tmp_path / "x"), "--size", "60x48", *TINY])
     with pytest.raises(SystemExit):
         cli.main(["train", "--passes", "32", "--out", str(tmp_path / "y"), "--init", str(tmp_path / "nope.pt"), *TINY])
+
+
+def test_bank_rotation_and_warmup_resume_exactly(tmp_path: Path) -> None:
+    """A fresh bank every 32 passes and a 48-pass logistic warm-up: a run stopped at 64 passes
+    (on a bank boundary) and resumed ends with the weights of a run that never stopped."""
+    rot = [*TINY, "--bank-every", "32", "--warmup", "48", "--log-every", "1"]
+    a = _stopped_and_resumed_matches_straight(tmp_path, rot)
+    log = [json.loads(x) for x in (a / "log.jsonl").read_text().splitlines() if "loss" in x]
+    assert [r["bank"] for r in log] == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert [r["loss"] for r in log] == ["warmup_logistic"] * 3 + ["eq3"] * 5
+    meta = torch.load(a / "final.pt", weights_only=False)["meta"]
+    assert meta["warmup_passes"] == 48 and meta["bank_every"] == 32 and meta["engine"] == "fast"
+
+
+def test_reference_engine_still_trains(tmp_path: Path) -> None:
+    """--engine reference (the plain modules, the bench's "before") runs, and refuses the warm-up,
+    which needs the pre-ReLU output only the fast layout gives (gradient parity of the two
+    layouts: tests/test_model.py)."""
+    out = tmp_path / "ref"
+    assert cli.main(["train", "--passes", "32", "--out", str(out), "--engine", "reference", *TINY]) == 0
+    assert torch.load(out / "final.pt", weights_only=False)["meta"]["engine"] == "reference"
+    with pytest.raises(SystemExit, match="warmup"):
+        cli.main(["train", "--passes", "32", "--out", str(tmp_path / "x"), "--engine", "reference",
+                  "--warmup", "16", *TINY])
+
+
+def test_cosine_lr() -> None:
+    assert train.cosine_lr(0, 100, 1e-3, 1e-4) == pytest.approx(1e-3)
+    assert train.cosine_lr(50, 100, 1e-3, 1e-4) == pytest.approx(5.5e-4)
+    assert train.cosine_lr(100, 100, 1e-3, 1e-4) == pytest.approx(1e-4)
