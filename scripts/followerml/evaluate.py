@@ -77,7 +77,10 @@ def pixel_histograms(p: np.ndarray, masks: np.ndarray) -> dict:
     k = int(round(H_M * N_BINS))
     q = np.minimum((p * N_BINS).astype(np.int64), N_BINS - 1)  # bin k holds [k, k+1)/N_BINS
     far_fp_per_frame = ((q >= k) & far).reshape(len(p), -1).sum(1)
+    # A frame has a far false positive at threshold edges[j] when its highest far bin is >= j.
+    far_top = np.where(far, q, -1).reshape(len(p), -1).max(1)
     return {
+        "frames_far_top_bin": np.bincount(far_top[far_top >= 0], minlength=N_BINS),
         "target": np.bincount(q[masks], minlength=N_BINS),
         "background": np.bincount(q[~masks], minlength=N_BINS),
         "far": np.bincount(q[far], minlength=N_BINS),
@@ -95,8 +98,28 @@ def pr_curve(h: dict) -> dict:
     n_t = max(1.0, float(h["target"].sum()))
     recall = tp / n_t
     precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
+    frames_far = np.cumsum(h["frames_far_top_bin"][::-1])[::-1].astype(np.float64)
     return {"threshold": h["edges"][:-1], "recall": recall, "precision": precision, "fp": fp,
-            "far_fp": far}
+            "far_fp": far, "frames_with_far_fp": frames_far}
+
+
+def at_equal_recall(c: dict, r: float) -> dict | None:
+    """Precision, far false positives (pixels and frames) and threshold at recall exactly ``r``,
+    interpolated linearly between the two thresholds whose recalls bracket it; None when the
+    curve never reaches ``r`` (a model whose recall saturates below it cannot be compared there)."""
+    rec = c["recall"]  # non-increasing in the threshold
+    if not (rec.min() <= r <= rec.max()):
+        return None
+    j = int(np.nonzero(rec >= r)[0].max())  # last threshold still at or above r
+    if j + 1 >= len(rec) or rec[j] == r or rec[j] == rec[j + 1]:
+        a = 0.0
+    else:
+        a = (rec[j] - r) / (rec[j] - rec[j + 1])
+    def lerp(key: str) -> float:
+        v = c[key]
+        return float(v[j] + a * (v[min(j + 1, len(v) - 1)] - v[j]))
+    return {"recall": r, "threshold": lerp("threshold"), "precision": lerp("precision"),
+            "far_fp_pixels": lerp("far_fp"), "frames_with_far_fp": lerp("frames_with_far_fp")}
 
 
 def summarise(h: dict) -> dict:
@@ -112,17 +135,21 @@ def summarise(h: dict) -> dict:
         at_recall[str(r)] = {"threshold": float(c["threshold"][j]), "precision": float(c["precision"][j]),
                              "fp_pixels": int(c["fp"][j]), "far_fp_pixels": int(c["far_fp"][j])}
     step = max(1, N_BINS // 100)
+    prec, rec = float(c["precision"][k]), float(c["recall"][k])
     return {
+        "equal_recall": {str(r): at_equal_recall(c, r) for r in RECALL_LEVELS},
         "pixels": {"target": int(h["target"].sum()), "background": int(h["background"].sum()),
                    "far_background": int(h["far"].sum())},
         "frames": h["frames"],
-        "at_h_m": {"threshold": H_M, "precision": float(c["precision"][k]), "recall": float(c["recall"][k]),
+        "at_h_m": {"threshold": H_M, "precision": prec, "recall": rec,
+                   "f1": 2 * prec * rec / (prec + rec) if prec + rec > 0 else 0.0,
                    "fp_pixels": int(c["fp"][k]), "far_fp_pixels": int(c["far_fp"][k]),
                    "frames_with_far_fp": h["frames_with_far_fp_at_hm"]},
         "at_recall": at_recall,
         "curve": {"threshold": c["threshold"][::step].round(4).tolist(),
                   "precision": c["precision"][::step].round(6).tolist(),
-                  "recall": c["recall"][::step].round(6).tolist()},
+                  "recall": c["recall"][::step].round(6).tolist(),
+                  "far_fp_per_frame": (c["far_fp"][::step] / max(1, h["frames"])).round(4).tolist()},
     }
 
 
@@ -130,7 +157,7 @@ def add_hist(a: dict | None, b: dict) -> dict:
     if a is None:
         return dict(b)
     out = dict(a)
-    for key in ("target", "background", "far"):
+    for key in ("target", "background", "far", "frames_far_top_bin"):
         out[key] = a[key] + b[key]
     out["frames"] = a["frames"] + b["frames"]
     out["frames_with_far_fp_at_hm"] = a["frames_with_far_fp_at_hm"] + b["frames_with_far_fp_at_hm"]
@@ -174,16 +201,24 @@ def plot_pr(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.6))
     for name, g in sorted(result["groups"].items()):
         c = g["curve"]
         ax.plot(c["recall"], c["precision"], label=name)
-        ax.plot([g["at_h_m"]["recall"]], [g["at_h_m"]["precision"]], "o", color=ax.lines[-1].get_color())
+        colour = ax.lines[-1].get_color()
+        ax.plot([g["at_h_m"]["recall"]], [g["at_h_m"]["precision"]], "o", color=colour)
+        if "far_fp_per_frame" in c:
+            bx.plot(c["recall"], c["far_fp_per_frame"], label=name, color=colour)
     ax.set_xlabel("pixel recall")
     ax.set_ylabel("pixel precision")
     ax.set_title(f"held-out pixels, dots: h_m = {result['h_m']}")
     ax.grid(True, alpha=0.3)
     ax.legend()
+    bx.set_xlabel("pixel recall")
+    bx.set_ylabel(f"far false-positive pixels per frame (> {result.get('far_px')} px from the target)")
+    bx.set_yscale("symlog", linthresh=0.1)
+    bx.set_title("far false positives at equal recall")
+    bx.grid(True, alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

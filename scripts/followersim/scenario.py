@@ -117,7 +117,7 @@ class AutopilotSpec:
 class BackgroundSpec:
     """``[background]``: what is behind the leader."""
 
-    kind: str = "auto"  # auto (lab video if present, else photo) | lab_video | photo | flat
+    kind: str = "auto"  # auto (lab video if present, else photo) | lab_video | photo | indoor | flat
     photo: str = "auto"  # a name in followerml.backgrounds.PHOTO_NAMES, or auto (seeded pick)
     distance_m: float = 8.0  # photo: distance of the wall the photograph hangs on
     width_m: float = 10.0  # photo: width the photograph spans on the wall
@@ -184,7 +184,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "leader.path": ("hover", "circle", "pyramid", "waypoints", "random"),
     "leader.plane": ("yz", "xz", "xy"),
     "autopilot.loss_action": ("hold", "land", "position"),
-    "background.kind": ("auto", "lab_video", "photo", "flat"),
+    "background.kind": ("auto", "lab_video", "photo", "indoor", "flat"),
 }
 MODES = ("offboard", "position", "hold", "land")
 

@@ -7,7 +7,11 @@ training pipeline) and then area-averaged down to the camera size, with sensor n
    backward) when ``../shared/data/`` is present, or a real photograph (one of those that ship
    with scikit-image, as in training) hung on a wall ``distance_m`` ahead, seen through the
    follower's true camera pose with a homography, so it moves with the follower (``photo``);
-   ``flat`` is a uniform gray. ``auto`` picks the video when present, else a photograph.
+   ``flat`` is a uniform gray; ``indoor`` hangs a procedural room (``followerml.backgrounds
+   .indoor_scene``) on that wall instead, drawn from a seed stream training never uses (the
+   training banks draw theirs from ``[bank seed, sample]``, the simulator from
+   ``[scenario seed, INDOOR_STREAM]``), so the table measures a model on scenes it never saw.
+   ``auto`` picks the video when present, else a photograph.
 2. **Clutter behind the leader**: ground robots (a kind training saw), and kinds training never
    saw: flapping birds, bouncing balls, swaying cables.
 3. **The leader** at its true pose relative to the camera (position and full attitude), either
@@ -45,6 +49,9 @@ BASE_W, BASE_H = 320, 240  # clutter and cut-out coordinates are in these units
 
 def data_present() -> bool:
     return fml_paths.have_data(fml_paths.GREENSCREEN_NAME, fml_paths.BACKGROUND_NAME)
+
+
+INDOOR_STREAM = 90_001  # second key of the simulator's indoor-scene seed (no bank uses it)
 
 
 def resolve_airframe(kind: str) -> str:
@@ -486,6 +493,12 @@ class CameraSim:
         kind = self.background_kind
         if kind == "flat":
             return Flat(sc.background.gray, size)
+        f0 = np.asarray(self.sc.leader.origin_m) + self._formation_world(0.0)
+        if kind == "indoor":
+            room = fml_backgrounds.indoor_scene(np.random.default_rng([sc.seed, INDOOR_STREAM]))
+            self.photo_name = "indoor"
+            return PhotoWall(room, float(f0[0] + sc.background.distance_m), (float(f0[1]), float(f0[2])),
+                             sc.background.width_m, self.work)
         if kind == "lab_video":
             from followerml import video
 
@@ -499,7 +512,6 @@ class CameraSim:
             name = pool[int(self.rng.integers(len(pool)))]
         self.photo_name = name
         photo = fml_backgrounds.photos()[names.index(name)]
-        f0 = np.asarray(self.sc.leader.origin_m) + self._formation_world(0.0)
         return PhotoWall(photo, float(f0[0] + sc.background.distance_m), (float(f0[1]), float(f0[2])),
                          sc.background.width_m, self.work)
 

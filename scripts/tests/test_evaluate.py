@@ -37,3 +37,33 @@ def test_far_mask_distance() -> None:
     assert far[15, 26]  # 11 px
     assert not far[15, 20]
     assert far[0, 0]
+
+
+def test_equal_recall_is_interpolated() -> None:
+    """Recall 0.75 lies between the thresholds that give 1.0 and 0.5: the figures are halfway."""
+    masks = np.zeros((2, 40, 40), bool)
+    masks[:, 10:20, 10:20] = True
+    p = np.zeros((2, 40, 40), np.float32)
+    p[:, 10:20, 10:15] = 0.9  # half the target high
+    p[:, 10:20, 15:20] = 0.5  # half low
+    p[0, 35, 30:34] = 0.7  # far FP in frame 0 between the two levels
+    s = evaluate.summarise(evaluate.pixel_histograms(p, masks))
+    e = s["equal_recall"]["0.7"]
+    c = evaluate.pr_curve(evaluate.pixel_histograms(p, masks))
+    # Between threshold 0.5 (recall 1, 4 far px, 1 frame) and 0.501 (recall 0.5, 4 far px up to 0.7).
+    assert e["recall"] == 0.7 and 0.5 <= e["threshold"] <= 0.501
+    assert e["far_fp_pixels"] == pytest.approx(4.0) and e["frames_with_far_fp"] == pytest.approx(1.0)
+    assert e["precision"] == pytest.approx(c["precision"][500] + 0.6 * (c["precision"][501] - c["precision"][500]))
+    assert s["at_h_m"]["f1"] == pytest.approx(2 * 1.0 * 0.5 / 1.5)
+    # A curve that never reaches the level is not compared there.
+    assert evaluate.at_equal_recall(c, 1.01) is None
+
+
+def test_frames_with_far_fp_follow_the_threshold() -> None:
+    masks = np.zeros((3, 30, 30), bool)
+    masks[:, 5:8, 5:8] = True
+    p = np.zeros((3, 30, 30), np.float32)
+    p[0, 25, 25], p[1, 25, 25], p[2, 25, 25] = 0.2, 0.6, 0.95
+    c = evaluate.pr_curve(evaluate.pixel_histograms(p, masks))
+    assert c["frames_with_far_fp"][100] == 3 and c["frames_with_far_fp"][500] == 2
+    assert c["frames_with_far_fp"][900] == 1 and c["frames_with_far_fp"][960] == 0

@@ -388,6 +388,25 @@ def test_photo_wall_moves_with_the_follower() -> None:
     assert abs(dy) < 0.5
 
 
+def test_indoor_background_is_a_scene_training_never_drew() -> None:
+    """``indoor``: a procedural room decided by the scenario seed alone, not a training bank's room."""
+    from followerml import backgrounds
+    from followersim.scene import INDOOR_STREAM, CameraSim
+
+    def first_frame(seed: int) -> np.ndarray:
+        sc = scmod.replace(Scenario(name="t", duration_s=1.0, seed=seed), background__kind="indoor",
+                           camera__noise_sigma=0.0)
+        cs = CameraSim(sc, np.random.default_rng(0))
+        return cs.frame(0, 0.0, cs.view(np.zeros(3), np.eye(3)), np.array([0.0, 0.0, 100.0]), np.eye(3), True)[0]
+
+    a, b, c = first_frame(5), first_frame(5), first_frame(6)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert a.std() > 5  # a scene, not a flat wall
+    room = backgrounds.indoor_scene(np.random.default_rng([5, INDOOR_STREAM]))
+    bank_room = backgrounds.indoor_scene(np.random.default_rng([5, 0]))  # a bank's sample 0 of seed 5
+    assert not np.array_equal(room, bank_room)
+
+
 def test_clutter_is_decided_by_the_seed() -> None:
     from followersim.scene import CameraSim
 
