@@ -1,6 +1,8 @@
 //! Parity: the Rust heatmap (ort) against Python onnxruntime on the golden frames in
-//! tests/fixtures/golden/ (written by `python -m followerml golden`), within 1e-5. Skips, saying
-//! so, until the fixtures and the model they name exist.
+//! tests/fixtures/golden/ (written by `python -m followerml fixtures --golden-model M`), within
+//! 1e-5, after checking that the model file is the one the goldens were made with (its sha256 in
+//! index.json): a model changed without regenerating the goldens fails here, naming both hashes.
+//! Skips, saying so, until the fixtures and the model they name exist.
 
 mod common;
 
@@ -48,6 +50,13 @@ fn rust_heatmaps_match_python_onnxruntime() {
     if !model.is_file() {
         return common::skip("parity", &format!("the model {} named by index.json does not exist", model.display()));
     }
+    let want = idx["model_sha256"].as_str().expect("index.json has model_sha256");
+    let got = {
+        use sha2::Digest;
+        let digest = sha2::Sha256::digest(std::fs::read(&model).unwrap());
+        digest.iter().map(|b| format!("{b:02x}")).collect::<String>()
+    };
+    assert_eq!(got, want, "{} is not the model the goldens were made with: regenerate them", model.display());
     let cfg = common::config_with_model(&model);
     let mut seg = OrtSegmenter::new(&cfg.inference, &cfg.base_dir).unwrap();
     let frames = idx["frames"].as_array().unwrap();

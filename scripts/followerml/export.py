@@ -168,8 +168,13 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         f"- losses: eqs. 1-5, w = {meta.get('w')} (ramped linearly from "
         f"{float(meta.get('w_start', 0.0)):.4f} over {meta.get('ramp_steps')} steps), "
         f"w_s = {meta.get('ws')}",
-        f"- Adam, lr {meta.get('lr')}, batch {meta.get('batch')} pairs x accum {meta.get('accum')} "
-        f"x world {meta.get('world')}",
+        *([f"- warm-up: the first {meta['warmup_passes']} image passes used the logistic loss of "
+           "`losses.warmup_logistic_loss` (not the paper's: a weighted logistic loss on the last "
+           "layer's pre-ReLU output, target 1, background w) plus w_s * eq. 4, then eqs. 1-5"]
+          if meta.get("warmup_passes") else []),
+        f"- Adam, lr {meta.get('lr')}"
+        + (f" decaying as a cosine to {meta['lr_final']} over the run" if meta.get("lr_final") else "")
+        + f", batch {meta.get('batch')} pairs x accum {meta.get('accum')} x world {meta.get('world')}",
         f"- image passes (both Siamese branches): {meta.get('passes')} "
         f"({meta.get('steps')} optimizer steps)"
         + (f", fine-tuned from `{meta['init']['path']}` ({meta['init']['passes']} passes at "
@@ -180,7 +185,14 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         f"{bank.get('n_greenscreen')} greenscreen injections of the authors' real quadcopter "
         "(green key + skin removal) over the laboratory video and pan/zoom paths over "
         f"scikit-image photographs, {bank.get('n_procedural')} from the procedural renderer; "
-        "moving clutter (ground robots, passing hands, one-frame bright/dark blobs)",
+        "moving clutter (ground robots, passing hands, one-frame bright/dark blobs)"
+        + (f"; bank version {spec.get('version')}: camera looks (resolution round trip, JPEG, blur, "
+           f"noise, tone curve, exposure, white clipping, vignetting), {spec.get('frac_indoor')} of the "
+           f"backgrounds procedural indoor scenes, the holding hand kept as labelled background in "
+           f"{spec.get('frac_hand')} of the injections, people and dark static objects, exact "
+           "procedural masks" if int(spec.get("version", 2)) >= 3 else "")
+        + (f"; a fresh bank every {meta['bank_every']} passes (seeds {spec.get('seed')}, "
+           f"{int(spec.get('seed', 0)) + 1}, ...)" if meta.get("bank_every") else ""),
         f"- trained on {meta.get('train_pairs')} pairs; device {meta.get('device')}, "
         f"torch {meta.get('torch')}",
         "",

@@ -281,20 +281,46 @@ class PairMaker:
         return f, m, t, d
 
 
-def build_bank(spec: BankSpec, progress: bool = True, need_greenscreen: bool = True) -> Bank:
+def _make_range(spec: BankSpec, need_greenscreen: bool, start: int, stop: int) -> tuple[np.ndarray, ...]:
+    """Samples start..stop-1 of a bank (the body of one worker of :func:`build_bank`)."""
     maker = PairMaker(spec, need_greenscreen=need_greenscreen)
-    n = spec.n_pairs
+    n = stop - start
     frames = np.zeros((n, 2, spec.out_h, spec.out_w), np.uint8)
     masks = np.zeros((n, 2, spec.out_h, spec.out_w), bool)
     gs = np.zeros(n, np.int32)
     off = np.zeros(n, np.int8)
-    it = range(n)
-    if progress:
-        from tqdm import tqdm
+    for j in range(n):
+        frames[j], masks[j], gs[j], off[j] = maker.make(start + j)
+    return frames, masks, gs, off
 
-        it = tqdm(it, desc=f"bank seed={spec.seed} block={spec.block}", unit="pair", mininterval=2)
-    for i in it:
-        frames[i], masks[i], gs[i], off[i] = maker.make(i)
+
+def build_bank(spec: BankSpec, progress: bool = True, need_greenscreen: bool = True,
+               workers: int = 1) -> Bank:
+    """Renders a bank; with ``workers`` > 1 in that many processes (a sample depends only on
+    (seed, i), so the bank is the same whatever the count)."""
+    maker = PairMaker(spec, need_greenscreen=need_greenscreen)
+    n = spec.n_pairs
+    if workers > 1 and n >= 64 * workers:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        bounds = np.linspace(0, n, 4 * workers + 1).astype(int)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            parts = list(pool.map(_make_range, [spec] * (len(bounds) - 1), [need_greenscreen] * (len(bounds) - 1),
+                                  bounds[:-1], bounds[1:]))
+        frames, masks, gs, off = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    else:
+        frames = np.zeros((n, 2, spec.out_h, spec.out_w), np.uint8)
+        masks = np.zeros((n, 2, spec.out_h, spec.out_w), bool)
+        gs = np.zeros(n, np.int32)
+        off = np.zeros(n, np.int8)
+        it = range(n)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc=f"bank seed={spec.seed} block={spec.block}", unit="pair", mininterval=2)
+        for i in it:
+            frames[i], masks[i], gs[i], off[i] = maker.make(i)
     if maker.keyed is not None:
         blk = np.where(gs >= 0, maker.blocks[np.clip(gs, 0, None)], -1).astype(np.int8)
     else:
@@ -306,7 +332,8 @@ def bank_path(spec: BankSpec) -> Path:
     return paths.CACHE_DIR / f"bank_{spec.key()}_n{spec.n_pairs}_s{spec.seed}_b{spec.block}.npz"
 
 
-def load_or_build(spec: BankSpec, progress: bool = True, need_greenscreen: bool = True) -> Bank:
+def load_or_build(spec: BankSpec, progress: bool = True, need_greenscreen: bool = True,
+                  workers: int = 1) -> Bank:
     """The bank from its cache file under out/cache/, built (and cached) when missing."""
     p = bank_path(spec)
     if need_greenscreen and p.is_file():
@@ -314,7 +341,7 @@ def load_or_build(spec: BankSpec, progress: bool = True, need_greenscreen: bool 
         return Bank(z["frames"], np.unpackbits(z["masks"], axis=-1).astype(bool), z["gs_index"],
                     z["offset"], z["block"], spec)
     t0 = time.time()
-    bank = build_bank(spec, progress=progress, need_greenscreen=need_greenscreen)
+    bank = build_bank(spec, progress=progress, need_greenscreen=need_greenscreen, workers=workers)
     if progress:
         print(f"built {len(bank)} pairs in {time.time() - t0:.1f} s", flush=True)
     if need_greenscreen:

@@ -134,7 +134,8 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
     return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h)
 
 
-def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = False) -> inject.Bank:
+def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = False,
+                workers: int = 1) -> inject.Bank:
     """The bank from the cache, rendered once among the runs that share it (the Siamese model
     and its baseline): the first takes a lock file next to the cache file, the others wait for
     the bank to appear. A lock older than three hours is a killed build's and is taken over."""
@@ -160,7 +161,8 @@ def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = 
             if target.is_file():
                 return inject.load_or_build(spec, progress=False, need_greenscreen=need_greenscreen)
     try:
-        return inject.load_or_build(spec, progress=progress, need_greenscreen=need_greenscreen)
+        return inject.load_or_build(spec, progress=progress, need_greenscreen=need_greenscreen,
+                                    workers=workers)
     finally:
         lock.unlink(missing_ok=True)
 
@@ -282,7 +284,8 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         # Rank 0 builds (or loads) the cached bank first; the others then load the cache.
         if is_main:
             prefetch.wait(spec_k)
-            b = shared_bank(spec_k, need_gs, progress=not args.no_progress)
+            # Training waits for this one: render it on every core.
+            b = shared_bank(spec_k, need_gs, progress=not args.no_progress, workers=os.cpu_count() or 1)
         if distributed:
             dist.barrier()
         if not is_main:

@@ -111,3 +111,11 @@ def test_real_injection_masks_follow_the_quadcopter() -> None:
     frac = bank.masks.reshape(len(bank), -1).mean(1)
     assert (frac > 0).mean() > 0.8  # some quads leave the frame after a shift
     assert frac.max() < 0.5
+
+
+def test_parallel_build_is_the_same_bank() -> None:
+    spec = inject.BankSpec(n_pairs=130, seed=21, frac_procedural=1.0)
+    a = inject.build_bank(spec, progress=False, need_greenscreen=False)
+    b = inject.build_bank(spec, progress=False, need_greenscreen=False, workers=2)
+    assert np.array_equal(a.frames, b.frames) and np.array_equal(a.masks, b.masks)
+    assert np.array_equal(a.offset, b.offset) and np.array_equal(a.gs_index, b.gs_index)

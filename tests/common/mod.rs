@@ -23,8 +23,13 @@ pub fn shipped_model() -> Option<PathBuf> {
     p.is_file().then_some(p)
 }
 
-/// Prints why a test is skipped (visible with `--nocapture` and in the CI log).
+/// Prints why a test is skipped (visible with `--nocapture` and in the CI log). Under `CI=true`
+/// a skip is a failure that names what is missing: CI installs everything and has the footage,
+/// so a test that cannot run there hides a broken install step, not a choice.
 pub fn skip(test: &str, why: &str) {
+    if std::env::var("CI").as_deref() == Ok("true") {
+        panic!("{test} would skip, and CI=true runs every test: {why}");
+    }
     eprintln!("SKIPPED {test}: {why}");
     println!("SKIPPED {test}: {why}");
 }
