@@ -159,11 +159,12 @@ pub struct RawLeader {
     /// Fraction of the width x height box the level leader's silhouette covers from behind
     /// (default 0.344, what `python -m followerml fill` reports for the procedural airframe; (0, 1]).
     pub silhouette_fill: f64,
-    /// Growth of the apparent area per unit |q_x| of the ray to the leader (seen from the side),
-    /// m^2 (default 0.0088, the procedural airframe; at least 0).
+    /// Growth of the apparent area per unit |q_r| (seen from the side), where (q_f, q_r, q_d) is the
+    /// ray to the leader in the follower's level frame (else body frame), forward-right-down, m^2
+    /// (default 0.0088, the procedural airframe; at least 0).
     pub side_area_m2: f64,
-    /// Growth of the apparent area per unit |q_y| (seen from above or below: the propeller
-    /// discs), m^2 (default 0.104, the procedural airframe; at least 0).
+    /// Growth of the apparent area per unit |q_d| of that ray (seen from above or below: the
+    /// propeller discs), m^2 (default 0.104, the procedural airframe; at least 0).
     pub top_area_m2: f64,
 }
 
@@ -377,7 +378,8 @@ impl LeaderConfig {
     }
 
     /// The apparent-area model's coefficients, m^2: front (width * height * fill), side and
-    /// top (the growth per unit |q| of the ray right and down): see [`crate::localise`].
+    /// top (the growth per unit |q_r| and |q_d| of the level-frame ray, right and down): see
+    /// [`crate::localise`].
     pub fn face_areas_m2(&self) -> Vector3<f64> {
         Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
     }

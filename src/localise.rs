@@ -2,9 +2,11 @@
 //! frame.
 //!
 //! Geometry (the contract's, shared with the Python renderer):
-//! - Image W x H pixels (the model input), pixel (i, j) covers [i, i+1) x [j, j+1). Pinhole with
-//!   the principal point at (W/2, H/2) and focal lengths fx = (W/2) / tan(hfov/2),
-//!   fy = (H/2) / tan(vfov/2), in pixels.
+//! - Image W x H pixels (the model input), pixel (i, j) covers [i, i+1) x [j, j+1), its centre
+//!   is (i + 0.5, j + 0.5) (the blob centroid, [`crate::measure`], averages those), and the
+//!   image's outer corners are (0, 0) and (W, H). Pinhole with the principal point at (W/2, H/2)
+//!   and focal lengths fx = (W/2) / tan(hfov/2), fy = (H/2) / tan(vfov/2), in pixels (the
+//!   configured degrees times pi/180).
 //! - Camera frame: x right, y down, z forward along the optical axis, metres. A point (X, Y, Z)
 //!   projects to u = W/2 + fx X/Z, v = H/2 + fy Y/Z.
 //!
@@ -60,6 +62,14 @@
 //!
 //! The error of Z grows with range (dZ/Z = -1/2 dA/A, and the area of a distant blob is a few
 //! pixels), which [`CameraModel::measurement_cov`] expresses for the filter.
+//!
+//! One forward model: `scripts/followerml/forward.py` is the only Python copy of these formulas
+//! (the renderer, the simulator and the Python benchmark use it), built with the same
+//! arithmetic. `tests/fixtures/forward_model_golden.json` (written by `python -m
+//! followerml.forward golden`) holds 42 cases over image size, field of view, pixel (corners
+//! included), area, gain, mounting, attitude and area model; `tests/forward_model.rs` checks
+//! these functions against it, and `scripts/tests/test_forward_model.py` the Python copy, both
+//! to 1e-9 relative and both with the same hand-derived cases.
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -124,8 +134,9 @@ impl CameraModel {
     }
 
     /// The area the leader shows along the camera-frame ray `q` (z component 1), m^2: a(q) of
-    /// the module notes. `level` is level_from_body of the follower's attitude, if known.
-    fn shown_area_m2(&self, q: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> f64 {
+    /// the module notes, times the blob area gain. `level` is level_from_body of the follower's
+    /// attitude, if known.
+    pub fn shown_area_m2(&self, q: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> f64 {
         let body = self.body_from_camera * q;
         let l = level.map_or(body, |r| r * body);
         self.leader_faces_m2.dot(&l.abs())

@@ -12,6 +12,7 @@ Commands:
   inspect   PNG grid of injected pairs with mask outlines, in out/inspect/
   fixtures  replay clip (procedural quadcopter only) and golden frames for the Rust side
   fill      print the procedural airframe's [leader] silhouette_fill, side and top areas
+  forward-golden  rewrite tests/fixtures/forward_model_golden.json (forward.py; --check compares)
   label     hand labels of the webcam clip: contact sheets, check sheets, metrics (labels.py)
 """
 
@@ -63,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     pf.add_argument("--no-clip", action="store_true")
 
     sub.add_parser("fill", help="print silhouette_fill of the procedural airframe")
+    pg = sub.add_parser("forward-golden", help="rewrite the forward model's golden file (forward.py)")
+    pg.add_argument("--check", action="store_true", help="compare with the file instead")
 
     from . import labels
 
@@ -97,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         return fixtures.run(args)
     if args.cmd == "label":
         return labels.run(args)
+    if args.cmd == "forward-golden":
+        from . import forward
+
+        return forward.main(["golden"] + (["--check"] if args.check else []))
     if args.cmd == "fill":
         from . import render
 

@@ -165,14 +165,20 @@ def add_hist(a: dict | None, b: dict) -> dict:
 
 
 def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
-                  test_pairs: int = 2000) -> dict:
-    """Evaluate run folders (final.pt) on the test bank of their held-out fold; group by w_s."""
+                  test_pairs: int = 2000, webcam: bool = False) -> dict:
+    """Evaluate run folders (final.pt, else the checkpoint.pt of a run still training) on the
+    test bank of their held-out fold (all four blocks for a run that held none out: in-training
+    figures, marked ``held_out: false``); group by w_s. ``webcam``: also the labelled webcam set
+    (``labels.webcam_metrics``) for every run."""
     from .train import load_final
 
     groups: dict[str, dict | None] = defaultdict(lambda: None)
     per_run = {}
     for run in runs:
-        model, meta = load_final(Path(run) / "final.pt")
+        weights = Path(run) / "final.pt"
+        if not weights.is_file() and (Path(run) / "checkpoint.pt").is_file():
+            weights = Path(run) / "checkpoint.pt"  # a run still training: its latest checkpoint
+        model, meta = load_final(weights)
         fold = int(meta.get("fold", -1))
         blocks = [fold] if fold >= 0 else list(range(inject.N_FOLDS))
         h = None
@@ -183,9 +189,17 @@ def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
             h = add_hist(h, pixel_histograms(heatmaps(model, frames), masks))
         key = f"ws={meta.get('ws')}"
         groups[key] = add_hist(groups[key], h)
+        passes = meta.get("passes")
+        if weights.name == "checkpoint.pt":
+            passes = int(torch.load(weights, map_location="cpu", weights_only=False)["step"]) * 2 * int(
+                meta.get("batch", 1)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
         per_run[str(run)] = {"ws": meta.get("ws"), "fold": fold, "held_out": fold >= 0,
-                             "passes": meta.get("passes"), "seed": meta.get("seed"),
+                             "passes": passes, "seed": meta.get("seed"), "weights": weights.name,
                              **{k: v for k, v in summarise(h).items() if k != "curve"}}
+        if webcam:
+            from . import labels
+
+            per_run[str(run)]["webcam"] = labels.webcam_metrics(model)
     result = {"h_m": H_M, "far_px": FAR_PX, "test_pairs_per_fold": test_pairs,
               "groups": {k: summarise(v) for k, v in groups.items()}, "runs": per_run}
     out_json.parent.mkdir(parents=True, exist_ok=True)
@@ -247,11 +261,17 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=paths.OUT_DIR / "eval" / "eval.json")
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--test-pairs", type=int, default=2000)
+    p.add_argument("--webcam", action="store_true", help="also score every run on the labelled webcam set")
 
 
 def run(args: argparse.Namespace) -> int:
-    res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs)
+    res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs, args.webcam)
     for k, g in res["groups"].items():
         print(k, json.dumps(g["at_h_m"]))
+    if args.webcam:
+        from . import labels
+
+        for run, r in res["runs"].items():
+            print(run, labels.one_line(r["webcam"]))
     print(f"wrote {args.json}")
     return 0

@@ -21,11 +21,13 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from . import forward
 from .camera import HEIGHT_M, WIDTH_M, Camera
 
 
-# Body-to-camera rotation at level pose seen from behind.
-R_LEVEL = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+# Body-to-camera rotation at level pose seen from behind (the forward-looking camera's camera <-
+# body of the forward model).
+R_LEVEL = forward.CAMERA_FROM_BODY_FORWARD
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@
 - **Camera**: the contract's frame, x right, y down, z forward along the optical axis. A
   forward-looking camera has camera z = body x, camera x = body y, camera y = body z
   (``BODY_TO_CAM`` below), and the binary's ``[camera]`` mount angles rotate it from there.
+  Both come from ``followerml.forward`` (the one Python copy of the binary's forward model,
+  src/localise.rs and src/config.rs ``mount_rotation``).
 - ``MAV_FRAME_BODY_NED`` (8) velocity setpoints are rotated by yaw only (PX4's rule): world
   velocity = ``Rz(yaw) @ v_body``.
 """
@@ -18,11 +20,13 @@ import math
 
 import numpy as np
 
+from followerml import forward
+
 G = 9.80665  # m/s^2
 
 # Camera-from-body for a forward-looking camera with zero mount angles: camera (x right, y down,
 # z forward) = (body y, body z, body x). Same permutation as followerml.render.R_LEVEL.
-BODY_TO_CAM = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+BODY_TO_CAM = forward.CAMERA_FROM_BODY_FORWARD
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -61,9 +65,9 @@ def camera_from_body(mount_roll_deg: float = 0.0, mount_pitch_deg: float = 0.0,
     positive pitch tilts the camera up (as in the binary's ``[camera]`` section), which in FRD is
     a positive rotation about body y, since FRD pitch-up is positive.
     """
-    r_bm = euler_to_matrix(math.radians(mount_roll_deg), math.radians(mount_pitch_deg),
-                           math.radians(mount_yaw_deg))  # mount frame (FRD-like) -> body
-    return BODY_TO_CAM @ r_bm.T
+    # The transpose of the binary's body_from_camera (forward.mount_rotation).
+    return forward.mount_rotation(math.radians(mount_roll_deg), math.radians(mount_pitch_deg),
+                                  math.radians(mount_yaw_deg)).T
 
 
 def tilt_from_accel(acc_world: np.ndarray, yaw: float) -> tuple[float, float]:

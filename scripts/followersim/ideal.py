@@ -8,7 +8,8 @@ noise, so a pixel is darker than 0.3 exactly when the leader covers at least hal
 ``frame`` [1, 1, H, W], output ``heatmap``) computing ``relu(100 * (0.3085 - x))``, which
 reaches the binary's threshold h_m = 0.85 exactly at x = 0.3. The binary then runs unchanged:
 its localisation error is that of range from area (the silhouette's apparent area changes with
-the viewing angle and perspective, which ``silhouette_fill`` cannot follow), of the centroid as
+the viewing angle and perspective, which the binary's front/side/top area model, followerml.forward,
+follows only approximately), of the centroid as
 position, and of the Kalman filter's lag; its track error adds the control law's. A CNN cannot
 do better than this on these paths, so it separates "the network" from "the rest".
 """

@@ -108,11 +108,13 @@ def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict
     thr = cfg["measure"]["threshold"]
     min_px = cfg["measure"]["min_area_px"]
     max_frac = cfg["measure"]["max_area_frac"]
-    hfov, vfov = math.radians(cfg["camera"]["hfov_deg"]), math.radians(cfg["camera"]["vfov_deg"])
-    fx, fy = (W / 2) / math.tan(hfov / 2), (H / 2) / math.tan(vfov / 2)
-    ld = cfg["leader"]
-    a_front = ld["width_m"] * ld["height_m"] * ld["silhouette_fill"]
-    a_side, a_top = ld["side_area_m2"], ld["top_area_m2"]
+    # Range from area and the mounting: the binary's forward model (src/localise.rs), through
+    # its one Python copy. The model's blob area gain is not applied (1.0): this stack's
+    # figures are timings.
+    from followerml import forward
+
+    cam = forward.CameraModel.from_config(W, H, cfg["camera"], cfg["leader"])
+    fx, fy, r_bc = cam.fx, cam.fy, cam.body_from_camera
     tr = cfg["track"]
     ctl = cfg["control"]
     offset = np.array(ctl["formation_offset_m"], float)
@@ -165,17 +167,16 @@ def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict
             cx = float((m.sum(axis=0) * xs_grid).sum() / mass)
             cy = float((m.sum(axis=1) * ys_grid).sum() / mass)
             area_frac = n / (W * H)
-            qx, qy = (cx - W / 2) / fx, (cy - H / 2) / fy
-            # The area the level leader shows along the ray (src/localise.rs); the model's gain
-            # is not applied: this stack's figures are timings.
-            Z = math.sqrt(fx * fy * (a_front + a_side * abs(qx) + a_top * abs(qy)) / (area_frac * W * H))
+            # The area the level leader shows along the ray, front, side and top (no attitude:
+            # the body taken as level), then the body frame (FRD).
+            p_cam = cam.camera_point((cx, cy), area_frac)
+            Z = float(p_cam[2])
             if tr["min_range_m"] <= Z <= tr["max_range_m"]:
-                X, Y = qx * Z, qy * Z
-                z = np.array([Z, X, Y])  # body FRD: forward, right, down
+                z = cam.to_body(p_cam)
                 sl = max(tr["centroid_std_px"] * Z / fx, tr["min_std_m"])
                 sv = max(tr["centroid_std_px"] * Z / fy, tr["min_std_m"])
                 sz = max(tr["range_std_frac"] * Z, tr["min_std_m"])
-                R = np.diag([sz * sz, sl * sl, sv * sv])
+                R = r_bc @ np.diag([sl * sl, sv * sv, sz * sz]) @ r_bc.T
         p = kf.step(t, z, R)
         cmd = np.zeros(3)
         if p is not None:

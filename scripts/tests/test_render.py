@@ -78,16 +78,33 @@ def test_silhouette_fill_is_plausible() -> None:
 
 
 def test_range_from_area_recovers_distance() -> None:
-    from followerml.camera import range_from_area
-
     cam = Camera(96, 72)
-    fill = render.silhouette_fill()
+    # The binary's forward model (followerml.forward): the default [leader] section with the
+    # measured fill; on the axis only the front counts.
+    m = cam.model({"silhouette_fill": render.silhouette_fill()})
     # The contract's area formula holds from about 2 m; nearer, the 0.5 m depth of the airframe
     # makes perspective enlarge the near props (at 1 m the estimate is ~10 % short).
     for z in (2.0, 3.0, 4.0):
         r = render.render(render.Pose((0.0, 0.0, z)), cam, supersample=8)
-        est = range_from_area(float(r.mask.sum()) / (96 * 72), cam, fill)
+        est = m.range_m(cam.project(np.array([0.0, 0.0, z])), float(r.mask.sum()) / (96 * 72))
         assert est == pytest.approx(z, rel=0.05)
+
+
+def test_range_from_area_off_the_axis_needs_the_side_and_top() -> None:
+    """Off the axis the leader shows its top (and side): the binary's model (the default
+    [leader] section: front, side and top) keeps range from the rendered silhouette within a
+    few per cent, where the frontal term alone, the Python formula before the forward model was
+    shared, came out 23-30 % short."""
+    cam = Camera(96, 72)
+    full = cam.model()
+    front = cam.model({"side_area_m2": 0.0, "top_area_m2": 0.0})
+    ys, xs = np.mgrid[0:72, 0:96] + 0.5
+    for qx, qy, z in ((0.0, 0.15, 3.0), (0.2, 0.2, 3.0), (0.25, -0.2, 2.5)):
+        m = render.render(render.Pose((qx * z, qy * z, z)), cam, supersample=8).mask
+        c = [float((m * xs).sum() / m.sum()), float((m * ys).sum() / m.sum())]
+        a = float(m.sum()) / (96 * 72)
+        assert full.range_m(c, a) == pytest.approx(z, rel=0.07)
+        assert front.range_m(c, a) < 0.8 * z
 
 
 def test_transparent_props_leave_the_mask() -> None:
