@@ -168,10 +168,11 @@ def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = 
 
 
 def _prefetch_bank(spec: inject.BankSpec, need_greenscreen: bool) -> None:
-    """Child-process body: render a bank into the cache at low priority."""
+    """Child-process body: render a bank into the cache at low priority, on every core but the
+    two the trainers use (one worker on this 2-core machine; many where a GPU trains)."""
     os.nice(10)
     torch.set_num_threads(1)
-    shared_bank(spec, need_greenscreen)
+    shared_bank(spec, need_greenscreen, workers=max(1, (os.cpu_count() or 1) - 2))
 
 
 class BankPrefetch:
