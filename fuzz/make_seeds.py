@@ -89,6 +89,8 @@ def seeds_config() -> None:
     put("config_parse", "huge_timeouts.toml", b"[source]\nread_timeout_s = 1e300\n[failsafe]\nframe_timeout_periods = 1e300\n"
         b"autopilot_timeout_s = 1e300\n")
     put("config_parse", "huge_failsafe.toml", b"[failsafe]\nframe_timeout_periods = 1e300\n")
+    # measure.hysteresis_threshold at its limit, a lowered threshold (issue 13).
+    put("config_parse", "hysteresis_threshold.toml", b"[measure]\nthreshold = 0.6\nhysteresis_threshold = 0.6\n")
 
 
 class _Buf:

@@ -248,11 +248,19 @@ pub struct RawMeasure {
     /// inside the tracker's gate; otherwise the largest). See [`crate::measure::BlobMode`] and
     /// the default in `config/follower.toml`.
     pub blob: String,
+    /// Low threshold h_low of the hysteresis blob in the blob features (telemetry only; it
+    /// changes no measurement): the chosen blob grown 8-connected through P >= h_low
+    /// (in (0, threshold]; when absent, 0.5 or the threshold if that is lower). See
+    /// [`crate::measure::BlobFeatures`].
+    pub hysteresis_threshold: Option<f64>,
 }
+
+/// `measure.hysteresis_threshold` when the file leaves it out (or the threshold, if lower).
+pub const DEFAULT_HYSTERESIS: f64 = 0.5;
 
 impl Default for RawMeasure {
     fn default() -> Self {
-        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5, blob: BlobMode::default().as_str().into() }
+        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5, blob: BlobMode::default().as_str().into(), hysteresis_threshold: None }
     }
 }
 
@@ -410,6 +418,9 @@ pub struct MeasureConfig {
     pub max_area_frac: f64,
     /// `measure.blob`.
     pub blob: BlobMode,
+    /// `measure.hysteresis_threshold`: h_low of the blob features' hysteresis blob, in
+    /// (0, threshold].
+    pub hysteresis_threshold: f32,
 }
 
 #[derive(Debug, Clone)]
@@ -552,7 +563,22 @@ impl RawConfig {
             let want = BlobMode::NAMES.map(|n| format!("\"{n}\"")).join(" or ");
             ConfigError::invalid("measure.blob", format!("unknown variant \"{}\", expected {want}", m.blob))
         })?;
-        let measure = MeasureConfig { threshold: threshold as f32, min_area_px: m.min_area_px as usize, max_area_frac, blob };
+        let hysteresis_threshold =
+            finite("measure.hysteresis_threshold", m.hysteresis_threshold.unwrap_or(DEFAULT_HYSTERESIS.min(threshold)))?;
+        // Checked as the f32 the finder compares with too (a tiny positive f64 rounds to 0).
+        if !(hysteresis_threshold > 0.0 && hysteresis_threshold as f32 > 0.0 && hysteresis_threshold <= threshold) {
+            return Err(ConfigError::invalid(
+                "measure.hysteresis_threshold",
+                format!("must be in (0, measure.threshold = {threshold}], got {hysteresis_threshold}"),
+            ));
+        }
+        let measure = MeasureConfig {
+            threshold: threshold as f32,
+            min_area_px: m.min_area_px as usize,
+            max_area_frac,
+            blob,
+            hysteresis_threshold: hysteresis_threshold as f32,
+        };
 
         let t = &self.track;
         let track = TrackConfig {
@@ -645,6 +671,7 @@ mod tests {
         assert!((c.control.dead_zone_radius_m - 0.08).abs() < 1e-12);
         assert_eq!(c.measure.threshold, 0.85);
         assert_eq!(c.measure.blob, BlobMode::Track);
+        assert_eq!(c.measure.hysteresis_threshold, 0.5);
     }
 
     #[test]
@@ -668,7 +695,8 @@ mod tests {
         assert_eq!(format!("{:?}", c.raw.camera), format!("{:?}", d.raw.camera));
         assert_eq!(format!("{:?}", c.raw.leader), format!("{:?}", d.raw.leader));
         assert_eq!(format!("{:?}", c.raw.inference), format!("{:?}", d.raw.inference));
-        assert_eq!(format!("{:?}", c.raw.measure), format!("{:?}", d.raw.measure));
+        // Validated: the file sets measure.hysteresis_threshold, the defaults derive it (the same 0.5).
+        assert_eq!(format!("{:?}", c.measure), format!("{:?}", d.measure));
         assert_eq!(format!("{:?}", c.raw.track), format!("{:?}", d.raw.track));
         assert_eq!(format!("{:?}", c.raw.control), format!("{:?}", d.raw.control));
         assert_eq!(c.inference.model, d.inference.model);
@@ -698,6 +726,16 @@ mod tests {
         assert!(err("[control]\ndead_zone_diameter_m = -1\n").contains("control.dead_zone_diameter_m"));
         assert!(err("[measure]\nthreshold = 0\n").contains("measure.threshold"));
         assert!(err("[measure]\nmin_area_px = 5000\n").contains("measure.min_area_px"));
+        for bad in ["0", "-0.1", "nan", "inf", "0.9", "1e-50"] {
+            let e = err(&format!("[measure]\nhysteresis_threshold = {bad}\n"));
+            assert!(e.contains("measure.hysteresis_threshold"), "{bad}: {e}");
+        }
+        // Above a lowered threshold (the default 0.5 included) it is refused too; at it, taken.
+        // Left out, it follows a threshold below its default; set above the threshold, it is refused.
+        assert_eq!(parse("[measure]\nthreshold = 0.4\n").unwrap().measure.hysteresis_threshold, 0.4);
+        assert!(err("[measure]\nthreshold = 0.4\nhysteresis_threshold = 0.5\n").contains("measure.hysteresis_threshold"));
+        let c = parse("[measure]\nthreshold = 0.4\nhysteresis_threshold = 0.4\n").unwrap();
+        assert_eq!((c.measure.threshold, c.measure.hysteresis_threshold), (0.4, 0.4));
         assert!(err("[inference]\nintra_threads = 0\n").contains("inference.intra_threads"));
         assert_eq!(parse("[inference]\nblob_area_gain = \"model\"\n").unwrap().inference.blob_area_gain, None);
         assert_eq!(parse("[inference]\nblob_area_gain = 0.5\n").unwrap().inference.blob_area_gain, Some(0.5));

@@ -30,6 +30,12 @@
 //! The flight core measures through a [`BlobFinder`], whose label and stack buffers are sized
 //! once for the model input: no heap allocation per frame. The free function [`measure`] is a
 //! convenience that allocates a finder per call in `"largest"` mode.
+//!
+//! Each measurement through a finder also describes the chosen blob by richer features,
+//! [`BlobFeatures`] (soft mass, hysteresis area, bounding box, second moments, distance to the
+//! image border), for fitting a range model on them (issue 13). They are reported in the
+//! telemetry only: nothing downstream reads them, and the blob, centroid and area are the same
+//! with or without them.
 
 use crate::config::MeasureConfig;
 
@@ -91,6 +97,46 @@ pub struct Blob {
     pub centroid_px: Option<[f64; 2]>,
     /// Sum of P over the blob's pixels.
     pub mass: f64,
+}
+
+/// Features of the chosen blob (the component [`BlobFinder`] picked in its configured mode; in
+/// `"all"` mode, every pixel above threshold), from P = min(H, 1) of the heatmap, in pixels of
+/// the model input with pixel (i, j) centred at (i + 0.5, j + 0.5), x right, y down. Computed for
+/// every measured heatmap with a non-empty blob, whether or not it passed the gates.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BlobFeatures {
+    /// Pixels of the blob, those with P >= h_m (`measure.threshold`): [`Blob::pixels`], px.
+    pub area_px: usize,
+    /// Soft area: the sum of P over the blob's neighbourhood, the blob's bounding box grown by
+    /// [`BlobFeatures::SOFT_MARGIN_PX`] on every side and clipped to the image, every pixel
+    /// with P > 0 counted (other blobs inside it too), px (pixel-equivalents, each pixel at most
+    /// 1). It degrades gracefully when the threshold keeps only part of the leader.
+    pub soft_mass: f64,
+    /// Pixels of the hysteresis blob: the blob's pixels grown 8-connected through pixels with
+    /// P >= h_low (`measure.hysteresis_threshold`), px; at least `area_px`.
+    pub hysteresis_px: usize,
+    /// Width of the blob's bounding box (columns from the first to the last one it covers), px.
+    pub bbox_w_px: usize,
+    /// Height of the blob's bounding box, px.
+    pub bbox_h_px: usize,
+    /// Standard deviation along the major axis: the square root of the larger eigenvalue of the
+    /// P-weighted covariance of the blob's pixel centres (about its centroid), px. A filled
+    /// w-pixel-wide, narrower rectangle gives sqrt((w^2 - 1) / 12).
+    pub major_std_px: f64,
+    /// Standard deviation along the minor axis (the smaller eigenvalue's root), px; 0 for a
+    /// one-pixel-wide line.
+    pub minor_std_px: f64,
+    /// Angle of the major axis, rad, in (-pi/2, pi/2], from the image x axis (right) towards
+    /// the y axis (down): clockwise as seen on screen. 0 when the covariance is isotropic.
+    pub major_angle_rad: f64,
+    /// Distance from the bounding box to the nearest image border, px: the fewest columns or
+    /// rows between the box and an edge, 0 when the box touches one (the blob may be cut off).
+    pub border_px: usize,
+}
+
+impl BlobFeatures {
+    /// Margin by which the bounding box is grown for [`BlobFeatures::soft_mass`], px.
+    pub const SOFT_MARGIN_PX: usize = 2;
 }
 
 /// The outcome of measuring one heatmap.
@@ -178,6 +224,8 @@ pub struct Component {
     /// Mass-weighted centroid, pixel coordinates (x right, y down), summed in flood-fill order
     /// (the chosen component's moments are summed again in row-major order).
     pub centroid_px: [f64; 2],
+    /// Bounding box, [first column, first row, last column, last row] (inclusive), pixels.
+    pub bbox_px: [usize; 4],
 }
 
 /// Finds the largest 8-connected component of the thresholded pixels of a `w x h` heatmap,
@@ -200,6 +248,12 @@ pub struct BlobFinder {
     /// Every component of the last call, in label order. Capacity: the most components a
     /// `w x h` image can hold (isolated pixels two apart), so it never reallocates.
     found: Vec<Component>,
+    /// Per pixel: whether the hysteresis growth of the last measurement reached it (the seeds
+    /// included). The growth runs on `stack`, empty by then.
+    grown: Vec<bool>,
+    /// Features of the blob of the last [`BlobFinder::measure_preferring`]; None when it was
+    /// empty or the heatmap was refused.
+    features: Option<BlobFeatures>,
 }
 
 impl BlobFinder {
@@ -208,7 +262,18 @@ impl BlobFinder {
         assert!(w > 0 && h > 0, "BlobFinder needs a non-empty image, got {w}x{h}");
         let n = w.checked_mul(h).filter(|&n| n <= u32::MAX as usize).expect("image too large for u32 labels");
         let most = w.div_ceil(2) * h.div_ceil(2);
-        Self { w, h, labels: vec![0; n], stack: Vec::with_capacity(n), chosen: 0, above_px: 0, components: 0, found: Vec::with_capacity(most) }
+        Self {
+            w,
+            h,
+            labels: vec![0; n],
+            stack: Vec::with_capacity(n),
+            chosen: 0,
+            above_px: 0,
+            components: 0,
+            found: Vec::with_capacity(most),
+            grown: vec![false; n],
+            features: None,
+        }
     }
 
     /// The heatmap size this finder takes, (w, h).
@@ -228,8 +293,11 @@ impl BlobFinder {
     /// of at least `min_area_px` pixels (None: not acceptable, e.g. outside the track's gate)
     /// and the acceptable one of least cost is the blob, the largest when none is acceptable.
     /// `"all"` and `"largest"` ignore `cost`.
+    ///
+    /// Also computes the features of the chosen blob ([`BlobFinder::features`]).
     pub fn measure_preferring(&mut self, heatmap: &[f32], cfg: &MeasureConfig, mut cost: impl FnMut(&Component) -> Option<f64>) -> Measurement {
         assert_eq!(heatmap.len(), self.w * self.h, "heatmap size does not match the BlobFinder's {}x{}", self.w, self.h);
+        self.features = None;
         if let Some(index) = first_non_finite(heatmap) {
             return Measurement::NonFinite { index };
         }
@@ -255,7 +323,111 @@ impl BlobFinder {
                 }
             }
         };
+        self.features = self.blob_features(heatmap, cfg, &b);
         gate(b, above_px, self.w * self.h, cfg)
+    }
+
+    /// Features of the blob of the last [`BlobFinder::measure`] or
+    /// [`BlobFinder::measure_preferring`] (whatever the gates said); None when the blob was
+    /// empty or the heatmap held NaN/Inf.
+    pub fn features(&self) -> Option<BlobFeatures> {
+        self.features
+    }
+
+    /// The features of blob `b`, just selected from `heatmap` in mode `cfg.blob`: its pixels are
+    /// those of the chosen component (`"largest"`, `"track"`) or every pixel above threshold
+    /// (`"all"`). Three passes, nothing allocated: the blob's pixels (bounding box, central
+    /// second moments about `b`'s centroid, hysteresis seeds), the hysteresis growth on the
+    /// flood-fill stack, and the soft mass over the grown bounding box.
+    fn blob_features(&mut self, heatmap: &[f32], cfg: &MeasureConfig, b: &Blob) -> Option<BlobFeatures> {
+        // A centroid exists only for a blob of positive pixels and mass.
+        let [cx, cy] = b.centroid_px?;
+        let (w, h) = (self.w, self.h);
+        let (threshold, low) = (cfg.threshold, cfg.hysteresis_threshold);
+        let all = cfg.blob == BlobMode::All;
+        let chosen = self.chosen;
+        // Where to look for the blob's pixels: the chosen component's box (ids are 1-based
+        // indices into `found`), or the whole image in "all" mode.
+        let [bx0, by0, bx1, by1] = if all {
+            [0, 0, w - 1, h - 1]
+        } else {
+            self.found.get((chosen as usize).checked_sub(1)?).filter(|c| c.id == chosen)?.bbox_px
+        };
+        let p_at = |k: usize| heatmap[k].min(1.0);
+
+        self.grown.fill(false);
+        self.stack.clear();
+        let (mut x0, mut x1, mut y0, mut y1) = (usize::MAX, 0usize, usize::MAX, 0usize);
+        let (mut sxx, mut syy, mut sxy) = (0.0f64, 0.0f64, 0.0f64);
+        for j in by0..=by1 {
+            let (a, z) = (j * w + bx0, j * w + bx1 + 1);
+            for (i, (&v, &l)) in (bx0..).zip(heatmap[a..z].iter().zip(&self.labels[a..z])) {
+                let p = v.min(1.0);
+                // The same pixels `accumulate` summed for `b`.
+                if if all { p < threshold } else { l != chosen } {
+                    continue;
+                }
+                let k = j * w + i;
+                (x0, x1, y0, y1) = (x0.min(i), x1.max(i), y0.min(j), y1.max(j));
+                let p = p as f64;
+                let (dx, dy) = (i as f64 + 0.5 - cx, j as f64 + 0.5 - cy);
+                sxx += p * dx * dx;
+                syy += p * dy * dy;
+                sxy += p * dx * dy;
+                self.grown[k] = true;
+                debug_assert!(self.stack.len() < self.stack.capacity());
+                self.stack.push(k as u32);
+            }
+        }
+        if x0 == usize::MAX {
+            return None;
+        }
+
+        // Hysteresis: grow the seeds 8-connected through P >= h_low; each pixel is pushed once.
+        let mut hysteresis_px = 0usize;
+        while let Some(q) = self.stack.pop() {
+            let q = q as usize;
+            hysteresis_px += 1;
+            let (i, j) = (q % w, q / w);
+            for jj in j.saturating_sub(1)..=(j + 1).min(h - 1) {
+                for ii in i.saturating_sub(1)..=(i + 1).min(w - 1) {
+                    let r = jj * w + ii;
+                    if !self.grown[r] && p_at(r) >= low {
+                        self.grown[r] = true;
+                        debug_assert!(self.stack.len() < self.stack.capacity());
+                        self.stack.push(r as u32);
+                    }
+                }
+            }
+        }
+
+        // Soft mass over the bounding box grown by the margin, clipped to the image.
+        let m = BlobFeatures::SOFT_MARGIN_PX;
+        let (i0, i1, j0, j1) = (x0.saturating_sub(m), (x1 + m).min(w - 1), y0.saturating_sub(m), (y1 + m).min(h - 1));
+        let mut soft_mass = 0.0f64;
+        for j in j0..=j1 {
+            for &v in &heatmap[j * w + i0..=j * w + i1] {
+                let p = v.min(1.0);
+                if p > 0.0 {
+                    soft_mass += p as f64;
+                }
+            }
+        }
+
+        // Eigen-decomposition of the 2x2 covariance [[a, c], [c, d]].
+        let (a, d, c) = (sxx / b.mass, syy / b.mass, sxy / b.mass);
+        let (mean, half) = (0.5 * (a + d), (0.5 * (a - d)).hypot(c));
+        Some(BlobFeatures {
+            area_px: b.pixels,
+            soft_mass,
+            hysteresis_px,
+            bbox_w_px: x1 - x0 + 1,
+            bbox_h_px: y1 - y0 + 1,
+            major_std_px: (mean + half).max(0.0).sqrt(),
+            minor_std_px: (mean - half).max(0.0).sqrt(),
+            major_angle_rad: 0.5 * (2.0 * c).atan2(a - d),
+            border_px: x0.min(y0).min(w - 1 - x1).min(h - 1 - y1),
+        })
     }
 
     /// The largest 8-connected component of the pixels with P >= `threshold` of a finite
@@ -281,10 +453,12 @@ impl BlobFinder {
             self.labels[k] = id;
             self.stack.push(k as u32);
             let (mut n, mut m, mut sx, mut sy) = (0usize, 0.0f64, 0.0f64, 0.0f64);
+            let mut bbox = [usize::MAX, usize::MAX, 0, 0];
             while let Some(q) = self.stack.pop() {
                 let q = q as usize;
                 let p = heatmap[q].min(1.0) as f64;
                 let (i, j) = (q % w, q / w);
+                bbox = [bbox[0].min(i), bbox[1].min(j), bbox[2].max(i), bbox[3].max(j)];
                 n += 1;
                 m += p;
                 sx += p * (i as f64 + 0.5);
@@ -304,7 +478,7 @@ impl BlobFinder {
             }
             total += n;
             debug_assert!(self.found.len() < self.found.capacity());
-            self.found.push(Component { id, pixels: n, mass: m, centroid_px: [sx / m, sy / m] });
+            self.found.push(Component { id, pixels: n, mass: m, centroid_px: [sx / m, sy / m], bbox_px: bbox });
             if n > best_n || (n == best_n && m > best_m) {
                 (best, best_n, best_m) = (id, n, m);
             }
@@ -356,7 +530,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn cfg() -> MeasureConfig {
-        MeasureConfig { threshold: 0.85, min_area_px: 3, max_area_frac: 0.5, blob: BlobMode::All }
+        MeasureConfig { threshold: 0.85, min_area_px: 3, max_area_frac: 0.5, blob: BlobMode::All, hysteresis_threshold: 0.5 }
     }
 
     fn cfg_largest() -> MeasureConfig {
@@ -633,6 +807,244 @@ mod tests {
         assert!(matches!(f.measure_preferring(&hm, &tight, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16));
     }
 
+    /// Measures `hm` with a finder in `c`'s mode and returns the blob and its features.
+    fn features_of(hm: &[f32], w: usize, h: usize, c: &MeasureConfig) -> (Blob, BlobFeatures) {
+        let mut f = BlobFinder::new(w, h);
+        let b = match f.measure(hm, c) {
+            Measurement::Detected(b) | Measurement::TooSmall(b) | Measurement::TooLarge(b) => b,
+            m => panic!("{m:?}"),
+        };
+        (b, f.features().expect("a blob has features"))
+    }
+
+    fn close(a: f64, b: f64, what: &str) {
+        assert!((a - b).abs() < 1e-9, "{what}: {a} != {b}");
+    }
+
+    /// Angles of an axis are equal modulo pi.
+    fn same_axis(a: f64, b: f64) {
+        let d = (a - b).rem_euclid(std::f64::consts::PI);
+        assert!(d < 1e-9 || std::f64::consts::PI - d < 1e-9, "axis {a} != {b}");
+    }
+
+    #[test]
+    fn features_of_a_filled_rectangle() {
+        // 7 x 4 px at P = 1 (H = 1.7 clipped), columns 10..17, rows 5..9 of a 30 x 20 image.
+        let (w, h) = (30, 20);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(10, 17, 5, 9), 1.7);
+        for mode in [BlobMode::All, BlobMode::Largest, BlobMode::Track] {
+            let (b, f) = features_of(&hm, w, h, &MeasureConfig { blob: mode, ..cfg() });
+            assert_eq!((f.area_px, b.pixels), (28, 28), "{mode:?}");
+            assert_eq!((f.bbox_w_px, f.bbox_h_px), (7, 4), "{mode:?}");
+            // Discrete uniform variances (n^2 - 1) / 12: 4 along x, 1.25 along y.
+            close(f.major_std_px, 2.0, "major");
+            close(f.minor_std_px, 1.25f64.sqrt(), "minor");
+            same_axis(f.major_angle_rad, 0.0);
+            // Nothing around it: the soft mass is its mass, the hysteresis blob itself.
+            close(f.soft_mass, 28.0, "soft mass");
+            assert_eq!(f.hysteresis_px, 28);
+            // Left 10, top 5, right 30 - 17 = 13, bottom 20 - 9 = 11.
+            assert_eq!(f.border_px, 5);
+        }
+        // Upright (4 wide, 7 tall): the major axis is vertical.
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(3, 7, 6, 13), 0.9);
+        let (_, f) = features_of(&hm, w, h, &cfg_largest());
+        assert_eq!((f.bbox_w_px, f.bbox_h_px, f.border_px), (4, 7, 3));
+        close(f.major_std_px, 2.0, "major");
+        close(f.minor_std_px, 1.25f64.sqrt(), "minor");
+        same_axis(f.major_angle_rad, std::f64::consts::FRAC_PI_2);
+        assert!(f.major_angle_rad.abs() <= std::f64::consts::FRAC_PI_2 + 1e-12);
+        close(f.soft_mass, 28.0 * 0.9f32 as f64, "soft mass");
+        // A one-pixel-wide line has no minor spread.
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(2, 12, 9, 10), 1.0);
+        let (_, f) = features_of(&hm, w, h, &cfg_largest());
+        assert_eq!((f.bbox_w_px, f.bbox_h_px), (10, 1));
+        close(f.major_std_px, (99.0f64 / 12.0).sqrt(), "major");
+        close(f.minor_std_px, 0.0, "minor");
+    }
+
+    #[test]
+    fn hysteresis_and_soft_mass_of_a_rectangle_with_a_soft_halo() {
+        // Core 6 x 4 at 0.95 (one pixel at H = 3, P = 1) in columns 10..16, rows 8..12; a
+        // one-pixel ring at 0.6 around it (8 x 6 - 24 = 24 px); beyond the ring, within the
+        // 2-px margin of the core's box: a 0.6 pixel touching a ring corner diagonally (grown),
+        // a 0.4 pixel (not grown, but soft mass) and a negative one (neither). Outside the
+        // margin: a 0.6 pixel touching nothing and a 0.8 patch.
+        let (w, h) = (40, 30);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(9, 17, 7, 13), 0.6);
+        paint(&mut hm, w, &rect(10, 16, 8, 12), 0.95);
+        hm[9 * w + 12] = 3.0;
+        hm[6 * w + 8] = 0.6; // diagonal to the ring corner (9, 7)
+        hm[9 * w + 18] = 0.3; // one column beyond the margin
+        hm[13 * w + 16] = 0.4; // below the ring, column 16, row 13
+        hm[10 * w + 8] = -0.5; // left of the ring
+        hm[20 * w + 30] = 0.6; // far away
+        paint(&mut hm, w, &rect(30, 33, 2, 4), 0.8);
+        let core_mass = 23.0 * 0.95f32 as f64 + 1.0;
+        for mode in [BlobMode::All, BlobMode::Largest, BlobMode::Track] {
+            let c = MeasureConfig { blob: mode, ..cfg() };
+            let (b, f) = features_of(&hm, w, h, &c);
+            assert_eq!((b.pixels, f.area_px), (24, 24), "{mode:?}");
+            close(b.mass, core_mass, "mass");
+            assert_eq!((f.bbox_w_px, f.bbox_h_px), (6, 4), "the box is the core's, not the halo's");
+            // Grown through P >= 0.5: core, ring and the diagonal pixel.
+            assert_eq!(f.hysteresis_px, 24 + 24 + 1, "{mode:?}");
+            // Box 10..=15 x 8..=11 grown by 2: 8..=17 x 6..=13 holds the core, the ring, the
+            // diagonal pixel and the 0.4 one; the negative one is not counted, nor the 0.3
+            // pixel in column 18.
+            close(f.soft_mass, core_mass + 25.0 * 0.6f32 as f64 + 0.4f32 as f64, "soft mass");
+            // Low threshold at the threshold: the hysteresis blob is the blob.
+            let (_, f) = features_of(&hm, w, h, &MeasureConfig { hysteresis_threshold: 0.85, ..c.clone() });
+            assert_eq!(f.hysteresis_px, 24);
+            // Below the 0.4 pixel: it joins, and through it nothing else.
+            let (_, f) = features_of(&hm, w, h, &MeasureConfig { hysteresis_threshold: 0.3, ..c });
+            assert_eq!(f.hysteresis_px, 24 + 24 + 1 + 1);
+        }
+    }
+
+    #[test]
+    fn hysteresis_grows_from_the_chosen_component_and_may_join_another() {
+        // Leader 5 x 5 at 0.9, clutter 3 x 3 at 0.9 joined to it by a 0.6 bridge; a third blob
+        // 2 x 2 at 0.9 touching nothing at or above 0.5.
+        let (w, h) = (30, 12);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(2, 7, 2, 7), 0.9);
+        paint(&mut hm, w, &rect(7, 10, 4, 5), 0.6); // 3 px bridge
+        paint(&mut hm, w, &rect(10, 13, 3, 6), 0.9);
+        paint(&mut hm, w, &rect(25, 27, 8, 10), 0.9);
+        let (_, f) = features_of(&hm, w, h, &cfg_largest());
+        assert_eq!((f.area_px, f.bbox_w_px, f.bbox_h_px), (25, 5, 5));
+        assert_eq!(f.hysteresis_px, 25 + 3 + 9, "seeded at the leader only, grown into the clutter");
+        // "all": every pixel above threshold seeds it, the far blob included.
+        let (_, f) = features_of(&hm, w, h, &cfg());
+        assert_eq!((f.area_px, f.hysteresis_px), (25 + 9 + 4, 25 + 3 + 9 + 4));
+        // Columns 2..=26, rows 2..=9; the far blob touches row 9 of 12: two rows from the bottom.
+        assert_eq!((f.bbox_w_px, f.bbox_h_px, f.border_px), (25, 8, 2));
+    }
+
+    #[test]
+    fn features_in_all_mode_cover_every_pixel_above_threshold() {
+        // Two 4 x 4 squares at P = 1, columns 0..4 and 12..16, rows 3..7 of 20 x 10.
+        let (w, h) = (20, 10);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(0, 4, 3, 7), 1.0);
+        paint(&mut hm, w, &rect(12, 16, 3, 7), 1.0);
+        let (b, f) = features_of(&hm, w, h, &cfg());
+        assert_eq!((b.pixels, f.area_px, f.hysteresis_px), (32, 32, 32));
+        assert_eq!((f.bbox_w_px, f.bbox_h_px, f.border_px), (16, 4, 0));
+        // x: the centres 0.5..3.5 and 12.5..15.5 about 8: variance 1.25 + 36 = 37.25; y: 1.25.
+        close(f.major_std_px, 37.25f64.sqrt(), "major");
+        close(f.minor_std_px, 1.25f64.sqrt(), "minor");
+        same_axis(f.major_angle_rad, 0.0);
+        close(f.soft_mass, 32.0, "soft mass");
+        // "largest": one square (ties go to the first in row-major order).
+        let (b, f) = features_of(&hm, w, h, &cfg_largest());
+        assert_eq!((b.pixels, f.bbox_w_px, f.bbox_h_px, f.border_px), (16, 4, 4, 0));
+        close(f.major_std_px, 1.25f64.sqrt(), "major");
+        close(f.minor_std_px, 1.25f64.sqrt(), "minor");
+        same_axis(f.major_angle_rad, 0.0);
+    }
+
+    #[test]
+    fn features_in_track_mode_are_the_chosen_components() {
+        let (w, h) = (20, 10);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(0, 6, 0, 6), 1.0); // 36 px
+        paint(&mut hm, w, &rect(14, 18, 4, 7), 1.0); // 12 px, 4 x 3
+        let c = MeasureConfig { blob: BlobMode::Track, ..cfg() };
+        let mut f = BlobFinder::new(w, h);
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(k.centroid_px[0])) else { panic!() };
+        assert_eq!(b.pixels, 36, "the cost prefers the left one");
+        assert_eq!(f.features().unwrap().bbox_w_px, 6);
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(-k.centroid_px[0])) else { panic!() };
+        assert_eq!(b.pixels, 12);
+        let g = f.features().unwrap();
+        assert_eq!((g.area_px, g.bbox_w_px, g.bbox_h_px, g.hysteresis_px), (12, 4, 3, 12));
+        // Right 20 - 18 = 2, bottom 10 - 7 = 3, top 4.
+        assert_eq!(g.border_px, 2);
+    }
+
+    #[test]
+    fn border_distance_is_zero_when_the_box_touches_an_edge() {
+        let (w, h) = (16, 12);
+        for (r, want) in [
+            (rect(0, 3, 4, 7), 0),   // left edge
+            (rect(13, 16, 4, 7), 0), // right edge
+            (rect(5, 9, 0, 2), 0),   // top edge
+            (rect(5, 9, 10, 12), 0), // bottom edge
+            (rect(1, 4, 4, 7), 1),
+            (rect(5, 9, 3, 8), 3),
+            (rect(0, 16, 0, 12), 0), // the whole image
+        ] {
+            let mut hm = vec![0.0f32; w * h];
+            paint(&mut hm, w, &r, 0.9);
+            let c = MeasureConfig { max_area_frac: 1.0, ..cfg_largest() };
+            let (_, f) = features_of(&hm, w, h, &c);
+            assert_eq!(f.border_px, want, "{:?}..{:?}", r[0], r[r.len() - 1]);
+            // The soft mass margin is clipped at the edges: the blob's own mass.
+            close(f.soft_mass, r.len() as f64 * 0.9f32 as f64, "soft mass");
+        }
+    }
+
+    #[test]
+    fn the_major_axis_of_an_l_shape_is_its_diagonal() {
+        // Arms of 8 px from a corner: right and down (corner top left) runs along the
+        // anti-diagonal, pointing up-right: -pi/4 (y down); right and up (corner bottom left)
+        // along the diagonal, +pi/4.
+        let (w, h) = (20, 20);
+        let l1: Vec<(usize, usize)> = (0..8).map(|t| (4 + t, 4)).chain((1..8).map(|t| (4, 4 + t))).collect();
+        let l2: Vec<(usize, usize)> = (0..8).map(|t| (4 + t, 11)).chain((0..7).map(|t| (4, 4 + t))).collect();
+        for (l, want) in [(&l1, -std::f64::consts::FRAC_PI_4), (&l2, std::f64::consts::FRAC_PI_4)] {
+            let mut hm = vec![0.0f32; w * h];
+            paint(&mut hm, w, l, 1.0);
+            let (b, f) = features_of(&hm, w, h, &cfg_largest());
+            assert_eq!((b.pixels, f.bbox_w_px, f.bbox_h_px), (15, 8, 8));
+            close(f.major_angle_rad, want, "angle");
+            // Reference: the covariance of the 15 centres, eigenvalues from the characteristic
+            // polynomial.
+            let n = l.len() as f64;
+            let mx = l.iter().map(|p| p.0 as f64 + 0.5).sum::<f64>() / n;
+            let my = l.iter().map(|p| p.1 as f64 + 0.5).sum::<f64>() / n;
+            let a = l.iter().map(|p| (p.0 as f64 + 0.5 - mx).powi(2)).sum::<f64>() / n;
+            let d = l.iter().map(|p| (p.1 as f64 + 0.5 - my).powi(2)).sum::<f64>() / n;
+            let c = l.iter().map(|p| (p.0 as f64 + 0.5 - mx) * (p.1 as f64 + 0.5 - my)).sum::<f64>() / n;
+            let (tr, det) = (a + d, a * d - c * c);
+            let disc = (tr * tr - 4.0 * det).sqrt();
+            close(f.major_std_px, ((tr + disc) / 2.0).sqrt(), "major");
+            close(f.minor_std_px, ((tr - disc) / 2.0).sqrt(), "minor");
+            assert!(f.major_std_px > 1.5 * f.minor_std_px, "{f:?}");
+        }
+    }
+
+    #[test]
+    fn no_blob_no_features_and_the_last_frame_is_forgotten() {
+        let (w, h) = (10, 10);
+        let mut f = BlobFinder::new(w, h);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(2, 5, 2, 5), 1.0);
+        for c in [cfg(), cfg_largest()] {
+            assert!(matches!(f.measure(&hm, &c), Measurement::Detected(_)));
+            assert_eq!(f.features().unwrap().area_px, 9);
+            // Empty: None.
+            assert!(matches!(f.measure(&vec![0.0; w * h], &c), Measurement::TooSmall(_)));
+            assert_eq!(f.features(), None);
+            // Too small but not empty: features all the same.
+            let mut two = vec![0.0f32; w * h];
+            paint(&mut two, w, &[(7, 7), (8, 7)], 0.9);
+            assert!(matches!(f.measure(&two, &c), Measurement::TooSmall(b) if b.pixels == 2));
+            assert_eq!(f.features().map(|g| (g.area_px, g.bbox_w_px, g.bbox_h_px)), Some((2, 2, 1)));
+            // Refused: None.
+            let mut bad = hm.clone();
+            bad[0] = f32::NAN;
+            assert!(matches!(f.measure(&bad, &c), Measurement::NonFinite { index: 0 }));
+            assert_eq!(f.features(), None);
+        }
+    }
+
     /// Reference labelling, independent of the finder's flood fill: min-label propagation over
     /// the 8-neighbourhood until nothing changes. usize::MAX marks pixels below threshold.
     fn reference_labels(p: &[bool], w: usize, h: usize) -> Vec<usize> {
@@ -701,6 +1113,91 @@ mod tests {
                 prop_assert!(y >= y0 as f64 + 0.5 - 1e-9 && y <= y1 as f64 + 0.5 + 1e-9);
             } else {
                 prop_assert!(above.is_empty());
+            }
+        }
+
+        /// Any heatmap, any mode: the features agree with a brute-force computation from the
+        /// chosen pixels (bounding box, border distance, soft mass, moments) and an independent
+        /// hysteresis labelling (propagation to a fixed point); measuring them changes no blob.
+        #[test]
+        fn features_match_a_brute_force_reference(
+            hm in proptest::collection::vec(prop_oneof![4 => -0.2f32..0.5, 3 => 0.5f32..0.85, 2 => 0.85f32..1.5], 13 * 9),
+            mode in prop_oneof![Just(BlobMode::All), Just(BlobMode::Largest), Just(BlobMode::Track)],
+            low in prop_oneof![Just(0.5f32), Just(0.85f32), 0.05f32..0.85],
+        ) {
+            let (w, h) = (13usize, 9usize);
+            let c = MeasureConfig { blob: mode, hysteresis_threshold: low, min_area_px: 1, max_area_frac: 1.0, ..cfg() };
+            let mut f = BlobFinder::new(w, h);
+            let m = f.measure(&hm, &c);
+            let Measurement::Detected(b) = m else {
+                prop_assert_eq!(m, Measurement::TooSmall(Blob::default()));
+                prop_assert_eq!(f.features(), None);
+                return Ok(());
+            };
+            // The blob is what the finder gave before features existed.
+            let want = match mode { BlobMode::All => blob(&hm, w, h, 0.85), _ => BlobFinder::new(w, h).largest(&hm, 0.85) };
+            prop_assert_eq!(b, want);
+            let g = f.features().unwrap();
+            let p = |k: usize| hm[k].min(1.0);
+            let member: Vec<bool> = (0..w * h).map(|k| if mode == BlobMode::All { p(k) >= 0.85 } else { f.in_chosen(k) }).collect();
+            let px: Vec<usize> = (0..w * h).filter(|&k| member[k]).collect();
+            prop_assert_eq!(g.area_px, px.len());
+            let (x0, x1) = (px.iter().map(|k| k % w).min().unwrap(), px.iter().map(|k| k % w).max().unwrap());
+            let (y0, y1) = (px.iter().map(|k| k / w).min().unwrap(), px.iter().map(|k| k / w).max().unwrap());
+            prop_assert_eq!((g.bbox_w_px, g.bbox_h_px), (x1 - x0 + 1, y1 - y0 + 1));
+            prop_assert_eq!(g.border_px, *[x0, y0, w - 1 - x1, h - 1 - y1].iter().min().unwrap());
+            let soft: f64 = (0..w * h)
+                .filter(|&k| (k % w + 2 >= x0 && k % w <= x1 + 2) && (k / w + 2 >= y0 && k / w <= y1 + 2))
+                .map(|k| p(k).max(0.0) as f64)
+                .sum();
+            prop_assert!((g.soft_mass - soft).abs() < 1e-9, "soft mass {} != {}", g.soft_mass, soft);
+            prop_assert!(g.soft_mass >= b.mass - 1e-9);
+            // Moments about the mass-weighted centroid.
+            let mass: f64 = px.iter().map(|&k| p(k) as f64).sum();
+            let mx = px.iter().map(|&k| p(k) as f64 * ((k % w) as f64 + 0.5)).sum::<f64>() / mass;
+            let my = px.iter().map(|&k| p(k) as f64 * ((k / w) as f64 + 0.5)).sum::<f64>() / mass;
+            let cov = |u: &dyn Fn(usize) -> f64, v: &dyn Fn(usize) -> f64| px.iter().map(|&k| p(k) as f64 * u(k) * v(k)).sum::<f64>() / mass;
+            let dx = |k: usize| (k % w) as f64 + 0.5 - mx;
+            let dy = |k: usize| (k / w) as f64 + 0.5 - my;
+            let (a, d, cxy) = (cov(&dx, &dx), cov(&dy, &dy), cov(&dx, &dy));
+            let (tr, det) = (a + d, a * d - cxy * cxy);
+            let disc = (tr * tr - 4.0 * det).max(0.0).sqrt();
+            let (l1, l2) = ((tr + disc) / 2.0, ((tr - disc) / 2.0).max(0.0));
+            prop_assert!((g.major_std_px.powi(2) - l1).abs() < 1e-7, "major {} vs {}", g.major_std_px.powi(2), l1);
+            prop_assert!((g.minor_std_px.powi(2) - l2).abs() < 1e-7, "minor {} vs {}", g.minor_std_px.powi(2), l2);
+            prop_assert!(g.major_std_px >= g.minor_std_px && g.minor_std_px >= 0.0);
+            prop_assert!(g.major_angle_rad.abs() <= std::f64::consts::FRAC_PI_2 + 1e-12);
+            if l1 - l2 > 1e-6 {
+                // The major axis direction is an eigenvector of the larger eigenvalue.
+                let (ux, uy) = (g.major_angle_rad.cos(), g.major_angle_rad.sin());
+                let (rx, ry) = (a * ux + cxy * uy - l1 * ux, cxy * ux + d * uy - l1 * uy);
+                prop_assert!(rx.hypot(ry) < 1e-6 * (1.0 + l1), "not an eigenvector: {:?}", g);
+            }
+            // Hysteresis: from the blob's pixels, propagate through P >= low to a fixed point.
+            let mut grown = member.clone();
+            loop {
+                let mut changed = false;
+                for k in 0..w * h {
+                    if grown[k] || p(k) < low {
+                        continue;
+                    }
+                    let (i, j) = ((k % w) as i64, (k / w) as i64);
+                    let touches = (-1..=1).any(|dj| (-1..=1).any(|di| {
+                        let (a, b) = (i + di, j + dj);
+                        a >= 0 && b >= 0 && a < w as i64 && b < h as i64 && grown[b as usize * w + a as usize]
+                    }));
+                    if touches {
+                        grown[k] = true;
+                        changed = true;
+                    }
+                }
+                if !changed {
+                    break;
+                }
+            }
+            prop_assert_eq!(g.hysteresis_px, grown.iter().filter(|&&x| x).count());
+            if low == 0.85 {
+                prop_assert_eq!(g.hysteresis_px, g.area_px);
             }
         }
 

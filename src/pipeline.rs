@@ -27,7 +27,7 @@ use crate::config::{Config, TrackConfig};
 use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
 use crate::localise::{level_from_body, CameraModel, Fix};
-use crate::measure::{Blob, BlobFinder, Measurement};
+use crate::measure::{Blob, BlobFeatures, BlobFinder, Measurement};
 use crate::segment::{GainSource, OrtSegmenter, SegmentError, Segmenter};
 use crate::track::{FixOutcome, TrackState, Tracker};
 
@@ -117,6 +117,10 @@ pub struct StepRecord {
     pub rejection: Option<Rejection>,
     /// The blob measured in the heatmap (zero when refused).
     pub blob: Blob,
+    /// Features of that blob (soft mass, hysteresis area, bounding box, moments, border
+    /// distance), whether or not it passed the gates; None when it was empty or the frame was
+    /// refused. Reported only: nothing in the chain reads them.
+    pub blob_features: Option<BlobFeatures>,
     /// Raw fix, camera frame (x right, y down, z forward), m.
     pub leader_cam_m: Option<Vector3<f64>>,
     /// Raw fix, body frame FRD (the level, yaw-only frame when `attitude_rad` is set), m.
@@ -283,6 +287,7 @@ impl Pipeline {
         r.refusal = None;
         r.rejection = None;
         r.blob = Blob::default();
+        r.blob_features = None;
         r.leader_cam_m = None;
         r.leader_meas_body_m = None;
         r.mahalanobis_sq = None;
@@ -365,7 +370,9 @@ impl Pipeline {
                 let l = locate(camera, track_cfg, max_range_m, c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
                 prediction.gated_distance_sq(&l.filter_m, &l.cov.ok()?)
             };
-            match self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost) {
+            let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost);
+            self.record.blob_features = self.blob_finder.features();
+            match measured {
                 Measurement::NonFinite { index } => {
                     tracing::warn!(frame = frame.index(), index, "heatmap holds NaN/Inf; frame refused, command zero");
                     self.record.refusal = Some(Refusal::NonFiniteHeatmap);
@@ -608,6 +615,28 @@ mod tests {
         assert_eq!(ax.pixels, ac.pixels + 9);
         let ([x0, y0], [x1, y1]) = (ac.centroid_px.unwrap(), ax.centroid_px.unwrap());
         assert!((x1 - x0).hypot(y1 - y0) > 3.0, "{ac:?} -> {ax:?}");
+    }
+
+    #[test]
+    fn the_record_carries_the_blob_features_and_none_without_a_blob() {
+        let mut p = pipeline();
+        let (w, h) = p.input_size();
+        let luma = frame_with_leader(&p, &Vector3::new(3.0, 0.2, 0.1));
+        let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap()).clone();
+        let f = r.blob_features.expect("a blob has features");
+        assert_eq!(f.area_px, r.blob.pixels);
+        assert!(f.area_px > 40 && f.hysteresis_px == f.area_px, "{f:?}");
+        // A disc: as wide as tall, round moments, clear of the border.
+        assert!(f.bbox_w_px.abs_diff(f.bbox_h_px) <= 1 && f.bbox_w_px * f.bbox_h_px >= f.area_px, "{f:?}");
+        assert!(f.major_std_px - f.minor_std_px < 0.2 && f.border_px > 0, "{f:?}");
+        // The dark frame's heatmap is 60/255 everywhere: no blob, no features, and the last
+        // frame's are not kept.
+        let dark = vec![60u8; w * h];
+        let r = p.step(FrameRef::new(&dark, w, h, 0.1, 1).unwrap());
+        assert_eq!((r.rejection, r.blob_features), (Some(Rejection::TooSmall), None));
+        p.step(FrameRef::new(&luma, w, h, 0.2, 2).unwrap());
+        let r = p.refuse(0.3, 3, Refusal::BadFrame);
+        assert_eq!(r.blob_features, None);
     }
 
     #[test]

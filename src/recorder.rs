@@ -318,7 +318,8 @@ impl Recorder {
             writer: Some(writer),
             folder,
             frames: params.frames,
-            telemetry_buf: Vec::with_capacity(1024),
+            // A line is up to about 900 bytes with the blob features: room to spare, so it never grows.
+            telemetry_buf: Vec::with_capacity(2048),
             t0: Instant::now(),
         }))
     }

@@ -8,6 +8,10 @@
 //!   "too_small", "too_large", "range_out_of_bounds", "gated");
 //! - `centroid_px` [x, y] (pixels of the model input), `area_frac` (A_t), `pixels` (count above
 //!   threshold);
+//! - `blob_features` (null when there is no blob or the frame was refused): {`area_px`,
+//!   `soft_mass`, `hysteresis_px`, `bbox_w_px`, `bbox_h_px`, `major_std_px`, `minor_std_px`,
+//!   `major_angle_rad`, `border_px`}, pixels of the model input and radians, as documented on
+//!   [`crate::measure::BlobFeatures`];
 //! - `leader_cam_m` [x, y, z] (raw fix, camera frame), `leader_body_m` [x, y, z] (filtered,
 //!   body FRD), `track` ("searching" | "tracking" | "coasting" | "lost"),
 //!   `setpoint_body_m` [x, y, z], `cmd_body_mps` [vx, vy, vz] (body FRD);
@@ -79,6 +83,21 @@ pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
         write!(w, ",\"pixels\":{}", r.blob.pixels)?;
     } else {
         w.write_all(b"null,\"pixels\":null")?;
+    }
+    w.write_all(b",\"blob_features\":")?;
+    match r.blob_features.as_ref().filter(|_| r.refusal.is_none()) {
+        None => w.write_all(b"null")?,
+        Some(f) => {
+            write!(w, "{{\"area_px\":{},\"soft_mass\":", f.area_px)?;
+            num(w, f.soft_mass)?;
+            write!(w, ",\"hysteresis_px\":{},\"bbox_w_px\":{},\"bbox_h_px\":{},\"major_std_px\":", f.hysteresis_px, f.bbox_w_px, f.bbox_h_px)?;
+            num(w, f.major_std_px)?;
+            w.write_all(b",\"minor_std_px\":")?;
+            num(w, f.minor_std_px)?;
+            w.write_all(b",\"major_angle_rad\":")?;
+            num(w, f.major_angle_rad)?;
+            write!(w, ",\"border_px\":{}}}", f.border_px)?;
+        }
     }
     w.write_all(b",\"leader_cam_m\":")?;
     vec3(w, r.leader_cam_m.as_ref())?;
@@ -170,6 +189,37 @@ mod tests {
         assert_eq!(v["cmd_body_mps"][1], 0.036);
         assert_eq!(v["stage_us"]["total"], 0.0);
         assert!(v["refused"].is_null() && v["rejected"].is_null());
+        assert!(v["blob_features"].is_null(), "no features recorded: null");
+        // stage_us stays the last key (tests cut the line there).
+        assert!(s.rfind(",\"stage_us\":").unwrap() > s.rfind("\"blob_features\"").unwrap());
+    }
+
+    #[test]
+    fn blob_features_are_an_object_of_every_feature() {
+        use crate::measure::BlobFeatures;
+        let f = BlobFeatures {
+            area_px: 69,
+            soft_mass: 80.25,
+            hysteresis_px: 75,
+            bbox_w_px: 11,
+            bbox_h_px: 8,
+            major_std_px: 3.5,
+            minor_std_px: 2.25,
+            major_angle_rad: -0.125,
+            border_px: 0,
+        };
+        let mut r = StepRecord { blob_features: Some(f), ..Default::default() };
+        let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();
+        let o = &v["blob_features"];
+        assert_eq!(o.as_object().unwrap().len(), 9, "{o}");
+        assert_eq!((o["area_px"].as_u64(), o["hysteresis_px"].as_u64(), o["border_px"].as_u64()), (Some(69), Some(75), Some(0)));
+        assert_eq!((o["bbox_w_px"].as_u64(), o["bbox_h_px"].as_u64()), (Some(11), Some(8)));
+        assert_eq!((o["soft_mass"].as_f64(), o["major_std_px"].as_f64()), (Some(80.25), Some(3.5)));
+        assert_eq!((o["minor_std_px"].as_f64(), o["major_angle_rad"].as_f64()), (Some(2.25), Some(-0.125)));
+        // A refused frame reports none, whatever the record holds.
+        r.refusal = Some(Refusal::InferenceFailed);
+        let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();
+        assert!(v["blob_features"].is_null());
     }
 
     #[test]

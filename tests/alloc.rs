@@ -3,7 +3,8 @@
 //! size and at another size (the area resize), after a few warm-up frames, and with and
 //! without an attitude to de-rotate by; and the blob selection of both `measure.blob` modes
 //! (the default "largest" labels 8-connected components with buffers sized once) on frames of
-//! many components, one image-filling component and none.
+//! many components, one image-filling component and none, with the blob features (a hysteresis
+//! growth on the flood fill's stack) and their telemetry lines.
 //!
 //! It counts Rust allocations on the calling thread (ONNX Runtime's own C++ allocator is not
 //! the global allocator, and with one intra-op thread it plans its memory once on the first run).
@@ -187,16 +188,24 @@ fn blob_selection_allocates_nothing_in_either_mode() {
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
         pipe.step(FrameRef::new(&frames[0], 96, 72, 0.0, 0).unwrap());
         let mut seen = Vec::with_capacity(4 * frames.len());
+        // Each record's telemetry line too, blob features included, into a buffer of room.
+        let mut line: Vec<u8> = Vec::with_capacity(1 << 12);
+        let mut with_features = 0;
         let (_, n) = count(|| {
             for round in 0..4 {
                 for (k, f) in frames.iter().enumerate() {
                     let i = (round * frames.len() + k + 1) as u64;
                     let r = pipe.step(FrameRef::new(f, 96, 72, i as f64 / 24.0, i).unwrap());
                     seen.push((k, r.blob.pixels, r.detected, r.rejection));
+                    with_features += r.blob_features.is_some() as usize;
+                    line.clear();
+                    follower::telemetry::write_record(&mut line, r).unwrap();
                 }
             }
         });
-        assert_eq!(n, 0, "Pipeline::step allocated {n} times with measure.blob = {mode:?}");
+        assert_eq!(n, 0, "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?}");
+        // Every frame but the dark one has a blob, hence features (the image-filling ones too).
+        assert_eq!(with_features, 4 * (frames.len() - 1), "{mode:?}");
 
         // The branches really ran: detections among clutter, an image-filling component and
         // lit rows refused as too large, a dark frame too small.
