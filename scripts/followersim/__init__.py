@@ -17,7 +17,7 @@ Module map (each module's docstring says more):
 - ``scene``      the camera: backgrounds (laboratory video or photographs on a wall), clutter
                  (the training kinds and kinds training never saw), the leader (greenscreen
                  cut-outs or the procedural renderer), sensor noise;
-- ``y4m``        a minimal Y4M (mono) writer;
+- ``y4m``        a minimal Y4M writer (mono) and reader (mono, 4:2:0, 4:4:4 planes);
 - ``binary``     finding, configuring and launching ``follower fly``;
 - ``oracle``     an in-process stand-in controller that uses ground truth: the "floor" of the
                  benchmark (airframe and control law alone) and the simulator's own tests;
@@ -28,7 +28,9 @@ Module map (each module's docstring says more):
                  locks, chatter, reacquisition time);
 - ``plots``      figures like the paper's Fig. 9;
 - ``bench``      the benchmark over every scenario, Siamese model against the w_s = 0 baseline;
-- ``record``     records the bundled sample flight (procedural quadcopter only).
+- ``record``     records the bundled sample flight (procedural quadcopter only);
+- ``demo_report``  the demo's report: detection rate and localisation error of a replay against
+                 its truth, an animated GIF, a contact sheet and a position plot (no torch).
 
 Entry points: ``scripts/sim`` (one scenario) and ``scripts/bench_sim`` (all scenarios, both
 models); both are thin wrappers around ``python -m followersim``.

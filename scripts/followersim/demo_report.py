@@ -30,7 +30,7 @@ import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -200,51 +200,29 @@ def _rel(p: Path) -> str:
 
 def read_y4m_rgb(path: Path) -> tuple[dict[str, str], Iterator[np.ndarray]]:
     """Header fields and an iterator over RGB frames (uint8, H x W x 3) of a Y4M file: mono,
-    4:2:0 (``C420jpeg`` full range; the other 4:2:0 tags as BT.601 video range) or 4:4:4.
-    followersim.y4m reads luma only; the overlay's heatmap tint is in the chroma."""
-    fh: BinaryIO = open(path, "rb")
-    words = fh.readline().decode("ascii", "replace").split()
-    if not words or words[0] != "YUV4MPEG2":
-        fh.close()
-        raise ValueError(f"{path}: not a Y4M file")
-    fields = {w[0]: w[1:] for w in words[1:]}
-    w, h = int(fields["W"]), int(fields["H"])
+    4:2:0 (``C420jpeg`` full range; the other 4:2:0 tags as BT.601 video range) or 4:4:4
+    (planes from ``followersim.y4m.read_planes``: the overlay's heatmap tint is in the chroma)."""
+    from .y4m import read_planes
+
+    fields, planes = read_planes(path, truncated_ok=True)
     cs = fields.get("C", "420jpeg")
-    if cs.startswith("mono"):
-        cw = ch = 0
-    elif cs.startswith("420"):
-        cw, ch = (w + 1) // 2, (h + 1) // 2
-    elif cs.startswith("444") and cs != "444alpha":
-        cw, ch = w, h
-    else:
-        fh.close()
-        raise ValueError(f"{path}: colour space C{cs} is not supported (mono, 420*, 444)")
     full_range = cs in ("mono", "420jpeg")
 
     def frames() -> Iterator[np.ndarray]:
-        with fh:
-            while True:
-                tag = fh.readline()
-                if not tag:
-                    return
-                if not tag.startswith(b"FRAME"):
-                    raise ValueError(f"{path}: bad frame tag {tag[:20]!r}")
-                buf = fh.read(w * h + 2 * cw * ch)
-                if len(buf) < w * h + 2 * cw * ch:
-                    return  # a truncated last frame: the replay stopped mid-write
-                y = np.frombuffer(buf, np.uint8, w * h).reshape(h, w).astype(np.float32)
-                if cw == 0:
-                    u = v = np.zeros((h, w), np.float32)
-                else:
-                    u = np.frombuffer(buf, np.uint8, cw * ch, w * h).reshape(ch, cw).astype(np.float32) - 128
-                    v = np.frombuffer(buf, np.uint8, cw * ch, w * h + cw * ch).reshape(ch, cw).astype(np.float32) - 128
-                    if cw != w:
-                        u = np.repeat(np.repeat(u, 2, 0), 2, 1)[:h, :w]
-                        v = np.repeat(np.repeat(v, 2, 0), 2, 1)[:h, :w]
-                if not full_range:
-                    y, u, v = (y - 16) * (255 / 219), u * (255 / 224), v * (255 / 224)
-                rgb = np.stack([y + 1.402 * v, y - 0.344136 * u - 0.714136 * v, y + 1.772 * u], axis=-1)
-                yield np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+        for y8, u8, v8 in planes:
+            h, w = y8.shape
+            y = y8.astype(np.float32)
+            if u8 is None or v8 is None:
+                u = v = np.zeros((h, w), np.float32)
+            else:
+                u, v = u8.astype(np.float32) - 128, v8.astype(np.float32) - 128
+                if u.shape != (h, w):
+                    u = np.repeat(np.repeat(u, 2, 0), 2, 1)[:h, :w]
+                    v = np.repeat(np.repeat(v, 2, 0), 2, 1)[:h, :w]
+            if not full_range:
+                y, u, v = (y - 16) * (255 / 219), u * (255 / 224), v * (255 / 224)
+            rgb = np.stack([y + 1.402 * v, y - 0.344136 * u - 0.714136 * v, y + 1.772 * u], axis=-1)
+            yield np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
     return fields, frames()
 

@@ -7,6 +7,7 @@ which is the smallest. The reader is for tests and for the bundled sample.
 from __future__ import annotations
 
 from fractions import Fraction
+from pathlib import Path
 from typing import BinaryIO, Iterator
 
 import numpy as np
@@ -34,18 +35,31 @@ class Y4mWriter:
         self.frames += 1
 
 
-def read(path: str) -> tuple[dict[str, str], Iterator[np.ndarray]]:
-    """Header fields and an iterator over luma planes (mono or 4:2:0)."""
-    fh = open(path, "rb")
-    line = fh.readline().decode().split()
-    if not line or line[0] != "YUV4MPEG2":
+def read_planes(path: str | Path, truncated_ok: bool = False
+                ) -> tuple[dict[str, str], Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]]:
+    """Header fields and an iterator over the (Y, Cb, Cr) planes of each frame, uint8: mono
+    (chroma None), 4:2:0 (chroma at half size, rounded up) or 4:4:4. A truncated last frame
+    raises, or, with ``truncated_ok`` (a replay stopped mid-write), ends the iteration."""
+    fh: BinaryIO = open(path, "rb")
+    words = fh.readline().decode("ascii", "replace").split()
+    if not words or words[0] != "YUV4MPEG2":
+        fh.close()
         raise ValueError(f"{path}: not a Y4M file")
-    fields = {t[0]: t[1:] for t in line[1:]}
+    fields = {t[0]: t[1:] for t in words[1:]}
     w, h = int(fields["W"]), int(fields["H"])
     cs = fields.get("C", "420jpeg")
-    extra = 0 if cs.startswith("mono") else 2 * ((w + 1) // 2) * ((h + 1) // 2)
+    if cs.startswith("mono"):
+        cw = ch = 0
+    elif cs.startswith("420"):
+        cw, ch = (w + 1) // 2, (h + 1) // 2
+    elif cs.startswith("444") and cs != "444alpha":
+        cw, ch = w, h
+    else:
+        fh.close()
+        raise ValueError(f"{path}: colour space C{cs} is not supported (mono, 420*, 444)")
+    size = w * h + 2 * cw * ch
 
-    def frames() -> Iterator[np.ndarray]:
+    def frames() -> Iterator[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
         with fh:
             while True:
                 tag = fh.readline()
@@ -53,10 +67,23 @@ def read(path: str) -> tuple[dict[str, str], Iterator[np.ndarray]]:
                     return
                 if not tag.startswith(b"FRAME"):
                     raise ValueError(f"{path}: bad frame tag {tag[:20]!r}")
-                buf = fh.read(w * h)
-                if len(buf) < w * h:
+                buf = fh.read(size)
+                if len(buf) < size:
+                    if truncated_ok:
+                        return
                     raise ValueError(f"{path}: truncated frame")
-                fh.read(extra)
-                yield np.frombuffer(buf, np.uint8).reshape(h, w)
+                y = np.frombuffer(buf, np.uint8, w * h).reshape(h, w)
+                if not cw:
+                    yield y, None, None
+                    continue
+                u = np.frombuffer(buf, np.uint8, cw * ch, w * h).reshape(ch, cw)
+                v = np.frombuffer(buf, np.uint8, cw * ch, w * h + cw * ch).reshape(ch, cw)
+                yield y, u, v
 
     return fields, frames()
+
+
+def read(path: str | Path) -> tuple[dict[str, str], Iterator[np.ndarray]]:
+    """Header fields and an iterator over luma planes (mono, 4:2:0 or 4:4:4)."""
+    fields, planes = read_planes(path)
+    return fields, (y for y, _, _ in planes)
