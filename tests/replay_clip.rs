@@ -44,8 +44,10 @@ fn replay_clip_against_truth() {
     }
 }
 
-/// The accuracy the product needs on this clip (bounds unchanged since they were set, opt-in
-/// until the shipped model met them). At this commit, with the model's blob area gain measured
+/// The accuracy the product needs on this clip, and a regression gate: each error bound is
+/// about 25 % above what the shipped model measures (or the first bound, where that is
+/// tighter), so a model or chain change that makes the fixes worse fails the test command.
+/// Measured on two machines alike (2026-12-17 and 2026-12-18). At this commit, with the model's blob area gain measured
 /// on the procedural airframe and the range model that counts what the leader shows off the
 /// axis (src/localise.rs), the shipped model gives: detection on 81 of 108 visible frames;
 /// over every raw fix, range error median 13 % and p90 36 % (29 % over the fixes the filter
@@ -55,7 +57,7 @@ fn replay_clip_against_truth() {
 /// tests/replay_synthetic.rs.
 fn assert_clip_accuracy(sc: &common::Scores) {
     assert!(sc.detected_visible as f64 >= 0.7 * sc.visible as f64, "detections on visible frames: {sc:?}");
-    assert!(sc.range_rel_median < 0.2 && sc.range_rel_p90 < 0.4, "range error {sc:?}");
-    assert!(sc.lateral_median_m < 0.15 && sc.lateral_p90_m < 0.4, "lateral error {sc:?}");
+    assert!(sc.range_rel_median < 0.165 && sc.range_rel_p90 < 0.4, "range error {sc:?}");
+    assert!(sc.lateral_median_m < 0.075 && sc.lateral_p90_m < 0.23, "lateral error {sc:?}");
     assert_eq!(sc.long_absent_commanding, 0, "commands while the leader is absent: {sc:?}");
 }

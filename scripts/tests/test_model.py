@@ -53,9 +53,9 @@ def test_train_forward_is_the_same_function(hw: tuple[int, int]) -> None:
     got = train_forward(net, x)
     got_grads = torch.autograd.grad((got * g).sum(), list(net.parameters()))
     assert got.shape == ref.shape
-    assert (got - ref).abs().max() <= 1e-5 * max(1.0, float(ref.abs().max()))
+    assert (got - ref).abs().max() <= 1e-5 * max(1.0, float(ref.detach().abs().max()))
     for (name, _), a, b in zip(net.named_parameters(), ref_grads, got_grads):
-        assert (a - b).abs().max() <= 1e-4 * max(1.0, float(a.abs().max())), name
+        assert (a - b).abs().max() <= 1e-4 * max(1.0, float(a.detach().abs().max())), name
 
 
 def test_train_forward_differs_from_a_different_net() -> None:

@@ -8,9 +8,16 @@
   the lockstep to the paper's bar.
 - With the shipped Siamese model over the scenario's real clutter, it fails CI if any velocity
   command the autopilot received exceeded 0.2 m/s, or any non-zero command went out before the
-  pilot's OFFBOARD switch; its track and localisation errors are printed, not asserted, because
-  the committed model (trained at ~0.2 % of the paper's budget) does not reach the paper's
-  figures yet (models/*.md, README). ``FOLLOWER_STRICT_SIM=1`` asserts them for it too.
+  pilot's OFFBOARD switch, or if its track or localisation error regresses past bounds about 25 %
+  above what it measured (so a model or chain change that makes flight worse fails the test
+  command; a change that makes it better should lower them). The committed model does not reach
+  the paper's figures yet (models/*.md, README); ``FOLLOWER_STRICT_SIM=1`` asserts those for it too.
+- The exact-segmentation run has the same kind of regression bounds, tighter than the paper's.
+
+Measured (track / localisation mean): exact segmentation 17.1 / 11.4 cm on two machines; shipped
+Siamese model 30.3 / 43.0 cm (bench of 2026-12-17) and 33.6 / 41.1 cm (this 2-core AMD EPYC,
+2026-12-18, same binary behaviour and Python code: the closed loop amplifies the float
+differences of another CPU), so the bounds are 25 % above the larger of each.
 
 It also checks the lockstep itself: every frame got its setpoint stamped with the frame time,
 and the same run twice gives the same numbers.
@@ -38,6 +45,9 @@ from followersim.__main__ import summary_line, write_outputs
 from followersim.runner import run
 
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "ci_short.toml"
+# Regression bounds, metres (module docstring: 1.25 x the larger measured value).
+EXACT_TRACK_MAX_M, EXACT_LOC_MAX_M = 0.214, 0.143
+SHIPPED_TRACK_MAX_M, SHIPPED_LOC_MAX_M = 0.42, 0.54
 
 
 def _need_binary_and_model() -> tuple[Path, Path]:
@@ -56,7 +66,8 @@ def _need_binary_and_model() -> tuple[Path, Path]:
     return exe, model  # type: ignore[return-value]
 
 
-def _fly_ci_scenario(tmp_path: Path, model: Path, ideal_segmentation: bool, strict: bool) -> None:
+def _fly_ci_scenario(tmp_path: Path, model: Path, ideal_segmentation: bool, strict: bool,
+                     bounds: tuple[float, float]) -> None:
     exe, _ = _need_binary_and_model()
     sc = scmod.load(SCEN)
     assert 20.0 <= sc.duration_s <= 30.0
@@ -75,6 +86,11 @@ def _fly_ci_scenario(tmp_path: Path, model: Path, ideal_segmentation: bool, stri
     assert res.info["telemetry_frames"] >= sc.n_frames - 1, "the binary's telemetry is missing frames"
     # The speed limit always; the paper's figures where the segmentation is exact (or strict).
     assert doc["max_cmd_mps"] <= metrics.CMD_LIMIT_MPS + 1e-6 and doc["cmd_limit_ok"]
+    track_max, loc_max = bounds
+    assert doc["track_error_mean_m"] is not None and doc["track_error_mean_m"] <= track_max, (
+        f"track error {doc['track_error_mean_m']:.3f} m regressed past {track_max} m")
+    assert doc["localization_error_mean_m"] is not None and doc["localization_error_mean_m"] <= loc_max, (
+        f"localisation error {doc['localization_error_mean_m']:.3f} m regressed past {loc_max} m")
     if not strict:
         return
     assert doc["track_error_mean_m"] is not None and doc["track_error_mean_m"] <= 0.30
@@ -84,13 +100,15 @@ def _fly_ci_scenario(tmp_path: Path, model: Path, ideal_segmentation: bool, stri
 
 def test_ci_scenario_meets_the_papers_figures_with_exact_segmentation(tmp_path: Path) -> None:
     model = ideal.write_threshold_model(tmp_path / "threshold.onnx")
-    _fly_ci_scenario(tmp_path / "run", model, ideal_segmentation=True, strict=True)
+    _fly_ci_scenario(tmp_path / "run", model, ideal_segmentation=True, strict=True,
+                     bounds=(EXACT_TRACK_MAX_M, EXACT_LOC_MAX_M))
 
 
-def test_ci_scenario_with_the_shipped_model_stays_safe(tmp_path: Path) -> None:
+def test_ci_scenario_with_the_shipped_model_stays_safe_and_does_not_regress(tmp_path: Path) -> None:
     _, model = _need_binary_and_model()
     _fly_ci_scenario(tmp_path, model, ideal_segmentation=False,
-                     strict=os.environ.get("FOLLOWER_STRICT_SIM") == "1")
+                     strict=os.environ.get("FOLLOWER_STRICT_SIM") == "1",
+                     bounds=(SHIPPED_TRACK_MAX_M, SHIPPED_LOC_MAX_M))
 
 
 def test_lockstep_run_is_repeatable(tmp_path: Path) -> None:
