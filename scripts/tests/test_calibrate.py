@@ -68,17 +68,23 @@ def test_procedural_frames_are_deterministic_and_cover_the_airframe() -> None:
     assert not np.array_equal(a[0][0], next(calibrate.procedural_frames(1, 96, 72, seed=5))[0])
 
 
-def test_the_shipped_models_gains_are_what_calibrate_measures() -> None:
-    """The flight binary reads follower.blob_area_gain from the model: it must be the gain
-    measured on the procedural airframe (the default [leader]), reproducibly."""
+def test_the_stored_gain_holds_on_frames_calibration_never_saw() -> None:
+    """The flight binary divides the blob area by follower.blob_area_gain. On procedural frames
+    from a seed the calibration never drew, the blob area over the stored gain must match the
+    true silhouette's area (median within 15 %): the gain generalises, it is not just what the
+    calibration function returns on its own frames."""
     repo = Path(__file__).resolve().parents[2]
     model = repo / "models" / "follower_siamese_96x72.onnx"
     if not model.is_file():
         pytest.skip("no shipped model")
     stored = calibrate.read_gain(model)
-    r = calibrate.procedural_gain(model)
-    assert stored == pytest.approx(r["gain"], abs=5e-4)
-    assert 0.5 < stored < 1.5 and r["frames"] > 0.6 * calibrate.PROCEDURAL_FRAMES
+    assert stored is not None and 0.5 < stored < 1.5
+    heat, (w, h) = calibrate._heatmap_fn(model)
+    frames = calibrate.procedural_frames(300, w, h, seed=calibrate.PROCEDURAL_SEED + 7)
+    gains, eligible = calibrate._frame_gains(heat, frames, 6, calibrate.THRESHOLD)
+    assert len(gains) > 0.6 * eligible > 100
+    corrected = np.array(gains) / stored
+    assert 0.85 < float(np.median(corrected)) < 1.15, float(np.median(corrected))
     # The real quadcopter's gain is stored too, under its own key, and differs.
     gs = calibrate.read_gain(model, calibrate.GREENSCREEN_KEY)
     assert gs is not None and abs(gs - stored) > 0.1

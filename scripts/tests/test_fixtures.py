@@ -43,19 +43,22 @@ def test_pgm_roundtrip(tmp_path: Path) -> None:
 
 
 def test_golden_frames_match_onnxruntime(tmp_path: Path) -> None:
-    import onnxruntime as ort
+    import torch
 
     from followerml import export
     from followerml.model import FollowerNet
 
     y4m, _ = fixtures.write_clip(tmp_path)
     model = tmp_path / "m.onnx"
-    export.export_onnx(FollowerNet().eval(), model)
+    torch.manual_seed(5)
+    net = FollowerNet().eval()
+    with torch.no_grad():
+        net.deconv2.bias.fill_(0.1)  # a live output, so the comparison has something to compare
+    export.export_onnx(net, model)
     idx_path = fixtures.write_golden(model, y4m, tmp_path / "golden")
     idx = json.loads(idx_path.read_text())
     assert idx["model_sha256"] == export.sha256(model)
     assert idx["frames"] == [f"frame_{k:02d}" for k in range(len(fixtures.GOLDEN_FRAMES))]
-    sess = ort.InferenceSession(str(model))
     frames, _ = fixtures.read_y4m(y4m)
     for name, src in zip(idx["frames"], fixtures.GOLDEN_FRAMES):
         img = fixtures.read_pgm(tmp_path / "golden" / f"{name}.pgm")
@@ -63,5 +66,8 @@ def test_golden_frames_match_onnxruntime(tmp_path: Path) -> None:
         raw = (tmp_path / "golden" / f"{name}.heatmap.f32").read_bytes()
         assert len(raw) == 72 * 96 * 4
         hm = np.frombuffer(raw, "<f4").reshape(72, 96)
-        ref = sess.run(["heatmap"], {"frame": (img.astype(np.float32) / 255)[None, None]})[0][0, 0]
-        assert np.array_equal(hm, ref)
+        # Checked against torch on the same weights, an implementation independent of the
+        # onnxruntime that wrote the file (as the Rust parity test checks ort against it).
+        with torch.no_grad():
+            ref = net(torch.from_numpy(img.astype(np.float32) / 255)[None, None])[0, 0].numpy()
+        assert np.abs(hm - ref).max() <= 1e-5 * max(1.0, float(np.abs(ref).max()))
