@@ -1,10 +1,13 @@
 # The training recipe of the shipped 96x72 models and of their cross-validation runs, in one
 # place (sourced by scripts/campaign and scripts/train_models.sh; the model cards quote it).
 # recipe_args PASSES sets the array RECIPE for a run of PASSES image passes:
-#   - eqs. 1-5 at w = 0.5 from the start (w = 0.5: a pixel fires once its chance of being the
-#     leader passes w / (1 + w) = 1/3; see the model cards for why not the paper's 0.01);
 #   - the first 2 % of the passes with the logistic warm-up loss (losses.py), which has a
-#     gradient where eq. 3 has none (clipped P, a dead last ReLU);
+#     gradient where eq. 3 has none (clipped P, a dead last ReLU), background weight 0.5;
+#   - then eqs. 1-5 with w ramped linearly from the balanced value (target / background pixel
+#     ratio, ~0.024) to 0.5 over 4000 steps (256 k passes), then w = 0.5 (a pixel fires once its
+#     chance of being the leader passes w / (1 + w) = 1/3; see the model cards for why not the
+#     paper's 0.01). Jumping from the warm-up straight to w = 0.5 killed the last ReLU of both
+#     campaign runs within ~130 steps (2026-12-18, out/runs/campaign_*/log.jsonl "dead");
 #   - Adam, lr 1e-3 decaying as a cosine to 1e-4 over the run, batch 32 pairs, one thread;
 #   - a fresh 20 000-pair bank (camera looks, indoor scenes, hard negatives) every 500 000
 #     passes, or every 1/4 of a shorter run, seeds 100, 101, ...
@@ -12,6 +15,6 @@ recipe_args() { # passes
   local passes=$1 every=500000
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 100 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
-          --engine fast --lr 1e-3 --lr-final 1e-4 --w 0.5 --w-start 0.5 --ramp 0
+          --engine fast --lr 1e-3 --lr-final 1e-4 --w 0.5 --w-start balanced --ramp 4000
           --warmup $(( passes / 50 )) --no-progress)
 }

@@ -21,7 +21,8 @@ through the same network (the two Siamese branches share weights), so one step c
   checkpoints and export are unchanged); ``reference`` runs the plain modules, as every run before
   it did. ``scripts/bench_train`` times the two.
 - ``--warmup P``: the first P image passes use the logistic warm-up loss of ``losses.py`` instead
-  of eq. 3 (eq. 4 throughout); the meta and the model card record it.
+  of eq. 3 (eq. 4 throughout), with the final w as its background weight; the w ramp of eq. 3
+  starts where the warm-up ends. The meta and the model card record it.
 - ``--bank-every P``: a fresh data bank every P image passes (bank seed ``bank_seed + k`` for the
   k-th), so a long run does not repeat the same pairs; the next bank is rendered in a niced
   background process while the current one trains. The bank index follows from the step, so
@@ -432,7 +433,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     lh_v = ls_v = float("nan")
     stats: dict = {}
     # The dead-output checks wait for the end of the w ramp and of the warm-up loss.
-    settle = max(args.ramp, warmup_steps)
+    settle = warmup_steps + args.ramp
     checked_ramp = step >= settle
     strikes = 0
     net.train()
@@ -440,8 +441,11 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         while step < total_steps:
             if bank_index(step) != current_bank:
                 switch_bank(bank_index(step))
-            w = losses.ramped_w(step, args.ramp, args.w, w_start)
             warming = step < warmup_steps
+            # The warm-up's logistic loss weighs the background with the final w; the w ramp of
+            # eq. 3 starts when the warm-up ends (jumping straight to w = 0.5 there killed the
+            # last ReLU within ~130 steps, in both campaign runs).
+            w = args.w if warming else losses.ramped_w(step - warmup_steps, args.ramp, args.w, w_start)
             if args.lr_final is not None:
                 for g in opt.param_groups:
                     g["lr"] = cosine_lr(step, total_steps, args.lr, args.lr_final)
