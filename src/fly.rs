@@ -1,16 +1,26 @@
-//! `follower fly [--config F] [--source S] [--link L] [--engage] [--model M]`: the flight loop.
+//! `follower fly [--config F] [--source S] [--pace P] [--link L] [--engage] [--model M]`: the
+//! flight loop.
 //!
 //! One synchronous loop: a frame from the source (V4L2 camera, or Y4M from a file or stdin),
-//! the core's [`Pipeline::step`] (unchanged from replay), the proposal to the link (which sends
-//! the frame's setpoint at once, after the failsafe), and the step to the flight recorder.
+//! held until its time when the source is paced ([`Pace`]), the core's [`Pipeline::step`]
+//! (unchanged from replay), the proposal to the link (which sends the frame's setpoint at
+//! once, after the failsafe), and the step to the flight recorder.
 //! Everything that must keep going when the loop is stuck in a read (HEARTBEAT, the >= 10 Hz
 //! zero keepalive, zero within 2 frame periods of a stall) lives in the link's sender thread.
 //!
 //! Start-up order: config (all sections validated before anything opens), the core (model and
 //! ONNX Runtime), the source (its frame rate sets the frame timeout), the link, the recorder.
 //!
+//! Pacing (`--pace`, Y4M only; a camera is live): `realtime`, the default for a file, plays
+//! each frame at its own time (its timestamp from the first frame's, on a monotonic clock);
+//! `lockstep` (alias `fast`), the default for stdin, takes each frame as soon as it is read,
+//! so the writer sets the pace (the simulator writes frame k + 1 once it has frame k's
+//! setpoint) and a file goes through as fast as the core runs. Before issue 14 every Y4M
+//! source was `lockstep`: an 8 s clip went out as 244 setpoints in 0.22 s.
+//!
 //! Ending:
-//! - end of the Y4M input, or SIGINT / SIGTERM: zero velocity, recorder flushed, exit 0;
+//! - end of the Y4M input, or SIGINT / SIGTERM: zero velocity (streamed for
+//!   [`link::SHUTDOWN_ZERO_S`], the transport drained), recorder flushed, exit 0;
 //! - a source that fails for good (truncated file, I/O error): the same, then exit 1;
 //! - a signal while the loop is blocked in a read that the signal does not interrupt (stdin):
 //!   a watchdog thread does the zero and the flush itself and exits 0.
@@ -55,17 +65,91 @@ pub struct FlyArgs {
     /// `source.uri` (default v4l:/dev/video0).
     #[arg(long)]
     pub source: Option<String>,
+    /// How a Y4M source is paced: `realtime` plays each frame at its own time (the header's
+    /// frame rate, or the recorder's `Xt` stamps) on a monotonic clock; `lockstep` (or `fast`)
+    /// takes each frame as soon as it is read, so the writer of stdin sets the pace (the
+    /// simulator) and a file plays as fast as the core runs. Default: realtime for `y4m:PATH`,
+    /// lockstep for `y4m:-`. Not for a camera, which is live.
+    #[arg(long, value_enum)]
+    pub pace: Option<Pace>,
     /// MAVLink address: `serial:/dev/ttyACM0:921600`, `udpout:127.0.0.1:14540`,
     /// `udpin:0.0.0.0:14550`, `tcpout:HOST:PORT`. Overrides `link.address`.
     #[arg(long)]
     pub link: Option<String>,
     /// Request OFFBOARD (PX4) or GUIDED (ArduPilot Copter) once the autopilot is armed and the
-    /// setpoint stream runs. Without it the binary never changes the mode: the pilot does.
+    /// setpoint stream runs, until the mode is first confirmed; once the pilot leaves it, it is
+    /// never requested again (commands resume only if the pilot selects it again). Without it
+    /// the binary never changes the mode: the pilot does.
     #[arg(long)]
     pub engage: bool,
     /// ONNX model, overriding `inference.model` (relative to the current folder).
     #[arg(long)]
     pub model: Option<PathBuf>,
+}
+
+/// How a Y4M source is paced (`--pace`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Pace {
+    /// Each frame at its own time: its timestamp from the first frame's, on a monotonic clock.
+    Realtime,
+    /// Each frame as soon as it is read: the writer (or the core's speed) sets the pace.
+    #[value(alias = "fast")]
+    Lockstep,
+}
+
+impl Pace {
+    /// The default for a source: realtime for a Y4M file, lockstep for stdin (the simulator
+    /// drives it frame by frame), `None` for a camera (live: never paced).
+    pub fn default_for(spec: &SourceSpec) -> Option<Pace> {
+        match spec {
+            SourceSpec::Y4mFile(_) => Some(Pace::Realtime),
+            SourceSpec::Y4mStdin => Some(Pace::Lockstep),
+            SourceSpec::V4l(_) => None,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Pace::Realtime => "realtime",
+            Pace::Lockstep => "lockstep",
+        }
+    }
+}
+
+/// A frame more than this late (the core or the disk was slow) restarts the realtime clock
+/// from it, instead of the frames after it catching up as fast as they can be read.
+pub const PACE_MAX_LAG: Duration = Duration::from_millis(250);
+/// The longest a paced frame is held after it was read: a longer gap in the timestamps (a
+/// recorded flight whose camera was away) is shortened to this, and the clock restarts from
+/// that frame.
+pub const PACE_MAX_GAP: Duration = Duration::from_secs(10);
+
+/// `--pace realtime`: when each frame is due.
+#[derive(Debug, Default)]
+struct Pacer {
+    /// A frame's timestamp (s) and when it went to the core: the clock's origin.
+    anchor: Option<(f64, Instant)>,
+}
+
+impl Pacer {
+    /// When the frame stamped `t_s` (s, non-decreasing) is due, read at `now`.
+    fn due(&mut self, t_s: f64, now: Instant) -> Instant {
+        let Some((t0, w0)) = self.anchor else {
+            self.anchor = Some((t_s, now));
+            return now;
+        };
+        let ahead = Duration::try_from_secs_f64((t_s - t0).max(0.0)).unwrap_or(Duration::MAX);
+        let due = w0.checked_add(ahead).filter(|d| d.saturating_duration_since(now) <= PACE_MAX_GAP);
+        match due {
+            Some(d) if now.saturating_duration_since(d) <= PACE_MAX_LAG => d,
+            // Too late, or too far ahead: this frame now (late) or after the longest gap.
+            _ => {
+                let d = if due.is_none() { now + PACE_MAX_GAP } else { now };
+                self.anchor = Some((t_s, d));
+                d
+            }
+        }
+    }
 }
 
 /// When the frame loop last began a turn, for the systemd watchdog: pings sent from another
@@ -161,6 +245,11 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     if let Some(s) = &args.source {
         source.spec = SourceSpec::parse(s).map_err(|e| anyhow::anyhow!("--source: {e}"))?;
     }
+    let pace = match (args.pace, Pace::default_for(&source.spec)) {
+        (Some(_), None) => bail!("--pace: a camera is live and cannot be paced; --pace is for a y4m: source"),
+        (Some(p), Some(_)) => Some(p),
+        (None, d) => d,
+    };
     let mut link_params = raw.link.validate(&root).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     if let Some(l) = &args.link {
         if l.trim().is_empty() {
@@ -203,7 +292,14 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         .map_err(|e| anyhow::anyhow!("cannot open the frame source {source_name}: {e}"))?;
     let fps = src.frame_rate_hz().filter(|f| f.is_finite() && *f > 0.0).unwrap_or(source.capture.fps as f64);
     let fs_settings = failsafe.settings(fps);
-    tracing::info!(source = %src.describe(), model = %cfg.inference.model.display(), frame_timeout_s = fs_settings.frame_timeout_s, "flying");
+    tracing::info!(
+        source = %src.describe(),
+        pace = pace.map_or("live", Pace::name),
+        model = %cfg.inference.model.display(),
+        frame_timeout_s = fs_settings.frame_timeout_s,
+        "flying"
+    );
+    let mut pacer = (pace == Some(Pace::Realtime)).then(Pacer::default);
 
     // 5. The link (before the recorder, so that a link that does not open leaves no empty
     //    flight folder behind; its first events wait for the recorder).
@@ -283,7 +379,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                 }
                 tracing::info!("signal while waiting for a frame: stopping from the watchdog");
                 let _ = crate::sdnotify::stopping();
-                stopper.stop(Duration::from_millis(500));
+                stopper.stop(link::STOP_WAIT);
                 let r = recorder.lock().ok().and_then(|mut r| r.take());
                 if let Some(r) = r {
                     r.event("shutdown", None, "signal: zero velocity sent, recorder flushed");
@@ -336,6 +432,20 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         }
         match src.next_frame() {
             Ok(Some(frame)) => {
+                if let Some(p) = pacer.as_mut() {
+                    // Held until its time; a paced wait is a healthy loop (systemd's watchdog),
+                    // and a signal cuts it short.
+                    let due = p.due(frame.t_s(), Instant::now());
+                    loop {
+                        let left = due.saturating_duration_since(Instant::now());
+                        if left.is_zero() || term.load(Ordering::SeqCst) {
+                            break;
+                        }
+                        std::thread::sleep(left.min(Duration::from_millis(20)));
+                        pulse.beat();
+                        sd_watchdog.tick();
+                    }
+                }
                 if camera_lost {
                     camera_lost = false;
                     tracing::info!("camera back");
@@ -472,6 +582,43 @@ mod tests {
         assert!(p.alive_within(Duration::from_millis(1000)));
         p.beat();
         assert!(p.alive_within(Duration::from_millis(50)));
+    }
+
+    #[test]
+    fn pace_defaults_realtime_for_a_file_lockstep_for_stdin_none_for_a_camera() {
+        assert_eq!(Pace::default_for(&SourceSpec::Y4mFile("a.y4m".into())), Some(Pace::Realtime));
+        assert_eq!(Pace::default_for(&SourceSpec::Y4mStdin), Some(Pace::Lockstep));
+        assert_eq!(Pace::default_for(&SourceSpec::V4l("/dev/video0".into())), None);
+        use clap::ValueEnum;
+        assert_eq!(Pace::from_str("fast", false), Ok(Pace::Lockstep));
+        assert_eq!(Pace::from_str("lockstep", false), Ok(Pace::Lockstep));
+        assert_eq!(Pace::from_str("realtime", false), Ok(Pace::Realtime));
+    }
+
+    #[test]
+    fn the_pacer_holds_each_frame_until_its_time_from_the_first() {
+        let w0 = Instant::now();
+        let ms = |m: u64| Duration::from_millis(m);
+        let mut p = Pacer::default();
+        // (Stamps that are exact binary fractions, so that the arithmetic is exact.)
+        // The first frame goes at once, whatever its stamp (a recording's Xt may start late).
+        assert_eq!(p.due(8.0, w0), w0);
+        // Each later frame is due its stamp's distance from the first, read early or on time.
+        assert_eq!(p.due(8.0625, w0 + ms(1)), w0 + ms(62) + Duration::from_micros(500));
+        assert_eq!(p.due(8.125, w0 + ms(125)), w0 + ms(125));
+        // A little late: still on the original clock (no catch-up burst, no drift).
+        assert_eq!(p.due(8.25, w0 + ms(400)), w0 + ms(250));
+        // More than PACE_MAX_LAG late: now, and the clock restarts from this frame.
+        let late = w0 + ms(500) + PACE_MAX_LAG + ms(1);
+        assert_eq!(p.due(8.5, late), late);
+        assert_eq!(p.due(8.625, late + ms(10)), late + ms(125));
+        // A gap longer than PACE_MAX_GAP in the stamps is held PACE_MAX_GAP, then the clock
+        // restarts there.
+        let t = late + ms(125);
+        assert_eq!(p.due(1000.0, t), t + PACE_MAX_GAP);
+        assert_eq!(p.due(1000.5, t + PACE_MAX_GAP + ms(1)), t + PACE_MAX_GAP + ms(500));
+        // A stamp that never ends (1e300 s ahead) does not overflow.
+        assert_eq!(p.due(1e300, t), t + PACE_MAX_GAP);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! `follower fly` against an independent peer: pymavlink scripts in tests/peer/ play the
-//! autopilot (over UDP on loopback, and over a socat pseudo-terminal pair for the serial path),
+//! autopilot (over UDP or TCP on loopback, and over a socat pseudo-terminal pair for the serial
+//! path),
 //! run the real binary with Y4M frames on its stdin, and assert from the autopilot's side.
 //! See each script's docstring for its phases. The model is an identity network
 //! (heatmap = luma / 255) so a bright disc in the frames is the leader, exactly.
@@ -236,6 +237,20 @@ fn signing_refuses_a_wrong_key_and_unsigned_input() {
     peer("signing_wrong", "signing.py", &run, &["--peer-key", "wrong", "--key", key.to_str().unwrap()], Duration::from_secs(60));
     let (run, key) = signed_setup();
     peer("signing_none", "signing.py", &run, &["--peer-key", "none", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+}
+
+/// Issue 14.8.2 (and 14.8.3 over TCP): at the end of the input, or on SIGTERM, zero velocity
+/// streams for at least 250 ms before the link closes, nothing non-zero after the first zero;
+/// TCP read timeouts are not counted as receive errors.
+#[test]
+fn at_the_end_zero_streams_for_300_ms_before_the_link_closes_over_udp_and_tcp() {
+    for (transport, end) in [("udp", "eof"), ("tcp", "eof"), ("tcp", "sigterm")] {
+        let run = setup("");
+        let name = format!("shutdown_{transport}_{end}");
+        if peer(&name, "shutdown.py", &run, &["--transport", transport, "--end", end], Duration::from_secs(60)).is_none() {
+            return;
+        }
+    }
 }
 
 #[test]

@@ -10,7 +10,9 @@
   address and the recorder folder — written to ``OUT/follower.toml`` with absolute paths, so
   what the binary ran with is kept next to the results.
 - The process: ``follower fly --config OUT/follower.toml --source y4m:- --link
-  udpout:127.0.0.1:PORT``; Y4M frames go to its stdin, its log to ``OUT/follower.log``, and its
+  udpout:127.0.0.1:PORT``; Y4M frames go to its stdin (which ``follower fly`` paces
+  ``lockstep`` by default: each frame as it is read, so this writer's frame clock is the clock;
+  a ``y4m:PATH`` file would play in real time), its log to ``OUT/follower.log``, and its
   per-frame telemetry (the replay schema: ``detected``, ``leader_body_m``, ``track``, ...)
   comes from the flight recorder folder ``OUT/recorder/``.
 """

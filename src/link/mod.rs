@@ -15,8 +15,15 @@
 //!   a non-zero command becomes older than 2 frame periods, so the stream and the zero hold
 //!   even while the frame loop is stuck in a camera read; STATUSTEXT on every change (leader
 //!   acquired or lost, camera stalled, autopilot found or lost, mode left, ...); the `--engage`
-//!   mode request (before the mode was ever confirmed only: it never takes control back after
-//!   the pilot leaves the mode); the ATTITUDE request when de-rotation is on.
+//!   mode request (only until the mode is first confirmed, or the pilot picks another mode
+//!   meanwhile: once the pilot leaves the mode it is never requested again; the setpoints stay
+//!   zero while the mode is not selected and follow again when the pilot selects it again);
+//!   the ATTITUDE request when de-rotation is on.
+//! - **Stopping** ([`Link::shutdown`], [`LinkStopper::stop`]): zero velocity for
+//!   [`SHUTDOWN_ZERO_S`] (three 10 ms apart, then at the keepalive rate), the last STATUSTEXT,
+//!   then the transport drained ([`transport::Transport::finish`], at most
+//!   [`SHUTDOWN_DRAIN_MAX`]): a link that closed right after one burst of zeros lost them over
+//!   TCP, and ArduPilot flew the last command until its own guided timeout (issue 14).
 //! - The last check on every velocity ([`messages::check_velocity`]): finite and no faster than
 //!   the configured maximum, or zero goes out instead, with the reason logged and sent.
 //! - A serial port that vanishes (unplugged, ENXIO/EIO/ENODEV, its path gone) is reopened by
@@ -50,6 +57,17 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+/// How long zero velocity streams when the link stops (end of input, a signal, a source
+/// error) before the transport closes: three zeros 10 ms apart, then at the keepalive rate,
+/// the last one this long after the first, so a lost datagram or a TCP hop cannot leave the
+/// autopilot on the last command.
+pub const SHUTDOWN_ZERO_S: Duration = Duration::from_millis(300);
+/// The longest the stopping link waits for the transport to drain (TCP: the peer's
+/// acknowledgement of the last bytes) before it gives up and closes anyway.
+pub const SHUTDOWN_DRAIN_MAX: Duration = Duration::from_millis(500);
+/// The gap between the first three zeros when stopping.
+const SHUTDOWN_BURST_GAP: Duration = Duration::from_millis(10);
 
 /// `[link]` in the config file, as written.
 #[derive(Debug, Clone, Deserialize)]
@@ -662,10 +680,11 @@ impl Link {
         self.shared.counters.snapshot()
     }
 
-    /// Sends zero velocity (three times), a last STATUSTEXT, and stops the sender. The reader
-    /// thread stays blocked on the connection until the process exits.
+    /// Sends zero velocity for [`SHUTDOWN_ZERO_S`], a last STATUSTEXT, drains the transport
+    /// and stops the sender. The reader thread stays blocked on the connection until the
+    /// process exits (errors it meets from then on, such as the peer closing, are not counted).
     pub fn shutdown(&mut self) {
-        self.stopper().stop(Duration::from_secs(2));
+        self.stopper().stop(STOP_WAIT);
         if let Some(h) = self.sender.take() {
             let _ = h.join();
         }
@@ -682,6 +701,10 @@ impl Drop for Link {
         self.shutdown();
     }
 }
+
+/// How long [`Link::shutdown`] waits for the sender's last zeros and the drain: well above
+/// [`SHUTDOWN_ZERO_S`] + [`SHUTDOWN_DRAIN_MAX`].
+pub const STOP_WAIT: Duration = Duration::from_secs(2);
 
 /// Stops a link from another thread (see [`Link::stopper`]).
 #[derive(Clone)]
@@ -800,6 +823,8 @@ fn reader_loop(shared: &Shared) {
             Ok(None) => {}
             Ok(Some(transport::PortChange::Lost(why))) => port_lost(shared, why),
             Ok(Some(transport::PortChange::Back)) => port_back(shared),
+            // Once stopping, the peer may close its end after ours: not an error of the flight.
+            Err(_) if shared.stop.load(Ordering::SeqCst) => std::thread::sleep(Duration::from_millis(100)),
             Err(e) => {
                 bump(&shared.counters.recv_errors);
                 if last_error_log.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
@@ -1042,6 +1067,46 @@ fn send_texts(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64
     }
 }
 
+/// The sender's last act: zero velocity for [`SHUTDOWN_ZERO_S`] (three 10 ms apart, so that a
+/// lost UDP datagram cannot leave the last command standing, then every `keepalive`, the last
+/// one [`SHUTDOWN_ZERO_S`] after the first), the goodbye STATUSTEXT after the first zeros, the
+/// transport drained, then the mark that [`LinkStopper::stop`] waits for. `Control::stopping`
+/// is set. The control state is locked only for each send, so a frame loop that proposes
+/// meanwhile returns at once instead of waiting out the tail.
+fn stop_streaming(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64>, keepalive: Duration) {
+    let first = Instant::now();
+    let end = first + SHUTDOWN_ZERO_S;
+    let mut next = first;
+    let mut sent = 0u32;
+    loop {
+        let now = Instant::now();
+        if now < next {
+            std::thread::sleep(next - now);
+        }
+        decide_and_send(sh, &mut lock(&sh.control), Instant::now(), false);
+        sent += 1;
+        if sent == 3 {
+            queue_text(sh, MavSeverity::MAV_SEVERITY_NOTICE, "follower stopping: zero velocity".into());
+            st.tokens = st.tokens.max(2.0);
+            send_texts(sh, st, ap, frame);
+        }
+        if next >= end {
+            break;
+        }
+        next = (next + if sent < 3 { SHUTDOWN_BURST_GAP } else { keepalive }).min(end);
+    }
+    let held = first.elapsed();
+    if let Err(why) = sh.tr.finish(SHUTDOWN_DRAIN_MAX) {
+        tracing::warn!("MAVLink link not drained at the end: {why}");
+    }
+    sh.event(
+        frame,
+        "shutdown",
+        format!("zero velocity sent for {} ms ({sent} setpoints), link stopped", held.as_millis()),
+    );
+    sh.stopped.store(true, Ordering::SeqCst);
+}
+
 fn sender_loop(sh: Arc<Shared>) {
     let params = sh.params.clone();
     let opts = sh.opts;
@@ -1125,21 +1190,10 @@ fn sender_loop(sh: Arc<Shared>) {
         }
 
         if sh.stop.load(Ordering::SeqCst) {
-            // Zero three times a few ms apart (a lost UDP datagram must not leave the last
-            // command non-zero), the goodbye, then the mark that `LinkStopper` waits for.
+            // From now on only zero goes out (`propose` and `frames_stalled` do nothing).
             c.stopping = true;
-            for k in 0..3 {
-                if k > 0 {
-                    std::thread::sleep(Duration::from_millis(10));
-                }
-                decide_and_send(&sh, &mut c, Instant::now(), false);
-            }
             drop(c);
-            queue_text(&sh, MavSeverity::MAV_SEVERITY_NOTICE, "follower stopping: zero velocity".into());
-            st.tokens = st.tokens.max(2.0);
-            send_texts(&sh, &mut st, &ap, frame);
-            sh.event(frame, "shutdown", "zero velocity sent, link stopped".into());
-            sh.stopped.store(true, Ordering::SeqCst);
+            stop_streaming(&sh, &mut st, &ap, frame, keepalive);
             return;
         }
 
@@ -1153,8 +1207,9 @@ fn sender_loop(sh: Arc<Shared>) {
         }
 
         // --engage: request the mode at most `engage_max_attempts` times, only before it has
-        // ever been confirmed, and give up for good if the pilot changes mode meanwhile: the
-        // binary never takes control back.
+        // ever been confirmed, and give up for good if the pilot changes mode meanwhile: once
+        // the pilot has left the mode it is never requested again (the failsafe keeps the
+        // setpoints zero outside the mode, and follows again if the pilot selects it again).
         if !st.engage_done {
             if alive && v.mode == ModeInput::Control {
                 st.engage_done = true;
@@ -1253,6 +1308,343 @@ mod tests {
         });
         assert_eq!((restarts, runs), (2, 3));
         assert_eq!(supervised("test", Duration::ZERO, || {}), 0);
+    }
+
+    // -- A fake autopilot over UDP or TCP, for the link-level tests below. ------------------
+
+    use crate::failsafe::LostLeaderAction;
+    use mavlink::dialects::common::{MavAutopilot, MavCmd, MavModeFlag, MavState, MavType, HEARTBEAT_DATA};
+    use std::net::{SocketAddr, TcpListener, TcpStream, UdpSocket};
+
+    const PX4_POSCTL: u32 = 3 << 16;
+    const PX4_OFFBOARD: u32 = autopilot::PX4_MAIN_MODE_OFFBOARD << 16;
+    const AP_LOITER: u32 = 5;
+    const AP_ALT_HOLD: u32 = 2;
+    const AP_GUIDED: u32 = autopilot::ARDUCOPTER_MODE_GUIDED;
+
+    enum FakeTx {
+        Udp(UdpSocket, Arc<Mutex<Option<SocketAddr>>>),
+        Tcp(TcpStream),
+    }
+
+    /// Plays the autopilot: HEARTBEAT every 200 ms (armed, `mode`) and at once on a mode
+    /// change; obeys `DO_SET_MODE` when `accept`; a reader thread logs every message with its
+    /// arrival time, and for TCP when the stream ended.
+    struct FakeAp {
+        tx: FakeTx,
+        px4: bool,
+        mode: u32,
+        accept: bool,
+        last_hb: Option<Instant>,
+        seen: usize,
+        rx: Arc<Mutex<Vec<(Instant, MavMessage)>>>,
+        closed: Arc<Mutex<Option<Instant>>>,
+        stop: Arc<AtomicBool>,
+        seq: u8,
+    }
+
+    impl FakeAp {
+        fn new(tx: FakeTx, px4: bool, mode: u32) -> FakeAp {
+            let rx = Arc::new(Mutex::new(Vec::new()));
+            let closed = Arc::new(Mutex::new(None));
+            let stop = Arc::new(AtomicBool::new(false));
+            let (log, end, halt) = (rx.clone(), closed.clone(), stop.clone());
+            match &tx {
+                FakeTx::Udp(sock, peer) => {
+                    let (sock, peer) = (sock.try_clone().unwrap(), peer.clone());
+                    sock.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+                    std::thread::spawn(move || {
+                        let mut buf = [0u8; 2048];
+                        while !halt.load(Ordering::SeqCst) {
+                            let Ok((n, from)) = sock.recv_from(&mut buf) else { continue };
+                            *lock(&peer) = Some(from);
+                            let t = Instant::now();
+                            transport::decode_datagram(&buf[..n], None, &mut |_, m| lock(&log).push((t, m)));
+                        }
+                    });
+                }
+                FakeTx::Tcp(stream) => {
+                    let mut r = mavlink::MavlinkReader::new(stream.try_clone().unwrap());
+                    std::thread::spawn(move || loop {
+                        match r.read_any_message::<MavMessage>() {
+                            Ok((_, m)) => lock(&log).push((Instant::now(), m)),
+                            Err(mavlink::error::MessageReadError::Parse(_)) => {}
+                            Err(_) => {
+                                *lock(&end) = Some(Instant::now());
+                                return;
+                            }
+                        }
+                    });
+                }
+            }
+            FakeAp { tx, px4, mode, accept: true, last_hb: None, seen: 0, rx, closed, stop, seq: 0 }
+        }
+
+        fn udp(px4: bool, mode: u32) -> (FakeAp, String) {
+            let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let address = format!("udpout:{}", sock.local_addr().unwrap());
+            (FakeAp::new(FakeTx::Udp(sock, Arc::new(Mutex::new(None))), px4, mode), address)
+        }
+
+        fn send(&mut self, m: &MavMessage) {
+            let mut b = Vec::new();
+            let h = MavHeader { system_id: 7, component_id: 1, sequence: self.seq };
+            self.seq = self.seq.wrapping_add(1);
+            mavlink::write_versioned_msg(&mut b, mavlink::MavlinkVersion::V2, h, m).unwrap();
+            match &mut self.tx {
+                FakeTx::Udp(sock, peer) => {
+                    if let Some(p) = *lock(peer) {
+                        let _ = sock.send_to(&b, p);
+                    }
+                }
+                FakeTx::Tcp(stream) => {
+                    let _ = std::io::Write::write_all(stream, &b);
+                }
+            }
+        }
+
+        fn heartbeat(&mut self) {
+            let autopilot = if self.px4 { MavAutopilot::MAV_AUTOPILOT_PX4 } else { MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA };
+            let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: self.mode,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot,
+                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            });
+            self.send(&hb);
+            self.last_hb = Some(Instant::now());
+        }
+
+        /// The pilot (or an accepted request) changes the mode: it shows at once.
+        fn set_mode(&mut self, mode: u32) {
+            self.mode = mode;
+            self.heartbeat();
+        }
+
+        /// HEARTBEAT when due; obeys new mode requests.
+        fn pump(&mut self) {
+            if self.last_hb.is_none_or(|t| t.elapsed() >= Duration::from_millis(200)) {
+                self.heartbeat();
+            }
+            let new: Vec<MavMessage> = lock(&self.rx)[self.seen..].iter().map(|(_, m)| m.clone()).collect();
+            self.seen += new.len();
+            for m in new {
+                if let MavMessage::COMMAND_LONG(c) = m {
+                    if c.command == MavCmd::MAV_CMD_DO_SET_MODE && self.accept {
+                        let want = if self.px4 { (c.param2 as u32) << 16 | (c.param3 as u32) << 24 } else { c.param2 as u32 };
+                        self.set_mode(want);
+                    }
+                }
+            }
+        }
+
+        /// Setpoints received since `t0`: arrival time and velocity.
+        fn setpoints(&self, t0: Instant) -> Vec<(Instant, [f32; 3])> {
+            lock(&self.rx)
+                .iter()
+                .filter_map(|(t, m)| match m {
+                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(s) if *t >= t0 => Some((*t, [s.vx, s.vy, s.vz])),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        /// `DO_SET_MODE` requests received.
+        fn mode_requests(&self) -> usize {
+            lock(&self.rx)
+                .iter()
+                .filter(|(_, m)| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MODE))
+                .count()
+        }
+    }
+
+    impl Drop for FakeAp {
+        fn drop(&mut self) {
+            self.stop.store(true, Ordering::SeqCst);
+        }
+    }
+
+    fn test_link(address: &str, engage: bool) -> Link {
+        let cfg = LinkConfig {
+            address: address.into(),
+            engage_stream_s: 0.3,
+            engage_retry_s: 0.2,
+            engage_max_attempts: 5,
+            ..LinkConfig::default()
+        };
+        let params = cfg.validate(Path::new("/")).unwrap();
+        let failsafe = FailsafeSettings {
+            frame_timeout_s: 0.1,
+            autopilot_timeout_s: 5.0,
+            lost_leader_timeout_s: 3.0,
+            lost_leader_action: LostLeaderAction::Hover,
+        };
+        Link::open(&params, LinkOptions { engage, failsafe, max_speed_mps: 0.2 }, None).unwrap()
+    }
+
+    /// Frames at 50 Hz, each proposing 0.1 m/s forward with the leader tracked, for `dur`,
+    /// while the fake autopilot runs; returns the next frame index.
+    fn fly_for(link: &Link, ap: &mut FakeAp, mut frame: u64, dur: Duration) -> u64 {
+        let t0 = Instant::now();
+        while t0.elapsed() < dur {
+            link.propose(Proposal {
+                frame,
+                t_s: frame as f64 * 0.02,
+                cmd_body_mps: [0.1, 0.0, 0.0],
+                leader_body_m: Some([3.0, 0.0, 0.0]),
+                track: TrackInput::Tracking,
+            });
+            frame += 1;
+            ap.pump();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        frame
+    }
+
+    fn nonzero(sps: &[(Instant, [f32; 3])]) -> usize {
+        sps.iter().filter(|(_, v)| *v != [0.0; 3]).count()
+    }
+
+    /// Issue 14.8.4: with `--engage` the mode is requested until it is confirmed; once the pilot
+    /// leaves it, it is never requested again, and the setpoints stay zero; when the pilot
+    /// selects it again, the non-zero commands resume (still without a request).
+    fn engage_then_pilot_leaves_and_comes_back(px4: bool) {
+        let (pilot, control) = if px4 { (PX4_POSCTL, PX4_OFFBOARD) } else { (AP_LOITER, AP_GUIDED) };
+        let (mut ap, address) = FakeAp::udp(px4, pilot);
+        let link = test_link(&address, true);
+        let mut k = 0;
+        let t0 = Instant::now();
+        while ap.mode_requests() == 0 {
+            assert!(t0.elapsed() < Duration::from_secs(5), "no mode request");
+            k = fly_for(&link, &mut ap, k, Duration::from_millis(50));
+        }
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(600));
+        assert_eq!(ap.mode, control, "the request was obeyed");
+        let engaged = ap.setpoints(Instant::now() - Duration::from_millis(300));
+        assert!(!engaged.is_empty() && nonzero(&engaged) == engaged.len(), "following once engaged: {engaged:?}");
+        assert_eq!(ap.mode_requests(), 1);
+
+        // The pilot leaves: zero, and no request however long it stays away (many retry periods).
+        ap.set_mode(pilot);
+        let left = Instant::now();
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(1500));
+        let away = ap.setpoints(left + Duration::from_millis(100));
+        assert!(away.len() > 30 && nonzero(&away) == 0, "{} non-zero of {} after the pilot left", nonzero(&away), away.len());
+        assert_eq!(ap.mode_requests(), 1, "a mode request after the pilot left the mode");
+        assert_eq!(ap.mode, pilot, "the pilot's mode stands");
+
+        // The pilot selects the mode again: the commands resume, still without a request.
+        ap.set_mode(control);
+        let back = Instant::now();
+        fly_for(&link, &mut ap, k, Duration::from_millis(800));
+        let again = ap.setpoints(back + Duration::from_millis(100));
+        assert!(again.len() > 15 && nonzero(&again) == again.len(), "{} non-zero of {} after the pilot came back", nonzero(&again), again.len());
+        assert_eq!(ap.mode_requests(), 1);
+        let s = link.stats();
+        assert_eq!(s.recv_errors, 0, "{s:?}");
+    }
+
+    #[test]
+    fn engage_px4_never_requests_offboard_again_after_the_pilot_leaves_and_follows_when_the_pilot_selects_it() {
+        engage_then_pilot_leaves_and_comes_back(true);
+    }
+
+    #[test]
+    fn engage_ardupilot_never_requests_guided_again_after_the_pilot_leaves_and_follows_when_the_pilot_selects_it() {
+        engage_then_pilot_leaves_and_comes_back(false);
+    }
+
+    /// Issue 14.8.4: a pilot who picks another mode while the requests are still unanswered
+    /// cancels them for good; selecting GUIDED later is followed, leaving it again is not
+    /// answered with a request.
+    #[test]
+    fn engage_cancelled_by_the_pilot_is_never_retried_and_the_pilot_can_still_select_the_mode() {
+        let (mut ap, address) = FakeAp::udp(false, AP_LOITER);
+        ap.accept = false;
+        let link = test_link(&address, true);
+        let mut k = 0;
+        let t0 = Instant::now();
+        while ap.mode_requests() == 0 {
+            assert!(t0.elapsed() < Duration::from_secs(5), "no mode request");
+            k = fly_for(&link, &mut ap, k, Duration::from_millis(50));
+        }
+        ap.set_mode(AP_ALT_HOLD);
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(200));
+        let cancelled = ap.mode_requests();
+        assert!(cancelled <= 2, "{cancelled} requests");
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(1500));
+        assert_eq!(ap.mode_requests(), cancelled, "requests after the pilot changed mode");
+        assert_eq!(nonzero(&ap.setpoints(t0)), 0, "never in control so far");
+
+        ap.set_mode(AP_GUIDED);
+        let back = Instant::now();
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(600));
+        let again = ap.setpoints(back + Duration::from_millis(100));
+        assert!(again.len() > 10 && nonzero(&again) == again.len(), "{} non-zero of {}", nonzero(&again), again.len());
+        ap.set_mode(AP_LOITER);
+        fly_for(&link, &mut ap, k, Duration::from_millis(1000));
+        assert_eq!(ap.mode_requests(), cancelled);
+    }
+
+    /// Checks the end of a flight from the autopilot's side: after the last non-zero setpoint
+    /// only zero, for at least `SHUTDOWN_ZERO_S` less a margin, and `shutdown` waited for it.
+    fn assert_zero_tail(ap: &FakeAp, t_stop: Instant, shutdown_took: Duration) -> (Instant, Instant) {
+        let sps = ap.setpoints(t_stop - Duration::from_secs(1));
+        assert!(nonzero(&sps) > 10, "following before the stop: {sps:?}");
+        let first_zero = sps.iter().position(|(t, v)| *t >= t_stop && *v == [0.0; 3]).expect("a zero after the stop");
+        let tail = &sps[first_zero..];
+        assert_eq!(nonzero(tail), 0, "non-zero after the first zero of the stop: {tail:?}");
+        let span = tail.last().unwrap().0 - tail[0].0;
+        assert!(span >= SHUTDOWN_ZERO_S - Duration::from_millis(50), "zeros for {span:?}: {tail:?}");
+        assert!(tail.len() >= 5, "{} zeros", tail.len());
+        assert!(shutdown_took >= SHUTDOWN_ZERO_S, "shutdown took {shutdown_took:?}");
+        assert!(shutdown_took < STOP_WAIT, "shutdown took {shutdown_took:?}");
+        (tail[0].0, tail.last().unwrap().0)
+    }
+
+    /// Issue 14.8.2: stopping streams zero for SHUTDOWN_ZERO_S, nothing non-zero after it.
+    #[test]
+    fn shutdown_streams_zero_for_the_tail_over_udp() {
+        let (mut ap, address) = FakeAp::udp(true, PX4_OFFBOARD);
+        let mut link = test_link(&address, false);
+        fly_for(&link, &mut ap, 0, Duration::from_millis(800));
+        let t_stop = Instant::now();
+        link.shutdown();
+        let took = t_stop.elapsed();
+        std::thread::sleep(Duration::from_millis(50));
+        assert_zero_tail(&ap, t_stop, took);
+    }
+
+    /// Issue 14.8.2 and 14.8.3 over TCP: no receive errors while the autopilot is silent
+    /// (reads time out every 100 ms), and at the stop the zeros stream for SHUTDOWN_ZERO_S and
+    /// all arrive before the end of the stream (the sending half is closed after the drain).
+    #[test]
+    fn tcp_read_timeouts_are_not_errors_and_shutdown_drains_the_zero_tail_before_closing() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let address = format!("tcpout:{}", listener.local_addr().unwrap());
+        let opener = std::thread::spawn(move || test_link(&address, false));
+        let (stream, _) = listener.accept().unwrap();
+        let mut link = opener.join().unwrap();
+        let mut ap = FakeAp::new(FakeTx::Tcp(stream), true, PX4_OFFBOARD);
+        ap.heartbeat();
+        // Silence (no HEARTBEAT) for 0.6 s: six read timeouts, no receive error.
+        std::thread::sleep(Duration::from_millis(600));
+        assert_eq!(link.stats().recv_errors, 0, "{:?}", link.stats());
+        assert!(link.stats().received >= 1);
+        fly_for(&link, &mut ap, 0, Duration::from_millis(800));
+        let t_stop = Instant::now();
+        link.shutdown();
+        let took = t_stop.elapsed();
+        let t = Instant::now();
+        while lock(&ap.closed).is_none() {
+            assert!(t.elapsed() < Duration::from_secs(2), "the stream did not end");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let (_, last) = assert_zero_tail(&ap, t_stop, took);
+        assert!(lock(&ap.closed).unwrap() >= last);
+        assert_eq!(link.stats().recv_errors, 0, "{:?}", link.stats());
     }
 
     #[test]

@@ -1,7 +1,9 @@
 //! The byte transports under the link.
 //!
-//! - TCP: the `mavlink` crate's connection (a byte stream; its frame decoder resynchronises
-//!   after garbage).
+//! - TCP (`tcpout:`, `tcpin:`): here ([`TcpTransport`]), a byte stream through the `mavlink`
+//!   crate's frame reader (which resynchronises after garbage) and encoder, so that the end of
+//!   a flight can drain the socket before it closes ([`Transport::finish`]). Reads time out
+//!   every 100 ms, as the crate's TCP connection does; a timeout is not an error.
 //! - Serial: here ([`SerialTransport`]), on the `serialport` crate with the crate's frame
 //!   decoder and encoder, because a serial port can go away and come back: a USB cable pulled
 //!   and plugged again, or the far end of a pseudo-terminal closed and reopened on the same
@@ -21,6 +23,12 @@
 //!   and signing use the crate's encoder (`write_versioned_msg_signed`), receiving its decoder
 //!   and signature check (`MavlinkReader::read_*_signed`).
 //!
+//! - `file:` (reading a capture): the `mavlink` crate's connection.
+//!
+//! A read that only timed out without data (`read_error`) is "nothing yet", on every
+//! transport: only real failures (EOF, reset, ...) reach the reader thread as errors, which
+//! it counts and logs.
+//!
 //! Addresses follow `mavlink::connect`: `udpin:ADDR:PORT` listens and answers whoever sent
 //! last; `udpout:ADDR:PORT` sends there from an ephemeral port and accepts replies from any
 //! address; `udpbcast:ADDR:PORT` is `udpout` with broadcast allowed.
@@ -29,7 +37,8 @@ use mavlink::dialects::common::MavMessage;
 use mavlink::error::MessageReadError;
 use mavlink::{MavConnection, MavHeader, MavlinkReader, MavlinkVersion, SigningConfig, SigningData};
 use std::io::{self, Write};
-use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
+use std::os::fd::{AsRawFd, RawFd};
 use std::os::unix::fs::MetadataExt;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::{Mutex, MutexGuard};
@@ -44,6 +53,8 @@ pub const SERIAL_REOPEN_MAX: Duration = Duration::from_secs(1);
 pub const SERIAL_PATH_CHECK: Duration = Duration::from_millis(500);
 /// The serial read (and write) timeout: the reader returns at least this often.
 const SERIAL_TIMEOUT: Duration = Duration::from_millis(100);
+/// The TCP read timeout (the `mavlink` crate's `tcpout` uses the same).
+const TCP_READ_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// The `mavlink` crate's connection type.
 type Conn = mavlink::Connection<MavMessage>;
@@ -63,6 +74,17 @@ pub struct UdpTransport {
     /// Where to send: fixed for `udpout`, the last sender for `udpin`.
     dest: Mutex<Option<SocketAddr>>,
     learn_dest: bool,
+    seq: AtomicU8,
+    sign: Option<SigningData>,
+    verify: Option<SigningData>,
+}
+
+/// A MAVLink byte stream over TCP.
+pub struct TcpTransport {
+    /// The reading half, used by the reader thread only.
+    reader: Mutex<MavlinkReader<TcpStream>>,
+    /// The writing half (a clone of the same socket).
+    writer: Mutex<TcpStream>,
     seq: AtomicU8,
     sign: Option<SigningData>,
     verify: Option<SigningData>,
@@ -124,10 +146,12 @@ impl std::fmt::Display for SendError {
     }
 }
 
-/// TCP through the crate, serial and UDP here.
+/// TCP, serial and UDP here, `file:` through the crate.
 pub enum Transport {
-    /// The crate's connection.
+    /// The crate's connection (`file:`).
     Stream(Box<Conn>),
+    /// TCP.
+    Tcp(Box<TcpTransport>),
     /// A serial port that may vanish and come back.
     Serial(Box<SerialTransport>),
     /// Datagram-aware UDP.
@@ -141,6 +165,43 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 /// A read or write error that only means "nothing yet" on a port that is still there.
 fn is_idle(e: &io::Error) -> bool {
     matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted)
+}
+
+/// What a failed read from a byte stream (TCP, `file:`) means: `None` for a read that only
+/// timed out without data (the socket's 100 ms read timeout, `EAGAIN`), or was interrupted,
+/// which is not an error; `Some(why)` for a real one (end of stream, reset, ...), which the
+/// reader thread counts and logs.
+pub(crate) fn read_error(e: &MessageReadError) -> Option<String> {
+    match e {
+        MessageReadError::Io(io) if is_idle(io) => None,
+        other => Some(other.to_string()),
+    }
+}
+
+/// How long [`Transport::finish`] sleeps between looks at the output queue.
+const DRAIN_POLL: Duration = Duration::from_millis(2);
+
+/// Bytes the kernel still holds for `fd`: for TCP, sent but not yet acknowledged by the peer
+/// or not sent at all; for UDP, not yet handed to the network; for a terminal, not yet
+/// transmitted. `None` when the descriptor cannot say.
+fn queued_bytes(fd: RawFd) -> Option<usize> {
+    let mut n: libc::c_int = 0;
+    // SIOCOUTQ (sockets) is TIOCOUTQ (terminals) on Linux.
+    // SAFETY: TIOCOUTQ writes one int through the pointer, which points at `n`.
+    let r = unsafe { libc::ioctl(fd, libc::TIOCOUTQ, &mut n as *mut libc::c_int) };
+    (r == 0 && n >= 0).then_some(n as usize)
+}
+
+/// Waits until `fd`'s output queue is empty or `deadline` passes. `Err(n)`: `n` bytes were
+/// still queued at the deadline.
+fn drain_fd(fd: RawFd, deadline: Instant) -> Result<(), usize> {
+    loop {
+        match queued_bytes(fd) {
+            None | Some(0) => return Ok(()),
+            Some(n) if Instant::now() >= deadline => return Err(n),
+            Some(_) => std::thread::sleep(DRAIN_POLL),
+        }
+    }
 }
 
 /// Signing data for sending (`sign_outgoing`) or for checking input.
@@ -169,6 +230,57 @@ fn open_port(path: &str, baud: u32) -> io::Result<(MavlinkReader<serialport::TTY
     let write = read.try_clone_native()?;
     let rdev = std::fs::metadata(path).ok().map(|m| m.rdev());
     Ok((MavlinkReader::new(read), write, rdev))
+}
+
+impl TcpTransport {
+    /// `tcpout:HOST:PORT` connects; `tcpin:ADDR:PORT` listens and waits for one connection
+    /// (as the `mavlink` crate does).
+    fn open(proto: &str, addr: &str, signing: Option<Signing>) -> io::Result<TcpTransport> {
+        let stream = if proto == "tcpin" {
+            let listener = TcpListener::bind(resolve(addr)?)?;
+            listener.accept()?.0
+        } else {
+            TcpStream::connect(resolve(addr)?)?
+        };
+        stream.set_read_timeout(Some(TCP_READ_TIMEOUT))?;
+        Ok(TcpTransport {
+            reader: Mutex::new(MavlinkReader::new(stream.try_clone()?)),
+            writer: Mutex::new(stream),
+            seq: AtomicU8::new(0),
+            sign: signing_data(&signing, true),
+            verify: signing_data(&signing, false),
+        })
+    }
+
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        let buf = encode(header, msg, &self.seq, self.sign.as_ref()).map_err(SendError::Failed)?;
+        lock(&self.writer).write_all(&buf).map_err(|e| SendError::Failed(e.to_string()))
+    }
+
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        let mut rd = lock(&self.reader);
+        let r = match &self.verify {
+            Some(v) => rd.read_message_signed::<MavMessage>(MavlinkVersion::V2, Some(v)),
+            None => rd.read_any_message_signed::<MavMessage>(None),
+        };
+        drop(rd);
+        match r {
+            Ok((h, m)) => {
+                f(h, m);
+                Ok(None)
+            }
+            Err(e) => read_error(&e).map_or(Ok(None), Err),
+        }
+    }
+
+    /// Waits for the peer to acknowledge everything sent (at most until `deadline`), then
+    /// closes the sending half: the peer reads all of it, then the end of the stream.
+    fn finish(&self, deadline: Instant) -> Result<(), String> {
+        let w = lock(&self.writer);
+        let drained = drain_fd(w.as_raw_fd(), deadline);
+        let _ = w.shutdown(Shutdown::Write);
+        drained.map_err(|n| format!("{n} bytes not acknowledged by the peer"))
+    }
 }
 
 impl SerialTransport {
@@ -211,6 +323,14 @@ impl SerialTransport {
                 lock(&self.write_failure).get_or_insert_with(|| format!("write failed: {e}"));
                 Err(SendError::Failed(format!("write failed: {e}")))
             }
+        }
+    }
+
+    /// Waits (at most until `deadline`) for the port to have transmitted what was written.
+    fn finish(&self, deadline: Instant) -> Result<(), String> {
+        match lock(&self.writer).as_ref() {
+            Some(port) => drain_fd(port.as_raw_fd(), deadline).map_err(|n| format!("{n} bytes not transmitted")),
+            None => Ok(()),
         }
     }
 
@@ -368,7 +488,8 @@ impl Transport {
                     baud.parse().map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
                 Ok(Transport::Serial(Box::new(SerialTransport::open(port, baud, signing)?)))
             }
-            "tcpin" | "tcpout" | "file" => {
+            "tcpin" | "tcpout" => Ok(Transport::Tcp(Box::new(TcpTransport::open(proto, rest, signing)?))),
+            "file" => {
                 let mut conn = mavlink::connect::<MavMessage>(address)?;
                 conn.set_protocol_version(MavlinkVersion::V2);
                 match signing {
@@ -388,6 +509,7 @@ impl Transport {
     pub fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
         match self {
             Transport::Stream(c) => c.send(header, msg).map(|_| ()).map_err(|e| SendError::Failed(e.to_string())),
+            Transport::Tcp(t) => t.send(header, msg),
             Transport::Serial(s) => s.send(header, msg),
             Transport::Udp(u) => {
                 let Some(dest) = *lock(&u.dest) else {
@@ -405,16 +527,36 @@ impl Transport {
         matches!(self, Transport::Serial(s) if s.is_down())
     }
 
-    /// Blocks for the next message(s) (100 ms at most on a serial port) and hands each to `f`.
-    /// Returns a serial port's loss or return when one happens, and an error for another
-    /// transport failure (the caller backs off and calls again).
+    /// The end of a flight, after the last message: waits up to `max` for what was sent to
+    /// leave this machine (TCP: acknowledged by the peer; a serial port: transmitted; UDP: handed
+    /// to the network), then on TCP closes the sending half (the peer reads everything, then
+    /// the end of the stream). Without it, a process that exits with unread input on a TCP
+    /// socket resets the connection and the kernel drops what it had not sent yet: the last
+    /// zero setpoints. `Err` says what was still queued at `max`.
+    pub fn finish(&self, max: Duration) -> Result<(), String> {
+        let deadline = Instant::now() + max;
+        match self {
+            Transport::Stream(_) => Ok(()),
+            Transport::Tcp(t) => t.finish(deadline),
+            Transport::Serial(s) => s.finish(deadline),
+            Transport::Udp(u) => drain_fd(u.sock.as_raw_fd(), deadline).map_err(|n| format!("{n} bytes not sent")),
+        }
+    }
+
+    /// Blocks for the next message(s) (100 ms at most on a serial port or TCP) and hands each
+    /// to `f`. Returns a serial port's loss or return when one happens, `Ok(None)` after a read
+    /// that only timed out (not an error), and an error for another transport failure (the
+    /// caller counts it, backs off and calls again).
     pub fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
         match self {
-            Transport::Stream(c) => {
-                let (h, m) = c.recv().map_err(|e| e.to_string())?;
-                f(h, m);
-                Ok(None)
-            }
+            Transport::Stream(c) => match c.recv() {
+                Ok((h, m)) => {
+                    f(h, m);
+                    Ok(None)
+                }
+                Err(e) => read_error(&e).map_or(Ok(None), Err),
+            },
+            Transport::Tcp(t) => t.recv(f),
             Transport::Serial(s) => s.recv(f),
             Transport::Udp(u) => {
                 let mut buf = [0u8; 65536];
@@ -422,6 +564,8 @@ impl Transport {
                     Ok(x) => x,
                     // ICMP port unreachable from an earlier send: not an error of this read.
                     Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(None),
+                    // A timeout without a datagram (or an interrupted read): nothing yet.
+                    Err(e) if is_idle(&e) => return Ok(None),
                     Err(e) => return Err(e.to_string()),
                 };
                 let any = decode_datagram(&buf[..n], u.verify.as_ref(), f);
@@ -565,6 +709,79 @@ mod tests {
         t.send(&h, &messages::heartbeat()).unwrap();
         peer_reads_heartbeat(&dir.path().join("b.pty"), 2);
         terminate(pair);
+    }
+
+    /// Issue 14.8.3: a read that times out without data is "nothing yet", not an error; real
+    /// failures still are.
+    #[test]
+    fn read_timeouts_are_not_errors_and_real_failures_are() {
+        use mavlink::error::ParserError;
+        for kind in [io::ErrorKind::WouldBlock, io::ErrorKind::TimedOut, io::ErrorKind::Interrupted] {
+            assert_eq!(read_error(&MessageReadError::Io(kind.into())), None, "{kind:?}");
+        }
+        for kind in [io::ErrorKind::UnexpectedEof, io::ErrorKind::ConnectionReset, io::ErrorKind::BrokenPipe, io::ErrorKind::Other] {
+            assert!(read_error(&MessageReadError::Io(kind.into())).is_some(), "{kind:?}");
+        }
+        assert!(read_error(&MessageReadError::Parse(ParserError::UnknownMessage { id: 1 })).is_some());
+    }
+
+    /// A TCP pair: the transport (`tcpout:`) and the peer's end of the connection.
+    fn tcp_pair() -> (Transport, std::net::TcpStream) {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let t = Transport::open(&format!("tcpout:{}", listener.local_addr().unwrap()), None).unwrap();
+        let (peer, _) = listener.accept().unwrap();
+        peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        (t, peer)
+    }
+
+    #[test]
+    fn tcp_reads_that_time_out_are_not_errors_and_the_end_of_the_stream_is() {
+        let (t, mut peer) = tcp_pair();
+        // Nothing from the peer: each read returns after its timeout, without an error.
+        let t0 = Instant::now();
+        for _ in 0..3 {
+            assert_eq!(t.recv(&mut |_, _| panic!("no message was sent")), Ok(None));
+        }
+        assert!(t0.elapsed() >= 2 * TCP_READ_TIMEOUT, "the reads did not wait: {:?}", t0.elapsed());
+        // A message gets through.
+        let mut hb = Vec::new();
+        mavlink::write_versioned_msg(&mut hb, MavlinkVersion::V2, MavHeader { system_id: 7, component_id: 1, sequence: 0 }, &messages::heartbeat()).unwrap();
+        peer.write_all(&hb).unwrap();
+        let mut got = Vec::new();
+        while got.is_empty() {
+            assert_eq!(t.recv(&mut |h, m| got.push((h.system_id, m))), Ok(None));
+        }
+        assert_eq!(got[0].0, 7);
+        // The peer closes: that is an error.
+        drop(peer);
+        assert!(t.recv(&mut |_, _| {}).is_err());
+    }
+
+    #[test]
+    fn tcp_finish_delivers_everything_sent_then_the_end_of_the_stream() {
+        let (t, mut peer) = tcp_pair();
+        for _ in 0..200 {
+            t.send(&header(), &messages::velocity_setpoint(0, 1, 1, [0.0; 3], None)).unwrap();
+        }
+        t.finish(Duration::from_secs(1)).unwrap();
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut peer, &mut bytes).unwrap();
+        let mut r = MavlinkReader::new(&bytes[..]);
+        let mut n = 0;
+        while let Ok((_, m)) = r.read_any_message::<MavMessage>() {
+            assert!(matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_)), "{m:?}");
+            n += 1;
+        }
+        assert_eq!(n, 200, "every setpoint, then the end of the stream");
+    }
+
+    #[test]
+    fn udp_finish_returns_at_once() {
+        let (t, _peer) = pair(None);
+        t.send(&header(), &messages::heartbeat()).unwrap();
+        let t0 = Instant::now();
+        t.finish(Duration::from_secs(1)).unwrap();
+        assert!(t0.elapsed() < Duration::from_millis(200), "{:?}", t0.elapsed());
     }
 
     #[test]

@@ -5,8 +5,11 @@
      control mode with MAV_CMD_DO_SET_MODE only after more than 1 s of stream: PX4 param1 = 1,
      param2 = 6 (OFFBOARD), param3 = 0; ArduPilot param1 = 1, param2 = 4 (GUIDED);
   2. the autopilot accepts: the binary follows (non-zero), STATUSTEXT "engaged";
-  3. the pilot switches away: zero, and no further mode request (control never taken back);
-  4. end of input: exit 0, last setpoint zero. Never an arming command.
+  3. the pilot switches away: zero, and no further mode request (the mode is never requested
+     again);
+  4. the pilot selects the control mode again: the binary follows again (the pilot's choice),
+     still without a request;
+  5. end of input: exit 0, last setpoint zero. Never an arming command.
 
 With --refuse the autopilot denies every request: the binary retries at
 link.engage_retry_s up to link.engage_max_attempts, then gives up (and stays at zero).
@@ -81,6 +84,14 @@ try:
         c.check("no mode request after the pilot left (control never taken back)", len(set_mode_requests()) == 1,
                 f"{len(set_mode_requests())} requests")
         c.check("the pilot's mode stands", ap.mode == pilot_mode)
+
+        ap.set_mode(control_mode)
+        t_back = now()
+        time.sleep(1.5)
+        again = ap.setpoints(t_back + 0.3, now())
+        c.check("follows again when the pilot selects the mode again", again and sum(not is_zero(r.msg) for r in again) >= 0.8 * len(again),
+                f"{sum(not is_zero(r.msg) for r in again)} non-zero of {len(again)}")
+        c.check("still no further mode request", len(set_mode_requests()) == 1, f"{len(set_mode_requests())} requests")
 
     c.check("never an arming command", not [r for r in ap.msgs("COMMAND_LONG") if r.msg.command == mav.MAV_CMD_COMPONENT_ARM_DISARM])
     fly.close_input()

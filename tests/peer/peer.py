@@ -5,8 +5,8 @@ Nothing here comes from the Rust side: the messages are packed and parsed by pym
 frames are drawn here from the contract's camera geometry, so the tests check the binary from
 the outside, as an autopilot and a camera would see it.
 
-- `UdpTransport` / `SerialTransport`: bytes to and from the binary (UDP on loopback; a serial
-  port, the far end of a `socat` pseudo-terminal pair).
+- `UdpTransport` / `TcpTransport` / `SerialTransport`: bytes to and from the binary (UDP or
+  TCP on loopback; a serial port, the far end of a `socat` pseudo-terminal pair).
 - `Autopilot`: a PX4 or ArduPilot Copter stand-in. It sends HEARTBEAT at 1 Hz (armed flag,
   mode), obeys `MAV_CMD_DO_SET_MODE` like PX4 (OFFBOARD only after more than 1 s of setpoint
   stream) when allowed, answers COMMAND_LONG with COMMAND_ACK, signs with a key if given, and
@@ -85,6 +85,60 @@ class UdpTransport:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class TcpTransport:
+    """Listens on 127.0.0.1:port and takes one connection (the binary's `tcpout`); records when
+    the binary's end of the stream closed (`closed_t`: EOF or reset)."""
+
+    def __init__(self, port: int = 0) -> None:
+        self.srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.srv.bind(("127.0.0.1", port))
+        self.srv.listen(1)
+        self.srv.settimeout(0.05)
+        self.port = self.srv.getsockname()[1]
+        self.conn: Optional[socket.socket] = None
+        self.closed_t: Optional[float] = None
+        self.lock = threading.Lock()
+
+    def write(self, b: bytes) -> None:
+        if self.conn is not None and self.closed_t is None:
+            try:
+                with self.lock:
+                    self.conn.sendall(b)
+            except OSError:
+                pass
+
+    def read(self) -> bytes:
+        if self.conn is None:
+            try:
+                conn, _ = self.srv.accept()
+            except (socket.timeout, BlockingIOError):
+                return b""
+            conn.settimeout(0.05)
+            self.conn = conn
+            return b""
+        if self.closed_t is not None:
+            time.sleep(0.05)
+            return b""
+        try:
+            data = self.conn.recv(65536)
+        except socket.timeout:
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self.closed_t = now()
+        return data
+
+    def ready(self) -> bool:
+        return self.conn is not None and self.closed_t is None
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+        self.srv.close()
 
 
 class SerialTransport:
