@@ -135,11 +135,32 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
     return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h)
 
 
+def _lock_is_stale(lock: Path) -> bool:
+    """A lock whose owner (the pid written in it) is gone, or one older than three hours."""
+    try:
+        pid = int(lock.read_text().strip() or "0")
+        age = time.time() - lock.stat().st_mtime
+    except (FileNotFoundError, ValueError):
+        return False  # just released, or being written: look again
+    if age > 3 * 3600:
+        return True
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
 def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = False,
                 workers: int = 1) -> inject.Bank:
     """The bank from the cache, rendered once among the runs that share it (the Siamese model
-    and its baseline): the first takes a lock file next to the cache file, the others wait for
-    the bank to appear. A lock older than three hours is a killed build's and is taken over."""
+    and its baseline): the first takes a lock file next to the cache file (holding its pid), the
+    others wait for the bank to appear. A lock whose process is gone (killed mid-build) or that
+    is older than three hours is taken over."""
     target = inject.bank_path(spec)
     if not need_greenscreen or target.is_file():
         return inject.load_or_build(spec, progress=progress, need_greenscreen=need_greenscreen)
@@ -147,17 +168,15 @@ def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = 
     lock = target.with_name(target.name + ".lock")
     while True:
         try:
-            os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            os.write(fd, str(os.getpid()).encode())
+            os.close(fd)
             break
         except FileExistsError:
-            try:
-                stale = time.time() - lock.stat().st_mtime > 3 * 3600
-            except FileNotFoundError:
-                continue
-            if stale:
+            if _lock_is_stale(lock):
                 lock.unlink(missing_ok=True)
                 continue
-            while lock.exists() and not target.is_file():
+            while lock.exists() and not target.is_file() and not _lock_is_stale(lock):
                 time.sleep(5)
             if target.is_file():
                 return inject.load_or_build(spec, progress=False, need_greenscreen=need_greenscreen)
@@ -171,8 +190,12 @@ def shared_bank(spec: inject.BankSpec, need_greenscreen: bool, progress: bool = 
 def _prefetch_bank(spec: inject.BankSpec, need_greenscreen: bool) -> None:
     """Child-process body: render a bank into the cache at low priority, on every core but the
     two the trainers use (one worker on this 2-core machine; many where a GPU trains)."""
+    import signal
+
     os.nice(10)
     torch.set_num_threads(1)
+    # BankPrefetch.stop() terminates this process: exit through the finally that frees the lock.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     shared_bank(spec, need_greenscreen, workers=max(1, (os.cpu_count() or 1) - 2))
 
 

@@ -185,3 +185,24 @@ def test_cosine_lr() -> None:
     assert train.cosine_lr(0, 100, 1e-3, 1e-4) == pytest.approx(1e-3)
     assert train.cosine_lr(50, 100, 1e-3, 1e-4) == pytest.approx(5.5e-4)
     assert train.cosine_lr(100, 100, 1e-3, 1e-4) == pytest.approx(1e-4)
+
+
+def test_a_bank_lock_left_by_a_dead_process_is_taken_over(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A build killed mid-way leaves its lock file; the next run must not wait on it for hours."""
+    import subprocess
+
+    from followerml import inject
+
+    monkeypatch.setattr(inject.paths, "CACHE_DIR", tmp_path)
+    spec = inject.BankSpec(n_pairs=4, seed=3, frac_procedural=1.0)
+    proc = subprocess.Popen(["sleep", "0"])
+    proc.wait()
+    lock = inject.bank_path(spec).with_name(inject.bank_path(spec).name + ".lock")
+    lock.write_text(str(proc.pid))
+    assert train._lock_is_stale(lock)
+    lock.write_text(str(__import__("os").getpid()))  # a live owner: not stale
+    assert not train._lock_is_stale(lock)
+    lock.write_text(str(proc.pid))
+    monkeypatch.setattr(inject, "load_or_build", lambda spec, **kw: "built")
+    assert train.shared_bank(spec, need_greenscreen=True) == "built"
+    assert not lock.exists()
