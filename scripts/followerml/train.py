@@ -27,6 +27,8 @@ through the same network (the two Siamese branches share weights), so one step c
   k-th), so a long run does not repeat the same pairs; the next bank is rendered in a niced
   background process while the current one trains. The bank index follows from the step, so
   ``--resume`` stays exact.
+- SIGTERM or SIGINT (``scripts/campaign stop``, a session ending) writes the checkpoint after
+  the step in hand and exits with status 4 (no final.pt); ``--resume`` carries on.
 - Under ``torchrun`` (WORLD_SIZE > 1): DistributedDataParallel (gloo on CPU, nccl on CUDA), each
   rank a disjoint shard of the bank, rank 0 alone writes checkpoints and logs.
 """
@@ -52,6 +54,7 @@ from . import inject, losses, paths
 from .model import FollowerNet, TrainView
 
 EXIT_DEAD = 3
+EXIT_STOPPED = 4  # SIGTERM/SIGINT: checkpoint written, no final.pt (resume with --resume)
 DEAD_RECALL = 0.005  # recall at P >= 0.5 below this after the ramp counts as dead
 MAX_SATURATED = 0.95  # background fraction at H >= 1 that counts as the (stuck) all-on state
 SATURATED_STRIKES = 3  # consecutive checkpoint checks over MAX_SATURATED before aborting
@@ -460,8 +463,27 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     checked_ramp = step >= settle
     strikes = 0
     net.train()
+    # A stop request (scripts/campaign stop, a session ending) finishes the step in hand,
+    # writes the checkpoint and exits, so a long run loses nothing it has done.
+    import signal
+
+    import threading
+
+    stop_requested: list[int] = []
+    previous_handlers = {}
+    if not distributed and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous_handlers[sig] = signal.signal(sig, lambda signum, _frame: stop_requested.append(signum))
     try:
         while step < total_steps:
+            if stop_requested:
+                save_checkpoint()
+                if is_main:
+                    log_f.write(json.dumps({"step": step, "passes": step * passes_per_step,
+                                            "stopped": f"signal {stop_requested[0]}"}) + "\n")
+                    print(f"stopped by signal {stop_requested[0]} at step {step}: checkpoint written, "
+                          "resume with --resume", flush=True)
+                return EXIT_STOPPED
             if bank_index(step) != current_bank:
                 switch_bank(bank_index(step))
             warming = step < warmup_steps
@@ -545,6 +567,8 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 log_f.write(json.dumps({"step": step, "dead": str(e)}) + "\n")
         return EXIT_DEAD
     finally:
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
         prefetch.stop()
         if bar is not None:
             bar.close()

@@ -206,3 +206,31 @@ def test_a_bank_lock_left_by_a_dead_process_is_taken_over(tmp_path: Path, monkey
     monkeypatch.setattr(inject, "load_or_build", lambda spec, **kw: "built")
     assert train.shared_bank(spec, need_greenscreen=True) == "built"
     assert not lock.exists()
+
+
+def test_a_stop_signal_writes_the_checkpoint_and_resume_continues(tmp_path: Path) -> None:
+    """SIGTERM mid-run: the trainer finishes its step, writes checkpoint.pt (no final.pt) and
+    exits with EXIT_STOPPED; --resume then carries on from that step."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(Path(train.__file__).resolve().parents[1]))
+    cmd = [sys.executable, "-m", "followerml", "train", "--passes", "100000", "--out", str(run),
+           "--log-every", "1", *TINY]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = run / "log.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == train.EXIT_STOPPED, out
+    assert (run / "checkpoint.pt").is_file() and not (run / "final.pt").exists()
+    step = torch.load(run / "checkpoint.pt", weights_only=False)["step"]
+    assert step >= 3 and "stopped" in log.read_text().splitlines()[-1]
+    assert cli.main(["train", "--passes", str(16 * (step + 2)), "--out", str(run), "--resume", *TINY]) == 0
+    assert torch.load(run / "final.pt", weights_only=False)["meta"]["steps"] == step + 2
