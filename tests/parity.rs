@@ -66,14 +66,16 @@ fn rust_heatmaps_match_python_onnxruntime() {
     for name in frames {
         let name = name.as_str().unwrap();
         let (w, h, luma) = read_pgm(&std::fs::read(dir.join(format!("{name}.pgm"))).unwrap());
-        assert_eq!((w, h), (96, 72), "{name}");
+        // 96x72 frames go through the resize unchanged; the 320x240 one exercises it.
+        assert!((w, h) == (96, 72) || (w, h) == (320, 240), "{name}: {w}x{h}");
         let golden: Vec<f32> = std::fs::read(dir.join(format!("{name}.heatmap.f32")))
             .unwrap()
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
         assert_eq!(golden.len(), 96 * 72, "{name}");
-        // The same path as the pipeline: resize (exact at 96x72) then the segmenter.
+        // The same path as the pipeline: resize (exact at 96x72, area-averaged from 320x240)
+        // then the segmenter.
         let mut input = vec![0.0f32; 96 * 72];
         resizer.resize(&FrameRef::new(&luma, w, h, 0.0, 0).unwrap(), &mut input);
         let mut heat = vec![0.0f32; 96 * 72];

@@ -135,6 +135,10 @@ def write_clip(out_dir: Path) -> tuple[Path, Path]:
     return y4m, tj
 
 
+RESIZED_GOLDEN = "frame_320x240"
+GOLDEN_RESIZE_SEED = 77
+
+
 def write_golden(model: Path, clip: Path, out_dir: Path) -> Path:
     import onnxruntime as ort
 
@@ -151,6 +155,17 @@ def write_golden(model: Path, clip: Path, out_dir: Path) -> Path:
         hm = sess.run(["heatmap"], {"frame": x})[0].astype("<f4").reshape(H, W)
         (out_dir / f"{name}.heatmap.f32").write_bytes(hm.tobytes())
         names.append(name)
+    # One full-size camera frame (320x240, the simulator's working size), so the parity test
+    # also covers the binary's area resize: Python resizes with cv2's INTER_AREA, Rust with its
+    # own AreaResizer, then both run the model.
+    from .calibrate import procedural_frames
+
+    big, _ = next(procedural_frames(1, 320, 240, seed=GOLDEN_RESIZE_SEED))
+    write_pgm(out_dir / f"{RESIZED_GOLDEN}.pgm", big)
+    x = cv2.resize(big.astype(np.float32) / 255.0, (W, H), interpolation=cv2.INTER_AREA)[None, None]
+    hm = sess.run(["heatmap"], {"frame": x})[0].astype("<f4").reshape(H, W)
+    (out_dir / f"{RESIZED_GOLDEN}.heatmap.f32").write_bytes(hm.tobytes())
+    names.append(RESIZED_GOLDEN)
     try:
         rel = str(Path(model).resolve().relative_to(paths.REPO_ROOT))
     except ValueError:

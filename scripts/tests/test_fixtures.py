@@ -58,7 +58,7 @@ def test_golden_frames_match_onnxruntime(tmp_path: Path) -> None:
     idx_path = fixtures.write_golden(model, y4m, tmp_path / "golden")
     idx = json.loads(idx_path.read_text())
     assert idx["model_sha256"] == export.sha256(model)
-    assert idx["frames"] == [f"frame_{k:02d}" for k in range(len(fixtures.GOLDEN_FRAMES))]
+    assert idx["frames"] == [f"frame_{k:02d}" for k in range(len(fixtures.GOLDEN_FRAMES))] + [fixtures.RESIZED_GOLDEN]
     frames, _ = fixtures.read_y4m(y4m)
     for name, src in zip(idx["frames"], fixtures.GOLDEN_FRAMES):
         img = fixtures.read_pgm(tmp_path / "golden" / f"{name}.pgm")
@@ -71,3 +71,14 @@ def test_golden_frames_match_onnxruntime(tmp_path: Path) -> None:
         with torch.no_grad():
             ref = net(torch.from_numpy(img.astype(np.float32) / 255)[None, None])[0, 0].numpy()
         assert np.abs(hm - ref).max() <= 1e-5 * max(1.0, float(np.abs(ref).max()))
+    # The full-size frame: its heatmap is the model on cv2's area resize of it (what the Rust
+    # parity test compares its own resize against).
+    import cv2
+
+    big = fixtures.read_pgm(tmp_path / "golden" / f"{fixtures.RESIZED_GOLDEN}.pgm")
+    assert big.shape == (240, 320)
+    hm = np.frombuffer((tmp_path / "golden" / f"{fixtures.RESIZED_GOLDEN}.heatmap.f32").read_bytes(), "<f4")
+    small = cv2.resize(big.astype(np.float32) / 255, (96, 72), interpolation=cv2.INTER_AREA)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(small)[None, None])[0, 0].numpy()
+    assert np.abs(hm.reshape(72, 96) - ref).max() <= 1e-5 * max(1.0, float(np.abs(ref).max()))
