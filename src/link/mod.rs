@@ -1507,6 +1507,17 @@ mod tests {
         sps.iter().filter(|(_, v)| *v != [0.0; 3]).count()
     }
 
+    /// Streams frames from frame 0 until the fake autopilot has seen a mode request (at most
+    /// 5 s); returns the next frame index.
+    fn fly_until_mode_requested(link: &Link, ap: &mut FakeAp) -> u64 {
+        let (mut k, t0) = (0, Instant::now());
+        while ap.mode_requests() == 0 {
+            assert!(t0.elapsed() < Duration::from_secs(5), "no mode request");
+            k = fly_for(link, ap, k, Duration::from_millis(50));
+        }
+        k
+    }
+
     /// Issue 14.8.4: with `--engage` the mode is requested until it is confirmed; once the pilot
     /// leaves it, it is never requested again, and the setpoints stay zero; when the pilot
     /// selects it again, the non-zero commands resume (still without a request).
@@ -1514,12 +1525,7 @@ mod tests {
         let (pilot, control) = if px4 { (PX4_POSCTL, PX4_OFFBOARD) } else { (AP_LOITER, AP_GUIDED) };
         let (mut ap, address) = FakeAp::udp(px4, pilot);
         let link = test_link(&address, true);
-        let mut k = 0;
-        let t0 = Instant::now();
-        while ap.mode_requests() == 0 {
-            assert!(t0.elapsed() < Duration::from_secs(5), "no mode request");
-            k = fly_for(&link, &mut ap, k, Duration::from_millis(50));
-        }
+        let mut k = fly_until_mode_requested(&link, &mut ap);
         k = fly_for(&link, &mut ap, k, Duration::from_millis(600));
         assert_eq!(ap.mode, control, "the request was obeyed");
         let engaged = ap.setpoints(Instant::now() - Duration::from_millis(300));
@@ -1564,12 +1570,8 @@ mod tests {
         let (mut ap, address) = FakeAp::udp(false, AP_LOITER);
         ap.accept = false;
         let link = test_link(&address, true);
-        let mut k = 0;
         let t0 = Instant::now();
-        while ap.mode_requests() == 0 {
-            assert!(t0.elapsed() < Duration::from_secs(5), "no mode request");
-            k = fly_for(&link, &mut ap, k, Duration::from_millis(50));
-        }
+        let mut k = fly_until_mode_requested(&link, &mut ap);
         ap.set_mode(AP_ALT_HOLD);
         k = fly_for(&link, &mut ap, k, Duration::from_millis(200));
         let cancelled = ap.mode_requests();
