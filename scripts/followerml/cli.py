@@ -14,6 +14,7 @@ Commands:
   fill      print the procedural airframe's [leader] silhouette_fill, side and top areas
   forward-golden  rewrite tests/fixtures/forward_model_golden.json (forward.py; --check compares)
   label     hand labels of the webcam clip: contact sheets, check sheets, metrics (labels.py)
+  rangefit  fit a model's range model (blob features -> silhouette pixels, with a spread; rangefit.py)
 """
 
 from __future__ import annotations
@@ -71,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
 
     labels.add_args(sub.add_parser("label", help="webcam hand labels: sheets, check, eval"))
 
+    from . import rangefit
+
+    rangefit.add_args(sub.add_parser("rangefit", help="fit the model's range model from blob features"))
+
     args = p.parse_args(argv)
     if args.cmd == "train":
         return train.run(args)
@@ -100,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         return fixtures.run(args)
     if args.cmd == "label":
         return labels.run(args)
+    if args.cmd == "rangefit":
+        return rangefit.run(args)
     if args.cmd == "forward-golden":
         from . import forward
 
