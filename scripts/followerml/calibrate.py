@@ -62,30 +62,12 @@ def frame_gain(heatmap: np.ndarray, mask: np.ndarray, threshold: float = THRESHO
 
 def procedural_frames(n: int, width: int, height: int, seed: int = PROCEDURAL_SEED):
     """Yields (frame uint8 [H, W], coverage float32 [H, W]) of the procedural airframe at a
-    follower's poses over photographs with clutter (see the module notes); deterministic."""
-    import math
+    follower's poses over photographs with clutter (see the module notes); deterministic:
+    rangefit.render_frames with the bounding-box centre in the central 70 % of the image."""
+    from . import rangefit
 
-    from . import backgrounds, clutter, render
-    from .camera import Camera
-
-    rng = np.random.default_rng(seed)
-    cam = Camera(320, 240)  # the working resolution the simulator and the fixtures draw at
-    half_w, half_h = math.tan(math.radians(cam.hfov_deg) / 2), math.tan(math.radians(cam.vfov_deg) / 2)
-    af = render.Airframe()
-    parts = render.build_parts(af)
-    for _ in range(n):
-        img = backgrounds.random_photo_pan(rng)(0).astype(np.float32) / 255.0
-        for item in clutter.random_clutter(rng, 0):
-            item.draw(img, 0)
-        z = float(rng.uniform(1.0, 5.0))
-        u, v = rng.uniform(-0.7, 0.7, size=2)
-        pose = render.Pose((float(u) * z * half_w, float(v) * z * half_h, z), roll=float(rng.normal(0, 0.1)),
-                           pitch=float(rng.normal(0, 0.1)), yaw=float(rng.normal(0, 0.2)))
-        r = render.render(pose, cam, af, supersample=2, parts=parts, edge_inset_px=0.5)
-        img = r.over(img)
-        small = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
-        cover = cv2.resize(r.mask.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
-        yield np.clip(np.round(small * 255), 0, 255).astype(np.uint8), cover
+    fr = rangefit.render_frames(n, width, height, seed, extent=0.7, indoor_frac=0.0)
+    yield from zip(fr.frames, fr.cover)
 
 
 def _heatmap_fn(onnx_path: Path | str):

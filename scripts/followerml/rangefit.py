@@ -59,14 +59,13 @@ import json
 import math
 import subprocess
 import tempfile
-import tomllib
 from pathlib import Path
 from typing import Any, Iterator
 
 import cv2
 import numpy as np
 
-from . import paths
+from . import flightbin, paths
 
 RANGE_MODEL_KEY = "follower.range_model"
 GREENSCREEN_RANGE_MODEL_KEY = "follower.range_model_greenscreen"
@@ -96,31 +95,61 @@ class Frames:
 
 
 # -- frames ----------------------------------------------------------------------------------
-def procedural_frames(n: int, width: int, height: int, seed: int, variant: bool = False) -> Frames:
+def procedural_frames(n: int, width: int, height: int, seed: int, variant: bool = False, ideal: bool = False) -> Frames:
+    """:func:`render_frames`, cached under out/cache/ (rendering is the slow part of a fit)."""
+    name = f"rangefit_{seed}_{n}_{width}x{height}{'_variant' if variant else ''}{'_ideal' if ideal else ''}.npz"
+    path = paths.CACHE_DIR / name
+    if path.is_file():
+        z = np.load(path)
+        return Frames(z["frames"], z["cover"], z["cam_m"], z["group"])
+    fr = render_frames(n, width, height, seed, variant, ideal)
+    paths.ensure_dir(paths.CACHE_DIR)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, frames=fr.frames, cover=fr.cover, cam_m=fr.cam_m, group=fr.group)
+    tmp.replace(path)
+    return fr
+
+
+def render_frames(n: int, width: int, height: int, seed: int, variant: bool = False, ideal: bool = False,
+                  extent: float = 0.95, indoor_frac: float = 0.5) -> Frames:
     """Renders of the procedural airframe (a random variant per frame with ``variant``) at a
-    follower's poses; deterministic in ``seed``."""
+    follower's poses: 1-5 m, the bounding-box centre anywhere in the central ``extent`` of the
+    image, roll and pitch 0.1 rad, yaw 0.2 rad (1 sigma), over an indoor scene (a fraction
+    ``indoor_frac``) or a photograph, with moving-clutter items; drawn at 320x240 and
+    area-resized to the model input. Deterministic in ``seed``. With ``ideal``, the simulator's
+    exact-segmentation look (followersim.ideal: a uniformly dark leader with opaque discs over
+    flat gray, no clutter), for the range model of its threshold "model". (calibrate's blob area
+    gain uses the same renders, extent 0.7, photographs only.)"""
     from . import backgrounds, clutter, render
     from .camera import Camera
+
+    def exact_look(af: render.Airframe) -> render.Airframe:
+        g = render.EXACT_LOOK_LEADER_GRAY
+        return dataclasses.replace(af, prop_opacity=1.0, body_gray=g, arm_gray=g, motor_gray=g, prop_gray=g, gear_gray=g)
 
     rng = np.random.default_rng(seed)
     cam = Camera(320, 240)
     half_w, half_h = math.tan(math.radians(cam.hfov_deg) / 2), math.tan(math.radians(cam.vfov_deg) / 2)
-    base = render.Airframe()
+    base = exact_look(render.Airframe()) if ideal else render.Airframe()
     base_parts = render.build_parts(base)
     frames = np.zeros((n, height, width), np.uint8)
     cover = np.zeros((n, height, width), np.float32)
     cam_m = np.zeros((n, 3))
     for k in range(n):
-        bg = backgrounds.random_indoor_pan(rng) if rng.random() < 0.5 else backgrounds.random_photo_pan(rng)
-        img = bg(0).astype(np.float32) / 255.0
-        for item in clutter.random_clutter(rng, 0):
-            item.draw(img, 0)
+        if ideal:
+            img = np.full((cam.height, cam.width), render.EXACT_LOOK_BACKGROUND_GRAY, np.float32)
+        else:
+            indoor = indoor_frac > 0 and rng.random() < indoor_frac
+            bg = backgrounds.random_indoor_pan(rng) if indoor else backgrounds.random_photo_pan(rng)
+            img = bg(0).astype(np.float32) / 255.0
+            for item in clutter.random_clutter(rng, 0):
+                item.draw(img, 0)
         af, parts = (base, base_parts)
         if variant:
-            af = render.random_airframe(rng)
+            af = exact_look(render.random_airframe(rng)) if ideal else render.random_airframe(rng)
             parts = render.build_parts(af)
         z = float(rng.uniform(1.0, 5.0))
-        u, v = rng.uniform(-0.95, 0.95, size=2)
+        u, v = rng.uniform(-extent, extent, size=2)
         pose = render.Pose((float(u) * z * half_w, float(v) * z * half_h, z), roll=float(rng.normal(0, 0.1)),
                            pitch=float(rng.normal(0, 0.1)), yaw=float(rng.normal(0, 0.2)))
         r = render.render(pose, cam, af, supersample=2, parts=parts, edge_inset_px=0.5)
@@ -153,27 +182,18 @@ def greenscreen_frames(width: int, height: int, n_pairs: int) -> Frames:
 def binary_features(frames: np.ndarray, onnx_path: Path, binary: Path | None = None) -> list[dict[str, Any] | None]:
     """Per frame, the telemetry's ``centroid_px`` and ``blob_features`` of ``follower replay``
     on these frames (None where there was no blob), in ``"largest"`` blob mode."""
-    from followersim import binary as binmod
-    from followersim.y4m import Y4mWriter
-
-    exe = binary or binmod.find_binary()
-    if exe is None:
-        raise RuntimeError("no follower binary: run scripts/setup.sh (cargo build --release)")
+    exe = binary or flightbin.find_binary(required=True)
     n, h, w = frames.shape
-    base = paths.REPO_ROOT / "config" / "follower.toml"
-    with open(base, "rb") as fh:
-        cfg = tomllib.load(fh)
-    binmod._absolutise(cfg, paths.REPO_ROOT)
-    cfg = binmod.merge_config(cfg, {"inference": {"model": str(Path(onnx_path).resolve()), "input_width": w,
+    cfg = flightbin.project_config({"inference": {"model": str(Path(onnx_path).resolve()), "input_width": w,
                                                   "input_height": h},
                                     "measure": {"blob": "largest"}})
     with tempfile.TemporaryDirectory(prefix="rangefit_") as tmp:
         d = Path(tmp)
-        (d / "follower.toml").write_text(binmod.dump_toml(cfg))
-        with open(d / "frames.y4m", "wb") as fh:
-            wr = Y4mWriter(fh, w, h, 30.0)
+        (d / "follower.toml").write_text(flightbin.dump_toml(cfg))
+        with open(d / "frames.y4m", "wb") as fh:  # mono Y4M, the binary's replay input
+            fh.write(f"YUV4MPEG2 W{w} H{h} F30:1 Ip A1:1 Cmono\n".encode())
             for f in frames:
-                wr.write(np.ascontiguousarray(f), flush=False)
+                fh.write(b"FRAME\n" + np.ascontiguousarray(f, dtype=np.uint8).tobytes())
         res = subprocess.run([str(exe), "replay", str(d / "frames.y4m"), "--config", str(d / "follower.toml"),
                               "--telemetry", str(d / "t.jsonl"), "--no-progress"], capture_output=True, text=True)
         if res.returncode != 0:
@@ -313,11 +333,11 @@ def _xy(frames: Frames, feats: list[dict[str, Any] | None]) -> tuple[np.ndarray,
     return idx, x, y
 
 
-def fit_procedural(onnx_path: Path, n_fit: int, n_test: int) -> dict[str, Any]:
+def fit_procedural(onnx_path: Path, n_fit: int, n_test: int, ideal: bool = False) -> dict[str, Any]:
     w, h = model_size(onnx_path)
-    sets = {"fit": procedural_frames(n_fit, w, h, FIT_SEED),
-            "held_out_seed": procedural_frames(n_test, w, h, HELD_OUT_SEED),
-            "held_out_airframe": procedural_frames(n_test, w, h, VARIANT_SEED, variant=True)}
+    sets = {"fit": procedural_frames(n_fit, w, h, FIT_SEED, ideal=ideal),
+            "held_out_seed": procedural_frames(n_test, w, h, HELD_OUT_SEED, ideal=ideal),
+            "held_out_airframe": procedural_frames(n_test, w, h, VARIANT_SEED, variant=True, ideal=ideal)}
     data = {k: (fr, binary_features(fr.frames, onnx_path)) for k, fr in sets.items()}
     xy = {k: _xy(fr, ft) for k, (fr, ft) in data.items()}
     _, x, y = xy["fit"]
@@ -330,7 +350,7 @@ def fit_procedural(onnx_path: Path, n_fit: int, n_test: int) -> dict[str, Any]:
                      "usable_frac": len(idx) / len(fr)}
         if k == "held_out_seed":
             scores[k]["pose"] = {"fitted": pose_score(model, fr, ft, idx, xt), "gain": pose_score(gain, fr, ft, idx, xt)}
-    model["airframe"] = "procedural"
+    model["airframe"] = "procedural_ideal_look" if ideal else "procedural"
     model["fit"] = {"frames": int(len(y)), "seed": FIT_SEED, "gain_estimator_g": round(gain["gain"], 4)}
     return {"model": model, "scores": scores}
 
@@ -394,6 +414,8 @@ def describe(model: dict[str, Any]) -> str:
 def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("onnx", help="exported model")
     p.add_argument("--airframe", choices=("procedural", "greenscreen", "both"), default="both")
+    p.add_argument("--ideal", action="store_true",
+                   help="procedural frames in the exact-segmentation look (for followersim.ideal's threshold model)")
     p.add_argument("--n-fit", type=int, default=1500, help="procedural frames to fit on")
     p.add_argument("--n-test", type=int, default=500, help="procedural frames per held-out set")
     p.add_argument("--n-pairs", type=int, default=200, help="greenscreen test pairs per fold block")
@@ -405,10 +427,10 @@ def run(args: argparse.Namespace) -> int:
     onnx_path = Path(args.onnx)
     report: dict[str, Any] = {"onnx": str(onnx_path), "command": "python -m followerml rangefit " + " ".join(
         [args.onnx, "--airframe", args.airframe, "--n-fit", str(args.n_fit), "--n-test", str(args.n_test),
-         "--n-pairs", str(args.n_pairs)])}
+         "--n-pairs", str(args.n_pairs)] + (["--ideal"] if args.ideal else []))}
     todo = []
     if args.airframe in ("procedural", "both"):
-        todo.append(("procedural", RANGE_MODEL_KEY, lambda: fit_procedural(onnx_path, args.n_fit, args.n_test)))
+        todo.append(("procedural", RANGE_MODEL_KEY, lambda: fit_procedural(onnx_path, args.n_fit, args.n_test, args.ideal)))
     if args.airframe in ("greenscreen", "both"):
         todo.append(("greenscreen", GREENSCREEN_RANGE_MODEL_KEY, lambda: fit_greenscreen(onnx_path, args.n_pairs)))
     for name, key, go in todo:

@@ -30,6 +30,12 @@ from .camera import HEIGHT_M, WIDTH_M, Camera
 R_LEVEL = forward.CAMERA_FROM_BODY_FORWARD
 
 
+# The exact-segmentation look (followersim.ideal, followerml.rangefit --ideal): a uniformly dark
+# leader with opaque discs over flat gray, so a threshold halfway between finds its silhouette.
+EXACT_LOOK_LEADER_GRAY = 0.1
+EXACT_LOOK_BACKGROUND_GRAY = 0.5
+
+
 @dataclass(frozen=True)
 class Airframe:
     """Geometry and appearance. Defaults: a 450-class X-frame, 0.50 m wide, 0.15 m tall."""

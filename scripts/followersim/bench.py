@@ -1,13 +1,17 @@
 """``scripts/bench_sim``: every scenario with the Siamese model and the w_s = 0 baseline.
 
     scripts/bench_sim [--out DIR] [--scenarios PATH ...] [--models NAME_OR_PATH ...]
-                      [--no-ideal] [--no-floor] [--quick] [--no-plots]
+                      [--estimators fitted area] [--no-ideal] [--no-floor] [--quick] [--no-plots]
 
 For each scenario (default: every ``scripts/scenarios/*.toml``) it runs the real binary with
 each model (default ``siamese`` and ``baseline``), the real binary with exact segmentation
 ("ideal", see ``followersim.ideal``: what range from area, the filter and the control law cost),
 and the ground-truth stand-in controller ("floor": what the airframe dynamics and the control
 law alone cost, with perfect perception),
+each with every range estimator asked for (``--estimators``, default both: ``fitted``, the
+model's fitted range model from blob features, ``inference.range_model = "model"``, labelled
+by the model's name; ``area``, range from blob area with the one blob area gain,
+``inference.range_model = "area"``, labelled ``NAME:area``), in the same run,
 then prints the table side by side and writes ``DIR/bench.json`` and ``DIR/bench.md`` (the
 table for the README), with each run's results and plots under ``DIR/<scenario>/<model>/``.
 ``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting);
@@ -40,6 +44,7 @@ from .range_study import fix_errors
 from .runner import SimError, run
 
 SCEN_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+ESTIMATORS = binmod.RANGE_ESTIMATORS
 
 COLUMNS = [  # key, header, scale, format
     ("track_error_mean_m", "track mean cm", 100, "{:.1f}"),
@@ -54,12 +59,13 @@ COLUMNS = [  # key, header, scale, format
     # the centroid and range from the area, shown apart.
     ("lateral_median_m", "raw fix lateral median cm", 100, "{:.1f}"),
     ("range_ratio_median", "raw fix range ratio median", 1, "{:.2f}"),
+    ("range_ratio_p90_abs_dev", "raw fix range ratio p90 |r-1|", 1, "{:.2f}"),
 ]
 
 
 # Figures that need the binary's estimate: the ground-truth controller has none.
 PERCEPTION = ("localization_error_mean_m", "detection_rate", "false_lock_frac", "reacquire_mean_s",
-              "lateral_median_m", "range_ratio_median")
+              "lateral_median_m", "range_ratio_median", "range_ratio_p90_abs_dev")
 
 
 def _fmt(v: Any, scale: float, fmt: str) -> str:
@@ -113,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(binmod.REPO / "out" / "bench_sim"))
     ap.add_argument("--scenarios", nargs="*", default=[], help="scenario files or folders (default: all)")
     ap.add_argument("--models", nargs="*", default=["siamese", "baseline"])
+    ap.add_argument("--estimators", nargs="+", choices=tuple(ESTIMATORS), default=list(ESTIMATORS),
+                    help="range estimators to run each model with (default: both)")
     ap.add_argument("--no-floor", action="store_true", help="skip the ground-truth controller runs")
     ap.add_argument("--no-ideal", action="store_true", help="skip the ideal-perception runs")
     ap.add_argument("--quick", action="store_true", help="cap each scenario at 20 s (smoke run)")
@@ -145,12 +153,14 @@ def main(argv: list[str] | None = None) -> int:
         runs = [(label, "binary", path, sc) for label, path in models]
         if not a.no_ideal:
             runs.append(("ideal", "binary", ideal_model, ideal.ideal_scenario(sc)))
+        runs = [(label + ESTIMATORS[e][0], ctl, path, run_sc, ESTIMATORS[e][1])
+                for label, ctl, path, run_sc in runs for e in a.estimators]
         if not a.no_floor:
-            runs.append(("floor", "oracle", None, sc))
-        for label, ctl, path, run_sc in runs:
-            d = out / sc.name / label
+            runs.append(("floor", "oracle", None, sc, None))
+        for label, ctl, path, run_sc, extra in runs:
+            d = out / sc.name / label.replace(":", "_")
             try:
-                res = run(run_sc, d, model=path, controller=ctl, progress=sys.stderr.isatty())
+                res = run(run_sc, d, model=path, controller=ctl, progress=sys.stderr.isatty(), config_extra=extra)
                 doc = write_outputs(res, d, plots=not a.no_plots)
             except SimError as e:
                 print(f"bench_sim: {sc.name} / {label}: {e}", file=sys.stderr)
@@ -168,21 +178,25 @@ def main(argv: list[str] | None = None) -> int:
                   f"det {_fmt(row['detection_rate'], 100, '{:3.0f}')}%  "
                   f"false-lock {_fmt(row['false_lock_frac'], 100, '{:4.1f}')}%  "
                   f"max cmd {row['max_cmd_mps']:.3f}  ({row['wall_s']:.0f} s)", flush=True)
-    labels = [m for m, _ in models]
-    md = table(rows, labels, not a.no_floor, not a.no_ideal)
+    labels = [m + ESTIMATORS[e][0] for m, _ in models for e in a.estimators]
+    if not a.no_ideal:
+        labels += ["ideal" + ESTIMATORS[e][0] for e in a.estimators]
+    md = table(rows, labels, not a.no_floor)
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=binmod.REPO, capture_output=True,
                                 text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
         commit = ""
-    meta = {"binary": str(exe), "models": {m: str(p) for m, p in models}, "commit": commit,
+    meta = {"binary": str(exe), "models": {m: str(p) for m, p in models}, "estimators": a.estimators, "commit": commit,
             "host": platform.node(), "quick": a.quick, "wall_s": round(time.monotonic() - t0, 1),
             "paper": PAPER, "goal": GOAL}
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    shown = labels + ([] if a.no_ideal else ["ideal"]) + ([] if a.no_floor else ["floor"])
-    note = (f"Each cell: {' / '.join(shown)}. ideal = the real binary with exact segmentation (flat "
-            "background, uniformly dark leader, a threshold 'model': what range from area, the filter "
+    shown = labels + ([] if a.no_floor else ["floor"])
+    note = (f"Each cell: {' / '.join(shown)}. NAME = the model with its fitted range model (blob "
+            "features -> silhouette pixels, followerml rangefit), NAME:area = the same model with range "
+            "from area and one blob area gain; ideal = the real binary with exact segmentation (flat "
+            "background, uniformly dark leader, a threshold 'model': what localisation, the filter "
             "and the control law cost); floor = ground-truth controller (what the airframe and the "
             "control law alone cost). "
             f"Paper: track {PAPER['track_error_mean_m'] * 100:.0f} cm, localisation "

@@ -1,8 +1,8 @@
 """Finding, configuring and launching the real ``follower fly`` binary, unchanged.
 
-- The binary: ``$FOLLOWER_BIN``, else ``target/release/follower``, else ``target/debug/follower``
-  (release preferred). The simulator never builds it: ``scripts/setup.sh`` (the README's setup)
-  does.
+- The binary: followerml.flightbin.find_binary (``$FOLLOWER_BIN``, else the newer of
+  ``target/release/follower`` and ``target/debug/follower``). The simulator never builds it:
+  ``scripts/setup.sh`` (the README's setup) does.
 - The models: ``models/follower_siamese_96x72.onnx`` (w_s = 0.1) and
   ``models/follower_baseline_96x72.onnx`` (w_s = 0); ``--model`` takes any path.
 - The configuration: the project's ``config/follower.toml`` (when present) with the scenario's
@@ -27,6 +27,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from followerml import flightbin
 from followerml import paths as fml_paths
 
 from .scenario import Scenario
@@ -38,26 +39,15 @@ MODELS = {
 }
 
 
-_NOTED_STALE = False
+find_binary = flightbin.find_binary
 
-
-def find_binary() -> Path | None:
-    env = os.environ.get("FOLLOWER_BIN")
-    if env:
-        p = Path(env)
-        return p if p.is_file() and os.access(p, os.X_OK) else None
-    found = [REPO / "target" / sub / "follower" for sub in ("release", "debug")]
-    found = [p for p in found if p.is_file() and os.access(p, os.X_OK)]
-    if not found:
-        return None
-    global _NOTED_STALE
-    if len(found) == 2 and found[0].stat().st_mtime + 60 < found[1].stat().st_mtime and not _NOTED_STALE:
-        import sys
-
-        _NOTED_STALE = True
-        print(f"sim: note: {found[0]} is older than {found[1]}; using release (rebuild it with "
-              "cargo build --release if the sources changed)", file=sys.stderr)
-    return found[0]
+# Range estimators the benches compare -> (label suffix, the binary's config for it): the
+# model's fitted range model (blob features -> silhouette pixels; range from area with the gain
+# when the file has none), and range from area with the one blob area gain.
+RANGE_ESTIMATORS: dict[str, tuple[str, dict[str, Any] | None]] = {
+    "fitted": ("", None),
+    "area": (":area", {"inference": {"range_model": "area"}}),
+}
 
 
 def resolve_model(model: str | None) -> Path:
@@ -69,65 +59,11 @@ def resolve_model(model: str | None) -> Path:
     return Path(model).resolve()
 
 
-# -- a tiny TOML writer (tomllib reads; the standard library has no writer) -------------------
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"cannot write non-finite {v} to TOML")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a valid TOML basic string
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def dump_toml(data: dict[str, Any]) -> str:
-    lines: list[str] = []
-    scalars = {k: v for k, v in data.items() if not isinstance(v, dict)}
-    for k, v in scalars.items():
-        lines.append(f"{k} = {_toml_value(v)}")
-
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        sc = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        if sc or not d:
-            lines.append("")
-            lines.append(f"[{prefix}]")
-            for k, v in sc.items():
-                lines.append(f"{k} = {_toml_value(v)}")
-        for k, v in d.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}", v)
-
-    for k, v in data.items():
-        if isinstance(v, dict):
-            table(k, v)
-    return "\n".join(lines) + "\n"
-
-
-def merge_config(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """`over` on top of `base`, table by table."""
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge_config(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
-def _absolutise(cfg: dict[str, Any], base_dir: Path) -> None:
-    """Relative paths in the project config resolve against its folder's parent (the repo)."""
-    for sec, key in (("inference", "model"), ("inference", "onnxruntime_library"),
-                     ("link", "signing_key_file"), ("recorder", "dir")):
-        v = cfg.get(sec, {}).get(key)
-        if isinstance(v, str) and v and not Path(v).is_absolute():
-            cfg[sec][key] = str((base_dir / v).resolve())
+# The config writer is followerml.flightbin's (one copy for the simulator, the hardening scripts
+# and the range fit).
+dump_toml = flightbin.dump_toml
+merge_config = flightbin.merge_config
+_absolutise = flightbin.absolutise
 
 
 def write_config(sc: Scenario, out_dir: Path, model: Path, link: str,

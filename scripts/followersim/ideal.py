@@ -21,8 +21,9 @@ from pathlib import Path
 
 from .scenario import BackgroundSpec, ClutterSpec, Scenario
 
-LEADER_GRAY = 0.1
-BACKGROUND_GRAY = 0.5
+from followerml.render import EXACT_LOOK_BACKGROUND_GRAY as BACKGROUND_GRAY
+from followerml.render import EXACT_LOOK_LEADER_GRAY as LEADER_GRAY
+
 CUT = (LEADER_GRAY + BACKGROUND_GRAY) / 2  # half coverage
 GAIN = 100.0
 H_M = 0.85

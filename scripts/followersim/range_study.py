@@ -1,7 +1,7 @@
 """``scripts/bench_range``: how far the leader stays resolved and tracked, per model resolution.
 
     scripts/bench_range [--out DIR] [--distances 2 4 5 6 8] [--duration S]
-                        [--model WxH=PATH ...] [--no-plots]
+                        [--model WxH=PATH ...] [--estimators fitted area] [--no-plots]
 
 For each model (default: the shipped 96x72 Siamese model and the 192x144 one, when present)
 and each distance D, the real binary watches a leader hovering with a slow 0.2 m vertical
@@ -12,7 +12,10 @@ acts on a biased range would fly itself to another distance. ``--closed-loop`` l
 binary fly (formation offset D behind the leader) and adds the track error. Printed per
 distance: the leader's size in pixels, detection rate, localisation error and false locks.
 Bearing (from the centroid) and range (from the area) are shown apart: the median lateral
-error and the median ratio of estimated to true range of the raw fixes. "Resolved" here means
+error and the median ratio of estimated to true range of the raw fixes (with the 90th
+percentile of its distance from 1). Each model runs with each range estimator asked for,
+side by side: ``WxH`` with its fitted range model, ``WxH:area`` with range from area and the
+one blob area gain. "Resolved" here means
 detected on at least half of the frames with a median lateral error under 5 % of the
 distance; the script's last line names the farthest such distance for each model.
 
@@ -63,8 +66,8 @@ def scenario_at(distance_m: float, width: int, height: int, duration_s: float, s
 
 def fix_errors(run_dir: Path) -> dict[str, float | None]:
     """From the binary's raw per-frame fixes (telemetry ``leader_cam_m``) against the truth:
-    the median lateral (bearing) error in metres and the median ratio of estimated to true
-    range, over the visible frames with a fix. Bearing comes from the centroid, range from the
+    the median lateral (bearing) error in metres, and the median ratio of estimated to true
+    range with the 90th percentile of its distance from 1, over the visible frames with a fix. Bearing comes from the centroid, range from the
     area: the two fail differently, so they are shown apart."""
     tel_path = binmod.find_telemetry(run_dir)
     truth = {f["k"]: f for f in map(json.loads, (run_dir / "frames.jsonl").read_text().splitlines())}
@@ -78,7 +81,8 @@ def fix_errors(run_dir: Path) -> dict[str, float | None]:
         lat.append(float(np.hypot(est[0] - true[0], est[1] - true[1])))
         ratio.append(est[2] / true[2])
     return {"lateral_median_m": float(np.median(lat)) if lat else None,
-            "range_ratio_median": float(np.median(ratio)) if ratio else None}
+            "range_ratio_median": float(np.median(ratio)) if ratio else None,
+            "range_ratio_p90_abs_dev": float(np.quantile(np.abs(np.asarray(ratio) - 1), 0.9)) if ratio else None}
 
 
 def resolved(row: dict[str, Any]) -> bool:
@@ -98,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--closed-loop", action="store_true", help="let the binary fly (default: hold)")
     ap.add_argument("--acquire-max-range-m", type=float, default=12.0,
                     help="the binary's track.acquire_max_range_m for these runs (default 12, its max_range_m)")
+    ap.add_argument("--estimators", nargs="+", choices=tuple(binmod.RANGE_ESTIMATORS),
+                    default=list(binmod.RANGE_ESTIMATORS),
+                    help="range estimators to run each model with, side by side (default: both; "
+                         "SIZE is the fitted one, SIZE:area range from area with the gain)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
     if binmod.find_binary() is None:
@@ -115,14 +123,17 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     out = Path(a.out)
     rows: list[dict[str, Any]] = []
-    for size, path in models.items():
-        w, h = (int(v) for v in size.lower().split("x"))
+    runs = [(model_size + binmod.RANGE_ESTIMATORS[e][0], model_size, path, binmod.RANGE_ESTIMATORS[e][1])
+            for model_size, path in models.items() for e in a.estimators]
+    for size, model_size, path, extra in runs:
+        w, h = (int(v) for v in model_size.lower().split("x"))
         for d in a.distances:
             sc = scenario_at(d, w, h, a.duration, closed_loop=a.closed_loop)
-            run_dir = out / size / f"{d:g}m"
+            run_dir = out / size.replace(":", "_") / f"{d:g}m"
             try:
                 res = run(sc, run_dir, model=path, controller="binary", progress=False,
-                          config_extra={"track": {"acquire_max_range_m": a.acquire_max_range_m}})
+                          config_extra=binmod.merge_config({"track": {"acquire_max_range_m": a.acquire_max_range_m}},
+                                                           extra or {}))
                 doc = write_outputs(res, run_dir, plots=not a.no_plots)
             except SimError as e:
                 print(f"bench_range: {size} at {d:g} m: {e}", file=sys.stderr)
@@ -142,8 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"track {fmt(row['track_error_mean_m']):>6s} cm  false lock {fmt(row['false_lock_frac'])}%", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_range.json").write_text(json.dumps(rows, indent=2) + "\n")
-    sizes = list(models)
-    lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / lateral cm / range ratio / loc cm"
+    sizes = [r[0] for r in runs]
+    lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / lateral cm / range ratio (p90 abs dev) / loc cm"
                                           + (" / track cm" if a.closed_loop else "") for s in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for d in a.distances:
@@ -155,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             f = lambda v, k=100.0, p="{:.0f}": "-" if v is None else p.format(v * k)  # noqa: E731
             cells.append(f"{f(r['leader_px'], 1)} / {f(r['detection_rate'])} / "
-                         f"{f(r['lateral_median_m'], 100, '{:.1f}')} / {f(r['range_ratio_median'], 1, '{:.2f}')} / "
+                         f"{f(r['lateral_median_m'], 100, '{:.1f}')} / {f(r['range_ratio_median'], 1, '{:.2f}')} "
+                         f"({f(r['range_ratio_p90_abs_dev'], 1, '{:.2f}')}) / "
                          f"{f(r['localization_error_mean_m'], 100, '{:.1f}')}"
                          + (f" / {f(r['track_error_mean_m'], 100, '{:.1f}')}" if a.closed_loop else ""))
         lines.append("| " + " | ".join(cells) + " |")

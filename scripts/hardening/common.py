@@ -8,22 +8,17 @@ import socket
 import subprocess
 from pathlib import Path
 
+from followerml import flightbin
+
 REPO = Path(__file__).resolve().parents[2]
 CLIP = REPO / "tests" / "fixtures" / "replay_clip.y4m"
 SHIPPED_MODEL = REPO / "models" / "follower_siamese_96x72.onnx"
 
 
 def find_binary(required: bool = True) -> Path | None:
-    """``$FOLLOWER_BIN``, else the newer of target/release/follower and target/debug/follower
-    (``cargo test`` builds the debug one; a release binary older than it is stale)."""
-    env = os.environ.get("FOLLOWER_BIN")
-    cands = [Path(env)] if env else [REPO / "target" / "release" / "follower", REPO / "target" / "debug" / "follower"]
-    found = [c for c in cands if c.is_file() and os.access(c, os.X_OK)]
-    if found:
-        return max(found, key=lambda p: p.stat().st_mtime)
-    if required:
-        raise SystemExit(f"no follower binary at {', '.join(map(str, cands))}: run cargo build --release")
-    return None
+    """The follower binary: followerml.flightbin's choice (``$FOLLOWER_BIN``, else the newer of
+    target/release/follower and target/debug/follower)."""
+    return flightbin.find_binary(required)
 
 
 def standin_model(out: Path, width: int = 96, height: int = 72) -> Path:

@@ -61,9 +61,9 @@ def test_design_row_follows_the_documented_features() -> None:
 
 
 def test_features_come_from_the_binary_on_rendered_frames(tmp_path) -> None:
-    from followersim import binary as binmod
+    from followerml import flightbin, paths
 
-    exe, model = binmod.find_binary(), binmod.MODELS["siamese"]
+    exe, model = flightbin.find_binary(), paths.MODELS_DIR / "follower_siamese_96x72.onnx"
     if exe is None or not model.is_file():
         pytest.skip("needs the release binary and the shipped model (scripts/setup.sh)")
     fr = rangefit.procedural_frames(12, 96, 72, seed=7)
