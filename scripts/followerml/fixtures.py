@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import backgrounds, clutter, paths, render
+from . import backgrounds, clutter, paths, render, y4m
 from .camera import Camera
 
 FPS = 24
@@ -85,28 +85,13 @@ def make_clip() -> tuple[np.ndarray, list[dict]]:
 
 
 def write_y4m(path: Path, frames: np.ndarray, fps: int = FPS) -> None:
-    n, h, w = frames.shape
-    with open(path, "wb") as f:
-        f.write(f"YUV4MPEG2 W{w} H{h} F{fps}:1 Ip A1:1 Cmono\n".encode())
-        for fr in frames:
-            f.write(b"FRAME\n")
-            f.write(np.ascontiguousarray(fr, np.uint8).tobytes())
+    y4m.write_mono(path, frames, fps)
 
 
 def read_y4m(path: Path) -> tuple[np.ndarray, dict]:
-    """Mono Y4M reader (for tests and golden frames)."""
-    data = Path(path).read_bytes()
-    head, rest = data.split(b"\n", 1)
-    fields = dict((tok[:1].decode(), tok[1:].decode()) for tok in head.split(b" ")[1:])
-    w, h = int(fields["W"]), int(fields["H"])
-    frames = []
-    while rest:
-        line, rest = rest.split(b"\n", 1)
-        if not line.startswith(b"FRAME"):
-            raise ValueError("bad Y4M frame header")
-        frames.append(np.frombuffer(rest[:w * h], np.uint8).reshape(h, w))
-        rest = rest[w * h:]
-    return np.stack(frames), fields
+    """The clip's luma planes, stacked, and its header fields."""
+    fields, it = y4m.read(path)
+    return np.stack(list(it)), fields
 
 
 def write_pgm(path: Path, img: np.ndarray) -> None:

@@ -89,6 +89,24 @@ def project(cam_m: np.ndarray, width: float, height: float, fx: float, fy: float
     return np.stack([width / 2 + fx * p[..., 0] / z, height / 2 + fy * p[..., 1] / z], axis=-1)
 
 
+def rot_x(a: float) -> np.ndarray:
+    """Rotation by ``a`` rad about x (right-handed)."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    """Rotation by ``a`` rad about y."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    """Rotation by ``a`` rad about z."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def euler_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R_z(yaw) R_y(pitch) R_x(roll), with nalgebra's ``Rotation3::from_euler_angles`` terms."""
     sr, cr = math.sin(roll), math.cos(roll)
@@ -106,11 +124,7 @@ def mount_rotation(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndar
 
 def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     """level <- body for the follower's roll and pitch (rad): R_y(pitch) R_x(roll)."""
-    sr, cr = math.sin(roll_rad), math.cos(roll_rad)
-    sp, cp = math.sin(pitch_rad), math.cos(pitch_rad)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    return ry @ rx
+    return rot_y(pitch_rad) @ rot_x(roll_rad)
 
 
 def face_areas_m2(leader: Mapping[str, float] | None = None) -> np.ndarray:

@@ -65,7 +65,7 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from . import flightbin, paths
+from . import flightbin, paths, y4m
 
 RANGE_MODEL_KEY = "follower.range_model"
 GREENSCREEN_RANGE_MODEL_KEY = "follower.range_model_greenscreen"
@@ -190,10 +190,7 @@ def binary_features(frames: np.ndarray, onnx_path: Path, binary: Path | None = N
     with tempfile.TemporaryDirectory(prefix="rangefit_") as tmp:
         d = Path(tmp)
         (d / "follower.toml").write_text(flightbin.dump_toml(cfg))
-        with open(d / "frames.y4m", "wb") as fh:  # mono Y4M, the binary's replay input
-            fh.write(f"YUV4MPEG2 W{w} H{h} F30:1 Ip A1:1 Cmono\n".encode())
-            for f in frames:
-                fh.write(b"FRAME\n" + np.ascontiguousarray(f, dtype=np.uint8).tobytes())
+        y4m.write_mono(d / "frames.y4m", frames, 30.0)
         res = subprocess.run([str(exe), "replay", str(d / "frames.y4m"), "--config", str(d / "follower.toml"),
                               "--telemetry", str(d / "t.jsonl"), "--no-progress"], capture_output=True, text=True)
         if res.returncode != 0:

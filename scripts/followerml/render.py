@@ -140,13 +140,7 @@ def build_parts(af: Airframe) -> list[Part]:
 
 def rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Body-to-level rotation, ZYX (yaw, then pitch, then roll) convention."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return rz @ ry @ rx
+    return forward.euler_zyx(roll, pitch, yaw)
 
 
 def to_camera(verts: np.ndarray, pose: Pose) -> np.ndarray:

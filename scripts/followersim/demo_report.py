@@ -34,24 +34,16 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from followerml import forward
+
 REPO = Path(__file__).resolve().parents[2]
 PAPER_LOCALISATION_MEAN_CM = 18.0  # Dunn and Tron, the mean localisation error they report
 
 
 # --- frames -----------------------------------------------------------------------------------
 
-def mount_rotation(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Body-from-camera rotation, as the binary builds it (``config::mount_rotation``):
-    R = Rz(yaw) Ry(pitch) Rx(roll) B, where B maps a forward camera's axes (x right, y down,
-    z forward) onto the body's FRD axes."""
-    b = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx @ b
+# Body-from-camera rotation, as the binary builds it (``config::mount_rotation``).
+mount_rotation = forward.mount_rotation
 
 
 def camera_mount(config: Path | None) -> tuple[np.ndarray, np.ndarray]:
@@ -201,8 +193,8 @@ def _rel(p: Path) -> str:
 def read_y4m_rgb(path: Path) -> tuple[dict[str, str], Iterator[np.ndarray]]:
     """Header fields and an iterator over RGB frames (uint8, H x W x 3) of a Y4M file: mono,
     4:2:0 (``C420jpeg`` full range; the other 4:2:0 tags as BT.601 video range) or 4:4:4
-    (planes from ``followersim.y4m.read_planes``: the overlay's heatmap tint is in the chroma)."""
-    from .y4m import read_planes
+    (planes from ``followerml.y4m.read_planes``: the overlay's heatmap tint is in the chroma)."""
+    from followerml.y4m import read_planes
 
     fields, planes = read_planes(path, truncated_ok=True)
     cs = fields.get("C", "420jpeg")

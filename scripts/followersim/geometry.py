@@ -29,24 +29,14 @@ G = 9.80665  # m/s^2
 BODY_TO_CAM = forward.CAMERA_FROM_BODY_FORWARD
 
 
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+# The rotations are followerml.forward's (one copy for the renderer, the simulator and the
+# binary's formulas).
+rot_x, rot_y, rot_z = forward.rot_x, forward.rot_y, forward.rot_z
 
 
 def euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Body-to-world rotation, ZYX convention (same as followerml.render.rotation)."""
-    return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+    """Body-to-world rotation, ZYX convention: R_z(yaw) R_y(pitch) R_x(roll)."""
+    return forward.euler_zyx(roll, pitch, yaw)
 
 
 def matrix_to_euler(r: np.ndarray) -> tuple[float, float, float]:

@@ -41,7 +41,7 @@ from .leader import Leader
 from .oracle import Oracle
 from .scenario import Scenario
 from .scene import CameraSim, GreenscreenLeader
-from .y4m import Y4mWriter
+from followerml.y4m import Y4mWriter
 
 
 # After a mode change the HEARTBEAT goes out at once and the loop pauses this long (wall time)
@@ -205,7 +205,7 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
             config_extra = binmod.merge_config(camera.leader.leader_config(model_path), config_extra or {})
         driver = _BinaryDriver(sc, out_dir, core, model_path, config_extra, fly_args)
     elif controller == "oracle":
-        oracle = Oracle(offset)
+        oracle = Oracle.from_config(offset)
     else:
         raise ValueError(f"unknown controller {controller!r}")
 

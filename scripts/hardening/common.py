@@ -8,7 +8,7 @@ import socket
 import subprocess
 from pathlib import Path
 
-from followerml import flightbin
+from followerml import flightbin, y4m
 
 REPO = Path(__file__).resolve().parents[2]
 CLIP = REPO / "tests" / "fixtures" / "replay_clip.y4m"
@@ -64,29 +64,17 @@ def _toml_str(p: Path) -> str:
 
 
 def read_y4m(path: Path) -> tuple[bytes, float, int, int, list[bytes]]:
-    """Header line, frame rate, width, height and luma planes of a Y4M file (mono or 4:2:0)."""
-    b = path.read_bytes()
-    nl = b.index(b"\n")
-    header = b[:nl + 1]
-    toks = b[:nl].decode().split(" ")
-    w = int(next(t[1:] for t in toks if t.startswith("W")))
-    h = int(next(t[1:] for t in toks if t.startswith("H")))
-    num, den = next(t[1:] for t in toks if t.startswith("F")).split(":")
-    mono = any(t.startswith("Cmono") for t in toks)
-    size = w * h if mono else w * h + 2 * ((w + 1) // 2) * ((h + 1) // 2)
-    frames, i = [], nl + 1
-    while i < len(b):
-        e = b.index(b"\n", i)
-        frames.append(b[e + 1:e + 1 + w * h])
-        i = e + 1 + size
-    return header, int(num) / int(den), w, h, frames
+    """Header line, frame rate, width, height and luma planes (bytes) of a Y4M file (mono,
+    4:2:0 or 4:4:4; followerml.y4m reads it)."""
+    fields, planes = y4m.read(path)
+    frames = [p.tobytes() for p in planes]
+    with open(path, "rb") as fh:
+        header = fh.readline()
+    return header, y4m.frame_rate(fields), int(fields["W"]), int(fields["H"]), frames
 
 
 def mono_header(w: int, h: int, fps: float) -> bytes:
-    from fractions import Fraction
-
-    f = Fraction(fps).limit_denominator(1001)
-    return f"YUV4MPEG2 W{w} H{h} F{f.numerator}:{f.denominator} Ip A1:1 Cmono\n".encode()
+    return y4m.header(w, h, fps)
 
 
 def rss_kib(pid: int) -> tuple[int, int]:

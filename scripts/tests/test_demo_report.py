@@ -156,10 +156,13 @@ def test_main_writes_pictures_and_prints_the_report(tmp_path: Path, capsys: pyte
     assert dr.main(["--telemetry", str(tel), "--truth", str(truth), "--out-dir", str(out)]) == 1
 
 
-def test_imports_no_torch_nor_followerml() -> None:
-    """The demo's venv has no torch: the report must not pull it in."""
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import followersim.demo_report; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'followerml', 'cv2', 'scipy')]; "
+def test_imports_no_torch_nor_the_training_side() -> None:
+    """The demo's venv has no torch, cv2 or scipy: the report must not pull them in, and of
+    followerml only the numpy-only modules it shares (the forward model, the Y4M reader)."""
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import followersim.demo_report, followerml.y4m; "
+            "ok = {'followerml', 'followerml.forward', 'followerml.y4m'}; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'cv2', 'scipy', 'skimage') "
+            "or (m.startswith('followerml') and m not in ok)]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code, str(REPO / "scripts")], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -152,8 +152,11 @@ def test_camera_and_simulator_geometry_use_the_forward_model() -> None:
     assert np.array_equal(geometry.BODY_TO_CAM, forward.BODY_FROM_CAMERA_FORWARD.T)
     assert np.array_equal(render.R_LEVEL, forward.CAMERA_FROM_BODY_FORWARD)
     # The de-rotation is the ZYX attitude with yaw zero, as the simulator's rotations have it.
-    _near(forward.level_from_body(0.25, -0.4), geometry.euler_to_matrix(0.25, -0.4, 0.0))
-    _near(forward.mount_rotation(0.1, 0.2, -0.3), geometry.euler_to_matrix(0.1, 0.2, -0.3) @ forward.BODY_FROM_CAMERA_FORWARD)
+    # The closed-form Euler matrix against the product of the elementary rotations.
+    rxyz = forward.rot_z(-0.3) @ forward.rot_y(0.2) @ forward.rot_x(0.1)
+    _near(forward.euler_zyx(0.1, 0.2, -0.3), rxyz)
+    _near(forward.level_from_body(0.25, -0.4), forward.euler_zyx(0.25, -0.4, 0.0))
+    _near(forward.mount_rotation(0.1, 0.2, -0.3), rxyz @ forward.BODY_FROM_CAMERA_FORWARD)
 
 
 def test_the_defaults_are_the_binarys_config() -> None:

@@ -426,7 +426,7 @@ def test_clutter_is_decided_by_the_seed() -> None:
 # -- y4m ---------------------------------------------------------------------------------------
 
 def test_y4m_roundtrip(tmp_path: Path) -> None:
-    from followersim.y4m import Y4mWriter, read
+    from followerml.y4m import Y4mWriter, read
 
     p = tmp_path / "a.y4m"
     rng = np.random.default_rng(0)
@@ -515,7 +515,7 @@ def test_metrics_on_a_synthetic_run() -> None:
 def test_bundled_sample_flight_fixture() -> None:
     """tests/fixtures/sample_flight.*: small, contract format, one truth line per frame, and the
     leader both visible and absent in it (so a replay shows loss and reacquisition)."""
-    from followersim.y4m import read
+    from followerml.y4m import read
 
     fx = Path(__file__).resolve().parents[2] / "tests" / "fixtures"
     y4m, truth = fx / "sample_flight.y4m", fx / "sample_flight_truth.jsonl"
@@ -608,3 +608,19 @@ def test_greenscreen_leader_configures_the_binary_for_the_real_quadcopter(tmp_pa
     if model.is_file():
         assert cfg["inference"]["blob_area_gain"] == calibrate.read_gain(model, calibrate.GREENSCREEN_KEY)
     assert "inference" not in gl.leader_config(None)
+
+
+def test_oracle_applies_the_binarys_control_law_and_gains() -> None:
+    """The ground-truth controller reads [control] and has control.rs's open dead zone."""
+    from followersim.oracle import Oracle
+
+    o = Oracle.from_config(np.array([-2.0, 0.0, 0.0]), {"gain_per_s": 0.25, "dead_zone_diameter_m": 0.2,
+                                                         "max_speed_mps": 0.1})
+    assert (o.gain_per_s, o.dead_zone_diameter_m, o.max_speed_mps) == (0.25, 0.2, 0.1)
+    assert np.allclose(o.command(np.array([2.0, 0.0, 0.0]) + [0.099, 0, 0], True), 0.0)  # inside: zero
+    assert np.allclose(o.command(np.array([2.1, 0.0, 0.0]), True), [0.025, 0, 0])  # exactly on the radius: moves
+    assert np.allclose(np.linalg.norm(o.command(np.array([4.0, 3.0, 0.0]), True)), 0.1)  # saturated
+    assert np.allclose(o.command(np.array([np.nan, 0.0, 0.0]), True), 0.0)
+    assert np.allclose(o.command(np.array([3.0, 0.0, 0.0]), False), 0.0)
+    d = Oracle.from_config(np.zeros(3))  # the project config: the binary's defaults
+    assert (d.gain_per_s, d.dead_zone_diameter_m, d.max_speed_mps) == (0.5, 0.16, 0.2)

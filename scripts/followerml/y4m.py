@@ -1,7 +1,8 @@
-"""A minimal YUV4MPEG2 writer and reader for 8-bit monochrome frames (``C mono``).
+"""The one Python YUV4MPEG2 writer and reader (8-bit; the simulator, the fixtures, the range
+fit, the demo report and the hardening scripts all use this module).
 
-The binary reads the luma plane of mono or 4:2:0 Y4M (the contract); the simulator writes mono,
-which is the smallest. The reader is for tests and for the bundled sample.
+The binary reads the luma plane of mono or 4:2:0 Y4M (the contract); everything here writes
+mono, which is the smallest. The readers take mono, 4:2:0 and 4:4:4.
 """
 
 from __future__ import annotations
@@ -87,3 +88,18 @@ def read(path: str | Path) -> tuple[dict[str, str], Iterator[np.ndarray]]:
     """Header fields and an iterator over luma planes (mono, 4:2:0 or 4:4:4)."""
     fields, planes = read_planes(path)
     return fields, (y for y, _, _ in planes)
+
+
+def frame_rate(fields: dict[str, str]) -> float:
+    """Frames per second of a header's ``F`` field (``num:den``)."""
+    num, den = fields["F"].split(":")
+    return int(num) / int(den)
+
+
+def write_mono(path: str | Path, frames: np.ndarray, fps: float) -> None:
+    """A whole mono clip (uint8 [N, H, W]) to a file."""
+    n, h, w = frames.shape
+    with open(path, "wb") as fh:
+        wr = Y4mWriter(fh, w, h, fps)
+        for f in frames:
+            wr.write(np.ascontiguousarray(f, dtype=np.uint8), flush=False)
