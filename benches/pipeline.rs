@@ -20,7 +20,7 @@ use follower::localise::CameraModel;
 use follower::measure;
 use follower::pipeline::Pipeline;
 use follower::segment::{OrtSegmenter, Segmenter};
-use follower::track::{TrackState, Tracker};
+use follower::track::{Observation, TrackState, Tracker};
 use nalgebra::Vector3;
 
 struct Setup {
@@ -78,7 +78,7 @@ fn stages(c: &mut Criterion) {
     c.bench_function("localise", |b| {
         b.iter(|| {
             let f = camera.fix(black_box([50.2, 33.1]), black_box(0.007), None).unwrap();
-            camera.measurement_cov(&f.cam_m, &s.cfg.track)
+            camera.measurement_cov(&f.cam_m, &s.cfg.track, None)
         })
     });
     let mut tracker = Tracker::new(s.cfg.track.clone());
@@ -87,7 +87,7 @@ fn stages(c: &mut Criterion) {
     c.bench_function("track_step", |b| {
         b.iter(|| {
             t += 1.0 / 24.0;
-            tracker.step(t, Some((black_box(Vector3::new(2.5, 0.1, -0.1)), rmat)))
+            tracker.step(t, Some(Observation::new(black_box(Vector3::new(2.5, 0.1, -0.1)), rmat)))
         })
     });
     let ctl = Controller::new(s.cfg.control.clone());

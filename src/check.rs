@@ -359,7 +359,12 @@ fn check_model(cfg: &Config) -> Line {
             (g, GainSource::Model) => format!("blob area gain {g} (model metadata)"),
             (_, GainSource::Default) => "blob area gain 1 (the model declares none)".to_string(),
         };
-        line.detail = format!("{}; {gain}", line.detail);
+        let range = match segment::range_model(cfg.inference.range_model, &seg).1 {
+            segment::RangeModelSource::Model => "range from the model's fitted range model",
+            segment::RangeModelSource::ConfigArea => "range from area (config inference.range_model = \"area\")",
+            segment::RangeModelSource::ModelHasNone => "range from area (the model declares no fitted range model)",
+        };
+        line.detail = format!("{}; {gain}; {range}", line.detail);
     }
     line
 }

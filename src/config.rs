@@ -23,6 +23,7 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::Deserialize;
 
 use crate::measure::BlobMode;
+use crate::range::RangeModelMode;
 
 /// A configuration error; the message names the offending key where there is one.
 #[derive(Debug, thiserror::Error)]
@@ -201,6 +202,12 @@ pub struct RawInference {
     /// (`follower.blob_area_gain`, written by the export) and takes 1.0 when the file has none;
     /// a number in [0.05, 20] overrides it. Range from area divides the blob area by it.
     pub blob_area_gain: RawGain,
+    /// Which range estimator flies: `"model"` (default) the model file's fitted range model
+    /// (metadata `follower.range_model`, [`crate::range::RangeModel`]) when it has one, else
+    /// range from area with the blob area gain; `"model_greenscreen"` the same with the range
+    /// model fitted on the authors' real quadcopter (`follower.range_model_greenscreen`);
+    /// `"area"` always range from area with the gain (for comparison benches).
+    pub range_model: String,
 }
 
 /// A number, or the word `"model"`.
@@ -223,6 +230,7 @@ impl Default for RawInference {
             intra_threads: 1,
             cpu_affinity: Vec::new(),
             blob_area_gain: RawGain::Word("model".into()),
+            range_model: RangeModelMode::default().as_str().into(),
         }
     }
 }
@@ -279,20 +287,23 @@ pub struct RawTrack {
     pub accel_std_mps2: f64,
     /// Bearing noise of the centroid, pixels standard deviation (default 1.5).
     pub centroid_std_px: f64,
-    /// Range-from-area noise, as a fraction of range (1 sigma; default 0.15).
+    /// Range-from-area noise, as a fraction of range (1 sigma; default 0.15); a fix ranged by a
+    /// fitted range model takes the fit's spread instead.
     pub range_std_frac: f64,
     /// Floor on any measurement standard deviation, metres (default 0.02).
     pub min_std_m: f64,
     /// Velocity uncertainty when a track starts, m/s standard deviation (default 1.0).
     pub init_velocity_std_mps: f64,
     /// Mahalanobis gate: squared distance above which a fix is an outlier (default 16.27,
-    /// chi-square 3 dof at 99.9 %).
+    /// chi-square 3 dof at 99.9 %); a fix outside it may still update the track by its bearing
+    /// alone (see [`crate::track`]).
     pub gate_mahalanobis_sq: f64,
     /// Coast this long without an accepted fix, then declare the track lost, seconds
     /// (default 1.0).
     pub lost_after_s: f64,
-    /// Fixes gated out on every frame for this long restart the track on the latest one
-    /// (the leader reappeared elsewhere), seconds (default 0.25; below lost_after_s).
+    /// Fixes gated out on every frame for this long (bearing-only updates included) restart the
+    /// track on the latest one (the leader reappeared elsewhere), seconds (default 0.25; below
+    /// lost_after_s).
     pub reinit_after_s: f64,
     /// Consecutive accepted fixes a new track needs before the controller acts on it
     /// (default 3; at least 1). One frame of clutter then never moves the drone.
@@ -409,6 +420,9 @@ pub struct InferenceConfig {
     /// `inference.blob_area_gain`: Some(gain) overrides the model's own; None takes the model's
     /// metadata (1.0 when it has none).
     pub blob_area_gain: Option<f64>,
+    /// `inference.range_model`: whether the model's fitted range model flies when its file has
+    /// one (`Model`), or range from area with the gain always does (`Area`).
+    pub range_model: RangeModelMode,
 }
 
 #[derive(Debug, Clone)]
@@ -543,6 +557,10 @@ impl RawConfig {
                 }
                 RawGain::Number(g) => Some(in_range("inference.blob_area_gain", *g, BLOB_AREA_GAIN_RANGE.0, BLOB_AREA_GAIN_RANGE.1)?),
             },
+            range_model: RangeModelMode::from_name(&i.range_model).ok_or_else(|| {
+                let want = RangeModelMode::NAMES.map(|n| format!("\"{n}\"")).join(" or ");
+                ConfigError::invalid("inference.range_model", format!("unknown variant \"{}\", expected {want}", i.range_model))
+            })?,
         };
 
         let m = &self.measure;
@@ -685,6 +703,28 @@ mod tests {
         }
         let e = err("[measure]\nblob = 1\n");
         assert!(e.contains("blob"), "{e}");
+    }
+
+    #[test]
+    fn inference_range_model_takes_model_or_area_and_names_the_key_otherwise() {
+        assert_eq!(parse("").unwrap().inference.range_model, RangeModelMode::Model, "the default");
+        assert_eq!(parse("[inference]\nrange_model = \"model\"\n").unwrap().inference.range_model, RangeModelMode::Model);
+        assert_eq!(parse("[inference]\nrange_model = \"area\"\n").unwrap().inference.range_model, RangeModelMode::Area);
+        assert_eq!(
+            parse("[inference]\nrange_model = \"model_greenscreen\"\n").unwrap().inference.range_model,
+            RangeModelMode::ModelGreenscreen
+        );
+        for bad in ["\"fitted\"", "\"Model\"", "\"\""] {
+            let e = err(&format!("[inference]\nrange_model = {bad}\n"));
+            assert!(
+                e.contains("inference.range_model") && e.contains("unknown variant") && e.contains("\"model\" or \"model_greenscreen\" or \"area\""),
+                "{bad}: {e}"
+            );
+        }
+        for bad in ["1", "true", "[\"model\"]"] {
+            let e = err(&format!("[inference]\nrange_model = {bad}\n"));
+            assert!(e.contains("range_model"), "{bad}: {e}");
+        }
     }
 
     #[test]

@@ -12,6 +12,7 @@
 //!   -> segment::Segmenter      heatmap (ONNX Runtime through `ort`, or a test double)
 //!   -> measure                 eqs. 6-9: threshold, mass-normalised centroid, area fraction
 //!   -> localise::CameraModel   pinhole + leader size -> camera frame -> body frame (FRD)
+//!      (range::RangeModel      the model's fitted silhouette size, when its file has one)
 //!   -> track::Tracker          constant-velocity Kalman filter, gate, coast, lost
 //!   -> control::Controller     formation setpoint, attractive potential, dead zone, saturation
 //! ```
@@ -32,6 +33,7 @@ pub mod localise;
 pub mod measure;
 pub mod overlay;
 pub mod pipeline;
+pub mod range;
 pub mod replay;
 pub mod segment;
 pub mod source;

@@ -42,6 +42,15 @@
 //! Z = sqrt(g a(q) fx fy / (A_t W H))
 //! ```
 //!
+//! Fitted range model (issue 13): one gain for every blob is crude (a small, dim or cut-off blob
+//! loses more of the leader to the threshold than a large one), so when the model file carries
+//! a fitted range model ([`crate::range`]), the pipeline predicts the silhouette's pixels n_sil
+//! from the blob's features and ranges with [`CameraModel::camera_point_from_silhouette`],
+//! Z = sqrt(a(q) fx fy / n_sil) with a(q) *without* the gain (the fit replaces it); the fix's
+//! depth noise is then the fit's spread for that blob ([`CameraModel::measurement_cov`] takes a
+//! relative range std per fix). [`CameraModel::camera_point`] and [`CameraModel::fix`] are the
+//! area estimate, unchanged.
+//!
 //! Bearing from the centroid (cx, cy), inverting the projection at that depth:
 //! X = (cx - W/2) Z / fx, Y = (cy - H/2) Z / fy. The leader's "position" is the centre of its
 //! bounding box, which the mass centroid of a level, symmetric silhouette approximates.
@@ -101,6 +110,10 @@ pub struct CameraModel {
     /// (normals forward, right, down in the level or body frame), each times the model's blob
     /// area gain.
     pub leader_faces_m2: Vector3<f64>,
+    /// The model's blob area gain g that `leader_faces_m2` is multiplied by (1 until
+    /// [`Self::with_blob_area_gain`]), dimensionless; [`Self::camera_point_from_silhouette`]
+    /// takes it back out.
+    pub blob_area_gain: f64,
 }
 
 /// A leader position fix from one frame.
@@ -124,12 +137,14 @@ impl CameraModel {
             body_from_camera: cam.body_from_camera,
             offset_body_m: cam.offset_body_m,
             leader_faces_m2: leader.face_areas_m2(),
+            blob_area_gain: 1.0,
         }
     }
 
     /// The same camera for a model whose blob area gain is `gain` (see the module notes).
     pub fn with_blob_area_gain(mut self, gain: f64) -> Self {
         self.leader_faces_m2 *= gain;
+        self.blob_area_gain *= gain;
         self
     }
 
@@ -161,6 +176,25 @@ impl CameraModel {
         Some(q * z)
     }
 
+    /// Camera-frame position from the centroid (pixels) and the pixels the leader's true
+    /// silhouette covers (`silhouette_px`, e.g. [`crate::range::RangeModel::silhouette_px`]):
+    /// the position at the range where the leader's shown area a(q), without the blob area
+    /// gain, covers that many pixels, Z = sqrt(a(q) fx fy / silhouette_px). The same as
+    /// [`Self::camera_point`] with area_frac = g silhouette_px / (W H). None if `silhouette_px`
+    /// is not positive.
+    pub fn camera_point_from_silhouette(
+        &self,
+        centroid_px: [f64; 2],
+        silhouette_px: f64,
+        level: Option<&Matrix3<f64>>,
+    ) -> Option<Vector3<f64>> {
+        if silhouette_px.is_nan() || silhouette_px <= 0.0 {
+            return None;
+        }
+        let n = (self.width * self.height) as f64;
+        self.camera_point(centroid_px, self.blob_area_gain * silhouette_px / n, level)
+    }
+
     /// Camera frame -> body frame.
     pub fn to_body(&self, cam: &Vector3<f64>) -> Vector3<f64> {
         self.body_from_camera * cam + self.offset_body_m
@@ -186,11 +220,13 @@ impl CameraModel {
     /// Measurement covariance of a fix, in the body frame: in the camera frame, lateral
     /// sigma = centroid_std_px * Z / f (a pixel of centroid error is Z/f metres), depth
     /// sigma = range_std_frac * Z, each at least min_std_m; then rotated, R_b = R_bc R_c R_bc^T.
-    pub fn measurement_cov(&self, cam: &Vector3<f64>, t: &TrackConfig) -> Matrix3<f64> {
+    /// `range_std_frac` (the relative range std of this fix, e.g. a fitted range model's
+    /// spread / 2) overrides `track.range_std_frac` when given; the floor still applies.
+    pub fn measurement_cov(&self, cam: &Vector3<f64>, t: &TrackConfig, range_std_frac: Option<f64>) -> Matrix3<f64> {
         let z = cam.z.abs();
         let sx = (t.centroid_std_px * z / self.fx).max(t.min_std_m);
         let sy = (t.centroid_std_px * z / self.fy).max(t.min_std_m);
-        let sz = (t.range_std_frac * z).max(t.min_std_m);
+        let sz = (range_std_frac.unwrap_or(t.range_std_frac) * z).max(t.min_std_m);
         let rc = Matrix3::from_diagonal(&Vector3::new(sx * sx, sy * sy, sz * sz));
         self.body_from_camera * rc * self.body_from_camera.transpose()
     }
@@ -318,11 +354,44 @@ mod tests {
     fn measurement_noise_grows_with_range_and_is_spd() {
         let m = model();
         let t = Config::defaults(Path::new("/")).track;
-        let near = m.measurement_cov(&Vector3::new(0.0, 0.0, 1.0), &t);
-        let far = m.measurement_cov(&Vector3::new(0.0, 0.0, 4.0), &t);
+        let near = m.measurement_cov(&Vector3::new(0.0, 0.0, 1.0), &t, None);
+        let far = m.measurement_cov(&Vector3::new(0.0, 0.0, 4.0), &t, None);
         assert!(far.trace() > near.trace());
         assert!(far.cholesky().is_some());
         // Depth noise is along body x for a forward camera.
         assert!(far[(0, 0)] > far[(1, 1)] && far[(0, 0)] > far[(2, 2)]);
+        assert!((far[(0, 0)] - (t.range_std_frac * 4.0).powi(2)).abs() < 1e-12);
+        // A fix's own relative range std overrides the config's, down to the floor.
+        let own = m.measurement_cov(&Vector3::new(0.0, 0.0, 4.0), &t, Some(0.05));
+        assert!((own[(0, 0)] - 0.2f64.powi(2)).abs() < 1e-12, "{own}");
+        assert_eq!((own[(1, 1)], own[(2, 2)]), (far[(1, 1)], far[(2, 2)]), "the bearing noise is the same");
+        let floored = m.measurement_cov(&Vector3::new(0.0, 0.0, 4.0), &t, Some(0.0));
+        assert!((floored[(0, 0)] - t.min_std_m.powi(2)).abs() < 1e-15 && floored.cholesky().is_some(), "{floored}");
+    }
+
+    #[test]
+    fn the_silhouette_fix_inverts_the_forward_model_without_the_gain() {
+        let tilted = level_from_body(0.1, -0.2);
+        for gain in [1.0, 0.4, 2.5] {
+            let m = model().with_blob_area_gain(gain);
+            assert_eq!(m.blob_area_gain, gain);
+            // leader_pixels counts the pixels of the blob (gain included): the silhouette's are
+            // that divided by the gain.
+            for p in [Vector3::new(0.0, 0.0, 2.0), Vector3::new(0.3, -0.2, 1.5), Vector3::new(-0.8, 0.4, 4.0)] {
+                for level in [None, Some(&tilted)] {
+                    let silhouette = m.leader_pixels(&p, level) / gain;
+                    let got = m.camera_point_from_silhouette(m.project(&p), silhouette, level).unwrap();
+                    assert!((got - p).norm() < 1e-9, "gain {gain}: {got} vs {p}");
+                    // The same position as the gain-free camera's from the same pixels.
+                    let plain = model().camera_point(m.project(&p), silhouette / (96.0 * 72.0), level).unwrap();
+                    assert!((got - plain).norm() < 1e-9, "gain {gain}: {got} vs {plain}");
+                }
+            }
+            for bad in [0.0, -1.0, f64::NAN] {
+                assert_eq!(m.camera_point_from_silhouette([48.0, 36.0], bad, None), None);
+            }
+        }
+        // Applied twice, the gains multiply, as the faces do.
+        assert!((model().with_blob_area_gain(0.5).with_blob_area_gain(3.0).blob_area_gain - 1.5).abs() < 1e-15);
     }
 }

@@ -18,6 +18,19 @@
 //! command are in that frame (x forward on the horizon, y right, z down). Yaw is left alone:
 //! the autopilot rotates `MAV_FRAME_BODY_NED` setpoints by yaw only. Without an attitude the
 //! frame is the body frame, as before.
+//!
+//! Range (issue 13): when the model file carries a fitted range model and
+//! `inference.range_model` is `"model"`, the chosen blob's range comes from the silhouette
+//! pixels the fit predicts from its features ([`crate::range::RangeModel`],
+//! [`CameraModel::camera_point_from_silhouette`]), and its depth noise from the fit's spread for
+//! that blob; otherwise (or when the fit gives nothing for the blob) range from area with the
+//! blob area gain and `track.range_std_frac`, as before. The record says which
+//! ([`StepRecord::range_source`], [`StepRecord::range_std_frac`]). `"track"` mode still scores
+//! the candidate blobs by range from area (a component has no features).
+//!
+//! Each fix goes to the filter with its line of sight (the camera's position and the ray, in
+//! the filter's frame), so that a fix whose range disagrees with the track can still update
+//! it by its bearing ([`crate::track`]; [`StepRecord::bearing_only`]).
 
 use std::time::Instant;
 
@@ -28,8 +41,9 @@ use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
 use crate::localise::{level_from_body, CameraModel, Fix};
 use crate::measure::{Blob, BlobFeatures, BlobFinder, Measurement};
-use crate::segment::{GainSource, OrtSegmenter, SegmentError, Segmenter};
-use crate::track::{FixOutcome, TrackState, Tracker};
+use crate::range::{RangeEstimator, RangeModel};
+use crate::segment::{GainSource, OrtSegmenter, RangeModelSource, SegmentError, Segmenter, RANGE_MODEL_KEY};
+use crate::track::{FixOutcome, Observation, TrackState, Tracker};
 
 /// Why a frame gave no detection (an ordinary value, not an error).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,8 +123,12 @@ pub struct StepRecord {
     /// The follower's [roll, pitch] (rad) from the frame, by which the fix was de-rotated;
     /// `None` when the frame carried none (or a non-finite one): the fix stays in the body frame.
     pub attitude_rad: Option<[f64; 2]>,
-    /// A fix from this frame was accepted by the filter (or started a track).
+    /// A fix from this frame was accepted by the filter (or started a track), in full or for
+    /// its bearing alone.
     pub detected: bool,
+    /// The fix updated the filter by its bearing alone: its full 3-D fix was gated (its range
+    /// disagreed with the track), the point on its line of sight at the track's range was not.
+    pub bearing_only: bool,
     /// Set when the frame was refused (command zero).
     pub refusal: Option<Refusal>,
     /// Set when the frame gave no usable fix.
@@ -123,9 +141,17 @@ pub struct StepRecord {
     pub blob_features: Option<BlobFeatures>,
     /// Raw fix, camera frame (x right, y down, z forward), m.
     pub leader_cam_m: Option<Vector3<f64>>,
+    /// Which estimator gave the raw fix its range: the model's fitted range model, or range
+    /// from area with the blob area gain; None when there is no raw fix.
+    pub range_source: Option<RangeEstimator>,
+    /// The raw fix's relative range std (1 sigma, fraction of the range) that its covariance
+    /// was built with, before the `track.min_std_m` floor: the fit's spread / 2 for a fitted
+    /// range, `track.range_std_frac` for range from area; None when there is no raw fix.
+    pub range_std_frac: Option<f64>,
     /// Raw fix, body frame FRD (the level, yaw-only frame when `attitude_rad` is set), m.
     pub leader_meas_body_m: Option<Vector3<f64>>,
-    /// Squared Mahalanobis distance of the fix, when it reached the filter's gate.
+    /// Squared Mahalanobis distance of the fix, when it reached the filter's gate (of the full
+    /// 3-D fix, for a bearing-only update too).
     pub mahalanobis_sq: Option<f64>,
     /// Filtered leader position, body FRD, m (when tracking or coasting).
     pub leader_body_m: Option<Vector3<f64>>,
@@ -163,6 +189,9 @@ pub struct Pipeline {
     /// Label and flood-fill buffers of `measure.blob = "largest"`, sized for the model input.
     blob_finder: BlobFinder,
     camera: CameraModel,
+    /// The fitted range model in force (config `"model"` and the model declares one); None:
+    /// range from area.
+    range_model: Option<RangeModel>,
     tracker: Tracker,
     controller: Controller,
     track_cfg: crate::config::TrackConfig,
@@ -181,27 +210,37 @@ struct Located {
     fix: Fix,
     /// The leader position in the filter's frame (level when the attitude is known, else body), m.
     filter_m: Vector3<f64>,
+    /// The camera's position in that frame (the origin of the fix's line of sight), m.
+    camera_m: Vector3<f64>,
     /// Its covariance in that frame, or why the fix is refused.
     cov: Result<Matrix3<f64>, Rejection>,
 }
 
-/// Localises a blob (centroid px, area fraction) for the filter, with `level` (level_from_body
-/// of the follower's attitude) when known. The range is refused outside
-/// [track.min_range_m, track.max_range_m], and beyond `usable_max_range_m` (the acquisition
-/// limit while no track is confirmed). One definition for the chosen blob and for the blobs
-/// "track" mode scores; None when the area is not positive.
-fn locate(camera: &CameraModel, track: &TrackConfig, usable_max_range_m: f64, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Located> {
-    let fix = camera.fix(centroid_px, area_frac, level)?;
+/// Takes a camera-frame fix `cam_m` to the filter, with `level` (level_from_body of the
+/// follower's attitude) when known, and `range_std_frac` its relative range std (None: the
+/// config's). The range is refused outside [track.min_range_m, track.max_range_m], and beyond
+/// `usable_max_range_m` (the acquisition limit while no track is confirmed). One definition for
+/// the chosen blob and for the blobs "track" mode scores.
+fn locate(
+    camera: &CameraModel,
+    track: &TrackConfig,
+    usable_max_range_m: f64,
+    cam_m: Vector3<f64>,
+    range_std_frac: Option<f64>,
+    level: Option<&Matrix3<f64>>,
+) -> Located {
+    let fix = Fix { cam_m, body_m: camera.to_body(&cam_m) };
     let z = fix.cam_m.z;
     let cov = if z < track.min_range_m || z > track.max_range_m {
         Err(Rejection::RangeOutOfBounds)
     } else if z > usable_max_range_m {
         Err(Rejection::BeyondAcquireRange)
     } else {
-        let c = camera.measurement_cov(&fix.cam_m, track);
+        let c = camera.measurement_cov(&fix.cam_m, track, range_std_frac);
         Ok(level.map_or(c, |r| r * c * r.transpose()))
     };
-    Some(Located { fix, filter_m: level.map_or(fix.body_m, |r| r * fix.body_m), cov })
+    let to_filter = |v: Vector3<f64>| level.map_or(v, |r| r * v);
+    Located { fix, filter_m: to_filter(fix.body_m), camera_m: to_filter(camera.offset_body_m), cov }
 }
 
 impl Pipeline {
@@ -226,12 +265,37 @@ impl Pipeline {
             GainSource::Default => "default",
         };
         tracing::info!(gain, source, "blob area gain (range from area divides the blob area by it)");
+        let (range_model, range_source) = crate::segment::range_model(cfg.inference.range_model, segmenter.as_ref());
+        match range_source {
+            RangeModelSource::Model => tracing::info!(
+                estimator = "fitted",
+                source = "model",
+                key = if cfg.inference.range_model == crate::range::RangeModelMode::ModelGreenscreen {
+                    crate::segment::GREENSCREEN_RANGE_MODEL_KEY
+                } else {
+                    RANGE_MODEL_KEY
+                },
+                "range from the model's fitted range model (silhouette pixels from the blob's features, without the blob area gain; \
+                 range from area with the gain only where the fit gives nothing, and for \"track\" blob association)"
+            ),
+            RangeModelSource::ConfigArea => tracing::info!(
+                estimator = "area",
+                source = "config",
+                "range from area with the blob area gain (inference.range_model = \"area\")"
+            ),
+            RangeModelSource::ModelHasNone => tracing::info!(
+                estimator = "area",
+                source = "default",
+                "range from area with the blob area gain (the model declares no fitted range model)"
+            ),
+        }
         Ok(Self {
             resizer: AreaResizer::new(w, h),
             segmenter,
             measure_cfg: cfg.measure.clone(),
             blob_finder: BlobFinder::new(w, h),
             camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader).with_blob_area_gain(gain),
+            range_model,
             tracker: Tracker::new(cfg.track.clone()),
             controller: Controller::new(cfg.control.clone()),
             track_cfg: cfg.track.clone(),
@@ -260,6 +324,10 @@ impl Pipeline {
     pub fn camera(&self) -> &CameraModel {
         &self.camera
     }
+    /// The fitted range model in force, if any (see the module notes).
+    pub fn range_model(&self) -> Option<&RangeModel> {
+        self.range_model.as_ref()
+    }
     pub fn threshold(&self) -> f32 {
         self.measure_cfg.threshold
     }
@@ -284,11 +352,14 @@ impl Pipeline {
         r.frame = frame;
         r.attitude_rad = None;
         r.detected = false;
+        r.bearing_only = false;
         r.refusal = None;
         r.rejection = None;
         r.blob = Blob::default();
         r.blob_features = None;
         r.leader_cam_m = None;
+        r.range_source = None;
+        r.range_std_frac = None;
         r.leader_meas_body_m = None;
         r.mahalanobis_sq = None;
         r.leader_body_m = None;
@@ -310,13 +381,18 @@ impl Pipeline {
     }
 
     /// Runs the tracker with a fix (or none) and records its outcome.
-    fn finish_track(&mut self, t: f64, fix: Option<(Vector3<f64>, Matrix3<f64>)>) {
+    fn finish_track(&mut self, t: f64, fix: Option<Observation>) {
         let outcome = self.tracker.step(t, fix);
         let r = &mut self.record;
         match outcome {
             FixOutcome::Initialised => r.detected = true,
             FixOutcome::Accepted { mahalanobis_sq } => {
                 r.detected = true;
+                r.mahalanobis_sq = Some(mahalanobis_sq);
+            }
+            FixOutcome::BearingOnly { mahalanobis_sq } => {
+                r.detected = true;
+                r.bearing_only = true;
                 r.mahalanobis_sq = Some(mahalanobis_sq);
             }
             FixOutcome::Gated { mahalanobis_sq } => {
@@ -367,7 +443,8 @@ impl Pipeline {
             let n_px = self.heatmap.len() as f64;
             let cost = |c: &crate::measure::Component| {
                 let prediction = prediction.as_ref()?;
-                let l = locate(camera, track_cfg, max_range_m, c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
+                let cam_m = camera.camera_point(c.centroid_px, c.pixels as f64 / n_px, level.as_ref())?;
+                let l = locate(camera, track_cfg, max_range_m, cam_m, None, level.as_ref());
                 prediction.gated_distance_sq(&l.filter_m, &l.cov.ok()?)
             };
             let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost);
@@ -396,11 +473,24 @@ impl Pipeline {
 
         let mut body_fix = None;
         if let Some((c, a)) = fix {
-            if let Some(l) = locate(&self.camera, &self.track_cfg, max_range_m, c, a, level.as_ref()) {
+            // The fitted range model on the blob's features when one is in force and gives a
+            // position; range from area otherwise.
+            let fitted = self.range_model.as_ref().zip(self.record.blob_features.as_ref()).and_then(|(m, f)| {
+                let cam_m = self.camera.camera_point_from_silhouette(c, m.silhouette_px(f)?, level.as_ref())?;
+                Some((cam_m, RangeEstimator::Fitted, m.log_spread(f) / 2.0))
+            });
+            let ranged = fitted.or_else(|| {
+                let cam_m = self.camera.camera_point(c, a, level.as_ref())?;
+                Some((cam_m, RangeEstimator::Area, self.track_cfg.range_std_frac))
+            });
+            if let Some((cam_m, source, range_std_frac)) = ranged {
+                let l = locate(&self.camera, &self.track_cfg, max_range_m, cam_m, Some(range_std_frac), level.as_ref());
                 self.record.leader_cam_m = Some(l.fix.cam_m);
                 self.record.leader_meas_body_m = Some(l.filter_m);
+                self.record.range_source = Some(source);
+                self.record.range_std_frac = Some(range_std_frac);
                 match l.cov {
-                    Ok(r) => body_fix = Some((l.filter_m, r)),
+                    Ok(r) => body_fix = Some(Observation::new(l.filter_m, r).seen_from(l.camera_m)),
                     Err(rejection) => self.record.rejection = Some(rejection),
                 }
             }
@@ -649,5 +739,114 @@ mod tests {
         let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap().with_attitude(Some([f64::NAN, 0.1])));
         assert_eq!(r.attitude_rad, None);
         assert_eq!(r.leader_meas_body_m, plain);
+    }
+
+    /// The identity segmenter, declaring a blob area gain and a fitted range model.
+    struct Declaring {
+        gain: Option<f64>,
+        range: Option<RangeModel>,
+    }
+    impl Segmenter for Declaring {
+        fn input_size(&self) -> (usize, usize) {
+            (96, 72)
+        }
+        fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {
+            heatmap.copy_from_slice(input);
+            Ok(())
+        }
+        fn blob_area_gain(&self) -> Option<f64> {
+            self.gain
+        }
+        fn range_model(&self) -> Option<RangeModel> {
+            self.range
+        }
+    }
+
+    /// A range model on the blob area alone: n_sil = exp(intercept) area_px.
+    fn area_only(intercept: f64, base: f64) -> RangeModel {
+        RangeModel { intercept, coef: [1.0, 0.0, 0.0, 0.0, 0.0], spread_base: base, spread_per_sqrt_px: 0.0, spread_border: 0.0 }
+    }
+
+    #[test]
+    fn a_fitted_range_model_ranges_the_blob_and_the_record_says_so() {
+        use crate::range::RangeModelMode;
+        let body = Vector3::new(3.0, 0.2, 0.1);
+        // The fix of the first frame, for a segmenter declaring `gain` and `range`.
+        let first = |gain: Option<f64>, range: Option<RangeModel>, mode: RangeModelMode| {
+            let mut cfg = Config::defaults(Path::new("/"));
+            cfg.inference.range_model = mode;
+            let mut p = Pipeline::with_segmenter(&cfg, Box::new(Declaring { gain, range })).unwrap();
+            let luma = frame_with_leader(&p, &body);
+            let (w, h) = p.input_size();
+            let r = p.step(FrameRef::new(&luma, w, h, 0.0, 0).unwrap()).clone();
+            assert!(r.detected, "{r:?}");
+            (p.range_model().copied(), r)
+        };
+        // The gain model as a fit (g = 0.5: coef [1, 0, 0, 0, 0], intercept -ln g) ranges exactly
+        // as range from area with that gain.
+        let gain_fit = area_only(2f64.ln(), 0.0);
+        let (held, area) = first(Some(0.5), None, RangeModelMode::Model);
+        assert_eq!((held, area.range_source, area.range_std_frac), (None, Some(RangeEstimator::Area), Some(0.15)));
+        let (held, fitted) = first(Some(0.5), Some(gain_fit), RangeModelMode::Model);
+        assert_eq!((held, fitted.range_source, fitted.range_std_frac), (Some(gain_fit), Some(RangeEstimator::Fitted), Some(0.0)));
+        let (a, f) = (area.leader_cam_m.unwrap(), fitted.leader_cam_m.unwrap());
+        assert!((a - f).norm() < 1e-9 * a.norm(), "{a} vs {f}");
+        assert!((f.z - 3.0).abs() < 0.15, "{f}");
+        // "area" flies range from area whatever the model declares.
+        let (held, bench) = first(Some(0.5), Some(gain_fit), RangeModelMode::Area);
+        assert_eq!(
+            (held, bench.range_source, bench.range_std_frac, bench.leader_cam_m),
+            (None, Some(RangeEstimator::Area), Some(0.15), area.leader_cam_m)
+        );
+        // The fit, not the gain, sets the range: four times the silhouette is half the range
+        // (at the same bearing), and the spread is the fix's range std, halved.
+        let (_, quarter) = first(Some(0.5), Some(area_only(8f64.ln(), 0.1)), RangeModelMode::Model);
+        let q = quarter.leader_cam_m.unwrap();
+        assert!((q - a * 0.5).norm() < 1e-9, "{q} vs {a}");
+        assert_eq!((quarter.range_source, quarter.range_std_frac), (Some(RangeEstimator::Fitted), Some(0.05)));
+        // A fit that gives nothing for the blob (here: an overflowing prediction) falls back to
+        // range from area.
+        let huge = RangeModel { intercept: 50.0, coef: [50.0; 5], ..gain_fit };
+        let (_, fallback) = first(Some(0.5), Some(huge), RangeModelMode::Model);
+        assert_eq!(
+            (fallback.range_source, fallback.range_std_frac, fallback.leader_cam_m),
+            (Some(RangeEstimator::Area), Some(0.15), area.leader_cam_m)
+        );
+        // No blob, no range estimate.
+        let declaring = Declaring { gain: None, range: Some(gain_fit) };
+        let mut p = Pipeline::with_segmenter(&Config::defaults(Path::new("/")), Box::new(declaring)).unwrap();
+        let r = p.step(FrameRef::new(&[60u8; 96 * 72], 96, 72, 0.0, 0).unwrap());
+        assert_eq!((r.range_source, r.range_std_frac), (None, None));
+    }
+
+    #[test]
+    fn a_blob_whose_range_disagrees_with_the_track_updates_it_by_its_bearing() {
+        let mut p = pipeline();
+        let (w, h) = p.input_size();
+        let body = Vector3::new(3.0, 0.2, 0.1);
+        let luma = frame_with_leader(&p, &body);
+        for k in 0..12u64 {
+            let r = p.step(FrameRef::new(&luma, w, h, k as f64 / 24.0, k).unwrap());
+            assert!(!r.bearing_only);
+        }
+        assert_eq!(p.record().track, TrackState::Tracking);
+        let before = p.record().leader_body_m.unwrap();
+        // The same bearing, four times the pixels: range from area says half the range.
+        let near = frame_with_leader(&p, &(body * 0.5));
+        let r = p.step(FrameRef::new(&near, w, h, 0.5, 12).unwrap()).clone();
+        assert!((r.leader_cam_m.unwrap().z - 1.5).abs() < 0.1, "{r:?}");
+        assert!(r.detected && r.bearing_only && r.rejection.is_none(), "{r:?}");
+        assert!(r.mahalanobis_sq.unwrap() > p.track_cfg.gate_mahalanobis_sq, "the full fix's d^2: {r:?}");
+        assert_eq!(r.track, TrackState::Tracking);
+        // The track keeps its range.
+        let after = r.leader_body_m.unwrap();
+        assert!((after.norm() / before.norm() - 1.0).abs() < 0.03, "{before} -> {after}");
+        let mut line = Vec::new();
+        crate::telemetry::write_record(&mut line, &r).unwrap();
+        let line = String::from_utf8(line).unwrap();
+        assert!(line.contains("\"detected\":true,\"bearing_only\":true,"), "{line}");
+        // The next full fix is a full update again.
+        let r = p.step(FrameRef::new(&luma, w, h, 0.5 + 1.0 / 24.0, 13).unwrap());
+        assert!(r.detected && !r.bearing_only, "{r:?}");
     }
 }

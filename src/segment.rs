@@ -11,6 +11,10 @@
 //! ONNX Runtime writes into the same buffer every frame. One intra-op thread by default, no
 //! spinning: all compute runs on the calling thread.
 //!
+//! The model file may declare, in its ONNX metadata, its blob area gain ([`BLOB_AREA_GAIN_KEY`])
+//! and a fitted range model ([`RANGE_MODEL_KEY`], [`crate::range`]); a value that is present but
+//! invalid is a load error naming the key, never silently ignored.
+//!
 //! The ONNX Runtime shared library is found by [`find_onnxruntime`], in this order:
 //! 1. the config (`inference.onnxruntime_library`);
 //! 2. the `ORT_DYLIB_PATH` environment variable;
@@ -31,6 +35,7 @@ use ort::session::{HasSelectedOutputs, OutputSelector, RunOptions, Session};
 use ort::value::{Tensor, TensorElementType, ValueType};
 
 use crate::config::InferenceConfig;
+use crate::range::{RangeModel, RangeModelMode};
 
 /// The segmentation seam: fills a heatmap the size of the input.
 pub trait Segmenter: Send {
@@ -43,10 +48,26 @@ pub trait Segmenter: Send {
     fn blob_area_gain(&self) -> Option<f64> {
         None
     }
+    /// The fitted range model the model declares (silhouette pixels from the blob's features,
+    /// [`RangeModel`]), if it declares one.
+    fn range_model(&self) -> Option<RangeModel> {
+        None
+    }
+    /// The range model fitted on the authors' real quadcopter (greenscreen frames), if the
+    /// model declares one.
+    fn range_model_greenscreen(&self) -> Option<RangeModel> {
+        None
+    }
 }
 
 /// The ONNX metadata key under which the export stores the model's blob area gain.
 pub const BLOB_AREA_GAIN_KEY: &str = "follower.blob_area_gain";
+
+/// The ONNX metadata key under which the range fit stores the model's fitted range model (the
+/// JSON text [`RangeModel::from_metadata_json`] reads).
+pub const RANGE_MODEL_KEY: &str = "follower.range_model";
+/// The ONNX metadata key of the range model fitted on the authors' real quadcopter.
+pub const GREENSCREEN_RANGE_MODEL_KEY: &str = "follower.range_model_greenscreen";
 
 /// Where the blob area gain that flies comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,6 +87,32 @@ pub fn blob_area_gain(configured: Option<f64>, segmenter: &dyn Segmenter) -> (f6
         (Some(g), _) => (g, GainSource::Config),
         (None, Some(g)) => (g, GainSource::Model),
         (None, None) => (1.0, GainSource::Default),
+    }
+}
+
+/// Which range estimator flies, and why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RangeModelSource {
+    /// The model file's fitted range model (`inference.range_model = "model"`, or
+    /// `"model_greenscreen"` for the real quadcopter's).
+    Model,
+    /// Range from area: `inference.range_model = "area"`.
+    ConfigArea,
+    /// Range from area: the model file declares no fitted range model.
+    ModelHasNone,
+}
+
+/// The fitted range model that flies (None: range from area with the blob area gain), with why:
+/// the segmenter's own when `mode` is `"model"` and it declares one.
+pub fn range_model(mode: RangeModelMode, segmenter: &dyn Segmenter) -> (Option<RangeModel>, RangeModelSource) {
+    let declared = match mode {
+        RangeModelMode::Area => return (None, RangeModelSource::ConfigArea),
+        RangeModelMode::Model => segmenter.range_model(),
+        RangeModelMode::ModelGreenscreen => segmenter.range_model_greenscreen(),
+    };
+    match declared {
+        Some(m) => (Some(m), RangeModelSource::Model),
+        None => (None, RangeModelSource::ModelHasNone),
     }
 }
 
@@ -258,6 +305,8 @@ pub struct OrtSegmenter {
     width: usize,
     height: usize,
     blob_area_gain: Option<f64>,
+    range_model: Option<RangeModel>,
+    range_model_greenscreen: Option<RangeModel>,
 }
 
 fn ort_err(e: impl std::fmt::Display) -> String {
@@ -337,6 +386,16 @@ impl OrtSegmenter {
                 }
             }
         };
+        let declared = |key: &str| -> Result<Option<RangeModel>, SegmentError> {
+            match session.metadata().ok().and_then(|m| m.custom(key)) {
+                None => Ok(None),
+                Some(text) => RangeModel::from_metadata_json(&text)
+                    .map(Some)
+                    .map_err(|why| invalid(format!("its metadata `{key}` is not a valid fitted range model: {why}"))),
+            }
+        };
+        let range_model = declared(RANGE_MODEL_KEY)?;
+        let range_model_greenscreen = declared(GREENSCREEN_RANGE_MODEL_KEY)?;
 
         let shape = [1usize, 1, h, w];
         let alloc = Allocator::default();
@@ -345,7 +404,8 @@ impl OrtSegmenter {
         let run_options = RunOptions::new()
             .map_err(|e| SegmentError::Run(e.to_string()))?
             .with_outputs(OutputSelector::no_default().with(cfg.output_name.clone()).preallocate(cfg.output_name.clone(), output));
-        let mut seg = Self { session, input, run_options, output_name: cfg.output_name.clone(), width: w, height: h, blob_area_gain };
+        let mut seg =
+            Self { session, input, run_options, output_name: cfg.output_name.clone(), width: w, height: h, blob_area_gain, range_model, range_model_greenscreen };
         // One warm-up run: ONNX Runtime plans its memory on the first run, and the shape of what
         // the model really produces is checked here, not on the first flight frame.
         let zeros = vec![0.0f32; w * h];
@@ -362,6 +422,14 @@ impl Segmenter for OrtSegmenter {
 
     fn blob_area_gain(&self) -> Option<f64> {
         self.blob_area_gain
+    }
+
+    fn range_model(&self) -> Option<RangeModel> {
+        self.range_model
+    }
+
+    fn range_model_greenscreen(&self) -> Option<RangeModel> {
+        self.range_model_greenscreen
     }
 
     fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {

@@ -3,23 +3,33 @@
 //!
 //! Keys, in this order (null where not defined for the frame):
 //! - `t` (s, from the frame), `frame` (index), `detected` (a fix reached the filter and was
-//!   accepted), `refused` (null, or why the frame was refused: "bad_frame",
-//!   "inference_failed", "non_finite_heatmap"), `rejected` (null, or why there was no fix:
-//!   "too_small", "too_large", "range_out_of_bounds", "gated");
+//!   accepted, in full or for its bearing alone), `bearing_only` (true when the filter took
+//!   the fix for its bearing alone: its range disagreed with the track; [`crate::track`]),
+//!   `refused` (null, or why the frame was refused: "bad_frame", "inference_failed",
+//!   "non_finite_heatmap"), `rejected` (null, or why there was no fix: "too_small",
+//!   "too_large", "range_out_of_bounds", "beyond_acquire_range", "gated");
 //! - `centroid_px` [x, y] (pixels of the model input), `area_frac` (A_t), `pixels` (count above
 //!   threshold);
 //! - `blob_features` (null when there is no blob or the frame was refused): {`area_px`,
 //!   `soft_mass`, `hysteresis_px`, `bbox_w_px`, `bbox_h_px`, `major_std_px`, `minor_std_px`,
 //!   `major_angle_rad`, `border_px`}, pixels of the model input and radians, as documented on
 //!   [`crate::measure::BlobFeatures`];
-//! - `leader_cam_m` [x, y, z] (raw fix, camera frame), `leader_body_m` [x, y, z] (filtered,
-//!   body FRD), `track` ("searching" | "tracking" | "coasting" | "lost"),
+//! - `leader_cam_m` [x, y, z] (raw fix, camera frame), `range_source` (which estimator gave
+//!   the raw fix its range: "fitted", the model's fitted range model, or "area", range from area
+//!   with the blob area gain; null without a raw fix), `range_std_frac` (the raw fix's relative
+//!   range std, 1 sigma, before the `track.min_std_m` floor; null without a raw fix),
+//!   `leader_body_m` [x, y, z] (filtered, body FRD), `track` ("searching" | "confirming" |
+//!   "tracking" | "coasting" | "lost"),
 //!   `setpoint_body_m` [x, y, z], `cmd_body_mps` [vx, vy, vz] (body FRD);
 //! - `stage_us` {resize, segment, measure, localise, track, control, total} (microseconds;
 //!   last, and the only key that differs between two replays of the same video).
 //!
 //! Numbers are written with Rust's shortest round-trip formatting, so the text is a pure
 //! function of the record. Writing allocates nothing (a `BufWriter` underneath).
+//!
+//! Issue 13 added `bearing_only`, `range_source` and `range_std_frac`, so that a fitted range
+//! model and the bearing-only updates can be told apart from range from area and full fixes in
+//! a replay or a flight log.
 
 use std::io::{self, Write};
 
@@ -62,7 +72,7 @@ fn string(w: &mut impl Write, s: Option<&str>) -> io::Result<()> {
 pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     w.write_all(b"{\"t\":")?;
     num(w, r.t_s)?;
-    write!(w, ",\"frame\":{},\"detected\":{},\"refused\":", r.frame, r.detected)?;
+    write!(w, ",\"frame\":{},\"detected\":{},\"bearing_only\":{},\"refused\":", r.frame, r.detected, r.bearing_only)?;
     string(w, r.refusal.map(|x| x.as_str()))?;
     w.write_all(b",\"rejected\":")?;
     string(w, r.rejection.map(|x| x.as_str()))?;
@@ -101,6 +111,13 @@ pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     }
     w.write_all(b",\"leader_cam_m\":")?;
     vec3(w, r.leader_cam_m.as_ref())?;
+    w.write_all(b",\"range_source\":")?;
+    string(w, r.range_source.map(|x| x.as_str()))?;
+    w.write_all(b",\"range_std_frac\":")?;
+    match r.range_std_frac {
+        Some(v) => num(w, v)?,
+        None => w.write_all(b"null")?,
+    }
     w.write_all(b",\"leader_body_m\":")?;
     vec3(w, r.leader_body_m.as_ref())?;
     write!(w, ",\"track\":\"{}\",\"setpoint_body_m\":", r.track.as_str())?;
@@ -171,6 +188,9 @@ mod tests {
             "t",
             "frame",
             "detected",
+            "bearing_only",
+            "range_source",
+            "range_std_frac",
             "centroid_px",
             "area_frac",
             "leader_cam_m",
@@ -190,6 +210,8 @@ mod tests {
         assert_eq!(v["stage_us"]["total"], 0.0);
         assert!(v["refused"].is_null() && v["rejected"].is_null());
         assert!(v["blob_features"].is_null(), "no features recorded: null");
+        assert_eq!(v["bearing_only"], false);
+        assert!(v["range_source"].is_null() && v["range_std_frac"].is_null(), "no raw fix's range recorded: null");
         // stage_us stays the last key (tests cut the line there).
         assert!(s.rfind(",\"stage_us\":").unwrap() > s.rfind("\"blob_features\"").unwrap());
     }
@@ -220,6 +242,34 @@ mod tests {
         r.refusal = Some(Refusal::InferenceFailed);
         let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();
         assert!(v["blob_features"].is_null());
+    }
+
+    #[test]
+    fn the_range_estimator_and_bearing_only_updates_are_reported() {
+        use crate::range::RangeEstimator;
+        let mut r = StepRecord { detected: true, bearing_only: true, ..Default::default() };
+        r.leader_cam_m = Some(Vector3::new(0.1, -0.2, 2.5));
+        r.range_source = Some(RangeEstimator::Fitted);
+        r.range_std_frac = Some(0.0625);
+        let s = line(&r);
+        let v: serde_json::Value = serde_json::from_str(&s).unwrap();
+        assert_eq!((v["detected"].as_bool(), v["bearing_only"].as_bool()), (Some(true), Some(true)));
+        assert_eq!((v["range_source"].as_str(), v["range_std_frac"].as_f64()), (Some("fitted"), Some(0.0625)));
+        // The documented order: bearing_only after detected, the range keys after leader_cam_m.
+        let at = |k: &str| s.find(&format!("\"{k}\":")).unwrap();
+        assert!(at("detected") < at("bearing_only") && at("bearing_only") < at("refused"), "{s}");
+        assert!(
+            at("leader_cam_m") < at("range_source")
+                && at("range_source") < at("range_std_frac")
+                && at("range_std_frac") < at("leader_body_m"),
+            "{s}"
+        );
+        assert!(at("range_std_frac") < at("stage_us"));
+        r.range_source = Some(RangeEstimator::Area);
+        r.range_std_frac = Some(f64::NAN);
+        let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();
+        assert_eq!(v["range_source"], "area");
+        assert!(v["range_std_frac"].is_null(), "a non-finite number is null");
     }
 
     #[test]

@@ -11,21 +11,37 @@
 //!
 //! A fix z = p_body with covariance R (from [`crate::localise::CameraModel::measurement_cov`],
 //! growing with range) is gated by its squared Mahalanobis distance d^2 = y^T S^-1 y,
-//! y = z - H x, S = H P H^T + R; a fix with d^2 above the gate is an outlier and the filter
-//! coasts as if there were none. The update uses the Joseph form and re-symmetrises P, so P
+//! y = z - H x, S = H P H^T + R. The update uses the Joseph form and re-symmetrises P, so P
 //! stays symmetric positive definite.
 //!
-//! A run of fixes that are all gated out for `reinit_after_s` (every frame with a fix, none
-//! accepted) means the leader is somewhere the filter did not expect (a false track, a jump):
-//! the track restarts on the latest fix.
+//! Bearing only when the range disagrees: the bearing of a fix (a pixel or two of centroid) is
+//! far better than its range (from the blob's area, which the network's misses and bleeds
+//! change), so a fix whose range is wrong should still steer the track sideways rather than
+//! be thrown away. A fix carries its line of sight ([`Bearing`]: the camera's position o in the
+//! filter frame, the unit ray u to the fix). When the full fix is gated, the filter tries the
+//! bearing-only fix: the point on the ray at the predicted track's distance along it,
+//! r = (x_pred - o) . u, z' = o + r u (r > 0: the track in front of the camera), with
+//! covariance R' = s^2 (I - u u^T) R (I - u u^T) + L^2 u u^T, L = 10 max(r, 1) m (the range
+//! essentially unknown) and s = r / |z - o|: the fix's spread across the ray is an angle
+//! times its own range, so at the track's range it scales by their ratio (a fix at twice the
+//! range would otherwise pull the track sideways half as hard as it should, one at half the
+//! range twice as hard). If z' is inside the gate it updates the track
+//! ([`FixOutcome::BearingOnly`]); otherwise the fix is an outlier and the filter coasts as if
+//! there were none ([`FixOutcome::Gated`]).
+//!
+//! A run of fixes whose full 3-D fix is gated for `reinit_after_s` (every frame with a fix,
+//! none accepted in full: bearing-only updates count in the run) means the leader is somewhere
+//! the filter did not expect (a false track, a jump, or a range that has drifted): the track
+//! restarts on the latest fix.
 //!
 //! A new track is not acted on at once: it is `confirming` until `confirm_fixes` consecutive
-//! frames have given fixes that the filter accepted. A single false detection (a blob of
+//! frames have given fixes that the filter accepted (in full or for their bearing). A single false detection (a blob of
 //! clutter for one frame) therefore never moves the drone; the cost is a delay of
 //! `confirm_fixes - 1` frames when the leader appears.
 //!
 //! States: `searching` (no track yet), `confirming` (a new track collecting fixes; no
-//! estimate for the controller), `tracking` (a fix was accepted this frame), `coasting`
+//! estimate for the controller), `tracking` (a fix was accepted this frame, in full or for its
+//! bearing), `coasting`
 //! (no accepted fix this frame, the last one within `lost_after_s`), `lost` (none for longer;
 //! the estimate is dropped and the next fix starts a new track).
 //!
@@ -78,8 +94,49 @@ pub enum FixOutcome {
     Initialised,
     /// It updated the track; d^2 given.
     Accepted { mahalanobis_sq: f64 },
-    /// It was rejected by the gate; d^2 given.
+    /// The full fix was gated (its d^2 given), but its bearing alone was inside the gate and
+    /// updated the track (see the module notes).
+    BearingOnly { mahalanobis_sq: f64 },
+    /// It was rejected by the gate, in full and for its bearing; d^2 (of the full fix) given.
     Gated { mahalanobis_sq: f64 },
+}
+
+/// A fix's line of sight, in the filter's frame (the fix's own: body, or level).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bearing {
+    /// The camera's position (its offset in the body frame, rotated as the fix is), m.
+    pub origin_m: Vector3<f64>,
+    /// Unit direction from the camera to the fix.
+    pub direction: Vector3<f64>,
+}
+
+/// A fix offered to the filter: the leader's position, its covariance and, when known, the line
+/// of sight it was measured along.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// The leader's position in the filter's frame (body FRD, or level), m.
+    pub position_m: Vector3<f64>,
+    /// Its covariance, m^2.
+    pub covariance: Matrix3<f64>,
+    /// The line of sight, for a bearing-only update when the range disagrees; None: the fix is
+    /// taken in full or not at all.
+    pub bearing: Option<Bearing>,
+}
+
+impl Observation {
+    /// A fix without a line of sight.
+    pub fn new(position_m: Vector3<f64>, covariance: Matrix3<f64>) -> Self {
+        Self { position_m, covariance, bearing: None }
+    }
+
+    /// The same fix, seen from a camera at `origin_m` (same frame): the bearing is the unit
+    /// ray from there to the fix. Without a bearing when the fix is at the camera (or not finite).
+    pub fn seen_from(self, origin_m: Vector3<f64>) -> Self {
+        let d = self.position_m - origin_m;
+        let n = d.norm();
+        let bearing = (n > 1e-9 && n.is_finite()).then(|| Bearing { origin_m, direction: d / n });
+        Self { bearing, ..self }
+    }
 }
 
 /// The filter and its state machine.
@@ -147,9 +204,8 @@ impl Tracker {
         &self.p
     }
 
-    /// Advances to time `t` (seconds) and offers a fix (body position, covariance), if any.
-    /// Returns what became of the fix.
-    pub fn step(&mut self, t: f64, fix: Option<(Vector3<f64>, Matrix3<f64>)>) -> FixOutcome {
+    /// Advances to time `t` (seconds) and offers a fix, if any. Returns what became of it.
+    pub fn step(&mut self, t: f64, fix: Option<Observation>) -> FixOutcome {
         if self.state.filter_active() {
             // Timestamps going backwards (a source restart) predict nothing rather than rewind.
             let dt = (t - self.t).max(0.0);
@@ -158,20 +214,23 @@ impl Tracker {
         }
         let outcome = match (self.state.filter_active(), fix) {
             (_, None) => FixOutcome::None,
-            (false, Some((z, r))) => {
-                self.initialise(t, z, r);
+            (false, Some(o)) => {
+                self.initialise(t, o.position_m, o.covariance);
                 FixOutcome::Initialised
             }
-            (true, Some((z, r))) => match self.update(t, z, r) {
-                // Consistently gated for reinit_after_s: the leader is elsewhere now.
-                FixOutcome::Gated { .. } if t - *self.gated_since.get_or_insert(t) >= self.cfg.reinit_after_s => {
-                    self.initialise(t, z, r);
+            (true, Some(o)) => match self.update(t, &o) {
+                // Consistently gated (or taken for the bearing alone: the range disagrees) for
+                // reinit_after_s: the leader is elsewhere now.
+                FixOutcome::Gated { .. } | FixOutcome::BearingOnly { .. }
+                    if t - *self.gated_since.get_or_insert(t) >= self.cfg.reinit_after_s =>
+                {
+                    self.initialise(t, o.position_m, o.covariance);
                     FixOutcome::Initialised
                 }
                 other => other,
             },
         };
-        if !matches!(outcome, FixOutcome::Gated { .. }) {
+        if !matches!(outcome, FixOutcome::Gated { .. } | FixOutcome::BearingOnly { .. }) {
             self.gated_since = None;
         }
         self.state = match outcome {
@@ -179,11 +238,11 @@ impl Tracker {
                 self.confirmations = 1;
                 self.confirmed_or_confirming()
             }
-            FixOutcome::Accepted { .. } if self.state == TrackState::Confirming => {
+            FixOutcome::Accepted { .. } | FixOutcome::BearingOnly { .. } if self.state == TrackState::Confirming => {
                 self.confirmations += 1;
                 self.confirmed_or_confirming()
             }
-            FixOutcome::Accepted { .. } => TrackState::Tracking,
+            FixOutcome::Accepted { .. } | FixOutcome::BearingOnly { .. } => TrackState::Tracking,
             FixOutcome::None | FixOutcome::Gated { .. } => match self.state {
                 // A candidate that misses a frame was not the leader: forget it.
                 TrackState::Searching | TrackState::Confirming => TrackState::Searching,
@@ -258,14 +317,51 @@ impl Tracker {
         (f * self.x, (p + p.transpose()) * 0.5)
     }
 
-    fn update(&mut self, t: f64, z: Vector3<f64>, r: Matrix3<f64>) -> FixOutcome {
+    /// The full fix if it is inside the gate, else its bearing alone if that is (see the module
+    /// notes), else nothing.
+    fn update(&mut self, t: f64, o: &Observation) -> FixOutcome {
+        let d2 = match self.gated_update(t, &o.position_m, &o.covariance) {
+            Ok(d2) => return FixOutcome::Accepted { mahalanobis_sq: d2 },
+            Err(d2) => d2,
+        };
+        if let Some((z, r)) = o.bearing.as_ref().and_then(|b| self.bearing_fix(b, &o.position_m, &o.covariance)) {
+            if self.gated_update(t, &z, &r).is_ok() {
+                return FixOutcome::BearingOnly { mahalanobis_sq: d2 };
+            }
+        }
+        FixOutcome::Gated { mahalanobis_sq: d2 }
+    }
+
+    /// The bearing-only fix of a fix with covariance `r` seen along `b`: the point of the ray
+    /// at the predicted position's distance along it, with `r` kept across the ray (scaled
+    /// from the fix's range to that distance) and the range left essentially unknown along it.
+    /// None when the track is not in front of the camera along the ray, or the fix's range is
+    /// not positive.
+    fn bearing_fix(&self, b: &Bearing, z: &Vector3<f64>, r: &Matrix3<f64>) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        let u = b.direction;
+        let range = (self.x.fixed_rows::<3>(0) - b.origin_m).dot(&u);
+        let fix_range = (z - b.origin_m).norm();
+        if !(range > 0.0 && range.is_finite() && fix_range > 1e-9 && fix_range.is_finite()) {
+            return None;
+        }
+        let uu = u * u.transpose();
+        let across = Matrix3::identity() - uu;
+        let l = 10.0 * range.max(1.0);
+        let scale = range / fix_range;
+        let rb = across * r * across.transpose() * (scale * scale) + uu * (l * l);
+        Some((b.origin_m + u * range, (rb + rb.transpose()) * 0.5))
+    }
+
+    /// Updates with fix `z` (covariance `r`) when its d^2 is inside the gate: Ok(d^2), else
+    /// Err(d^2) with the filter unchanged (infinite when S is singular).
+    fn gated_update(&mut self, t: f64, z: &Vector3<f64>, r: &Matrix3<f64>) -> Result<f64, f64> {
         let mut h = Matrix36::zeros();
         h.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
         let y = z - h * self.x;
         let s = h * self.p * h.transpose() + r;
-        let Some((d2, s_inv)) = mahalanobis_sq(&y, &s) else { return FixOutcome::Gated { mahalanobis_sq: f64::INFINITY } };
+        let Some((d2, s_inv)) = mahalanobis_sq(&y, &s) else { return Err(f64::INFINITY) };
         if d2.is_nan() || d2 > self.cfg.gate_mahalanobis_sq {
-            return FixOutcome::Gated { mahalanobis_sq: d2 };
+            return Err(d2);
         }
         let k = self.p * h.transpose() * s_inv;
         self.x += k * y;
@@ -273,7 +369,7 @@ impl Tracker {
         self.p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
         self.symmetrise();
         self.t_fix = t;
-        FixOutcome::Accepted { mahalanobis_sq: d2 }
+        Ok(d2)
     }
 
     fn symmetrise(&mut self) {
@@ -296,14 +392,18 @@ mod tests {
     fn r(s: f64) -> Matrix3<f64> {
         Matrix3::identity() * (s * s)
     }
+    /// A fix without a line of sight.
+    fn obs((z, r): (Vector3<f64>, Matrix3<f64>)) -> Option<Observation> {
+        Some(Observation::new(z, r))
+    }
 
     #[test]
     fn gated_distance_predicts_without_changing_the_track() {
         let mut t = Tracker::new(cfg());
         let z = Vector3::new(2.0, 0.0, 0.0);
         assert_eq!(t.prediction_at(0.0), None, "no track: nothing to compare with");
-        t.step(0.0, Some((z, r(0.1))));
-        t.step(0.1, Some((Vector3::new(2.0, 0.1, 0.0), r(0.1))));
+        t.step(0.0, obs((z, r(0.1))));
+        t.step(0.1, obs((Vector3::new(2.0, 0.1, 0.0), r(0.1))));
         let before = t.clone();
         let predicted = t.prediction_at(0.2).expect("a track");
         let near = predicted.gated_distance_sq(&Vector3::new(2.0, 0.2, 0.0), &r(0.1)).expect("inside the gate");
@@ -312,7 +412,7 @@ mod tests {
         assert_eq!(predicted.gated_distance_sq(&Vector3::new(2.0, 5.0, 0.0), &r(0.1)), None, "5 m away is gated");
         // The same d2 as the update would compute, and the filter is untouched.
         let mut probe = t.clone();
-        let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, Some((Vector3::new(2.0, 0.2, 0.0), r(0.1)))) else { panic!() };
+        let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, obs((Vector3::new(2.0, 0.2, 0.0), r(0.1)))) else { panic!() };
         assert!((mahalanobis_sq - near).abs() < 1e-9, "{mahalanobis_sq} vs {near}");
         assert_eq!((t.x, t.p, t.state), (before.x, before.p, before.state));
     }
@@ -324,9 +424,9 @@ mod tests {
         assert_eq!(t.step(0.0, None), FixOutcome::None);
         assert_eq!(t.state(), TrackState::Searching);
         assert_eq!(t.position(), None);
-        assert_eq!(t.step(0.1, Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Initialised);
+        assert_eq!(t.step(0.1, obs((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Initialised);
         assert_eq!(t.state(), TrackState::Tracking);
-        assert!(matches!(t.step(0.2, Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Accepted { .. }));
+        assert!(matches!(t.step(0.2, obs((Vector3::new(2.0, 0.0, 0.0), r(0.1)))), FixOutcome::Accepted { .. }));
         t.step(0.5, None);
         assert_eq!(t.state(), TrackState::Coasting);
         assert!(t.position().is_some());
@@ -337,7 +437,7 @@ mod tests {
         assert_eq!(t.position(), None);
         t.step(1.3, None);
         assert_eq!(t.state(), TrackState::Lost);
-        assert_eq!(t.step(1.4, Some((Vector3::new(3.0, 1.0, 0.0), r(0.1)))), FixOutcome::Initialised);
+        assert_eq!(t.step(1.4, obs((Vector3::new(3.0, 1.0, 0.0), r(0.1)))), FixOutcome::Initialised);
         assert_eq!(t.state(), TrackState::Tracking);
         assert_eq!(t.position(), Some(Vector3::new(3.0, 1.0, 0.0)));
     }
@@ -347,7 +447,7 @@ mod tests {
         let defaults = Config::defaults(Path::new("/")).track;
         assert_eq!(defaults.confirm_fixes, 3);
         let mut t = Tracker::new(defaults);
-        let fix = Some((Vector3::new(2.0, 0.0, 0.0), r(0.1)));
+        let fix = obs((Vector3::new(2.0, 0.0, 0.0), r(0.1)));
         // One frame of clutter: a candidate that is dropped at the next frame without a fix.
         assert_eq!(t.step(0.0, fix), FixOutcome::Initialised);
         assert_eq!(t.state(), TrackState::Confirming);
@@ -368,9 +468,9 @@ mod tests {
     fn outliers_are_gated_and_the_track_coasts() {
         let mut t = Tracker::new(cfg());
         for k in 0..10 {
-            t.step(k as f64 * 0.05, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+            t.step(k as f64 * 0.05, obs((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
         }
-        let out = t.step(0.5, Some((Vector3::new(2.0, 3.0, 0.0), r(0.05))));
+        let out = t.step(0.5, obs((Vector3::new(2.0, 3.0, 0.0), r(0.05))));
         assert!(matches!(out, FixOutcome::Gated { mahalanobis_sq } if mahalanobis_sq > 100.0), "{out:?}");
         assert_eq!(t.state(), TrackState::Coasting);
         assert!((t.position().unwrap() - Vector3::new(2.0, 0.0, 0.0)).norm() < 0.05);
@@ -380,12 +480,12 @@ mod tests {
     fn persistent_gated_fixes_restart_the_track() {
         let mut t = Tracker::new(cfg());
         for k in 0..10 {
-            t.step(k as f64 * 0.05, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+            t.step(k as f64 * 0.05, obs((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
         }
         let far = Vector3::new(4.0, 1.0, 0.0);
         let mut outcomes = vec![];
         for k in 10..18 {
-            outcomes.push(t.step(k as f64 * 0.05, Some((far, r(0.05)))));
+            outcomes.push(t.step(k as f64 * 0.05, obs((far, r(0.05)))));
         }
         // Gated at 0.50, 0.55, 0.60, 0.65, 0.70; restarted at 0.75 (0.25 s after the first).
         assert!(outcomes[..5].iter().all(|o| matches!(o, FixOutcome::Gated { .. })), "{outcomes:?}");
@@ -394,9 +494,9 @@ mod tests {
         assert_eq!(t.position().map(|p| (p - far).norm() < 1e-6), Some(true));
         // A frame without a fix breaks the run.
         let mut t = Tracker::new(cfg());
-        t.step(0.0, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        t.step(0.0, obs((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
         for k in 1..10 {
-            let fix = (k % 3 != 0).then_some((far, r(0.05)));
+            let fix = (k % 3 != 0).then_some(Observation::new(far, r(0.05)));
             assert_ne!(t.step(k as f64 * 0.1, fix), FixOutcome::Initialised, "k = {k}");
         }
     }
@@ -410,7 +510,7 @@ mod tests {
             let p = Vector3::new(2.0, 0.0, 0.0) + v * time;
             // Deterministic "noise" of +-2 cm.
             let n = Vector3::new(((k * 7) % 5) as f64 - 2.0, ((k * 3) % 5) as f64 - 2.0, ((k * 11) % 5) as f64 - 2.0) * 0.01;
-            t.step(time, Some((p + n, r(0.03))));
+            t.step(time, obs((p + n, r(0.03))));
         }
         let time = 119.0 / 24.0;
         assert!((t.position().unwrap() - (Vector3::new(2.0, 0.0, 0.0) + v * time)).norm() < 0.05);
@@ -420,25 +520,153 @@ mod tests {
     #[test]
     fn backwards_time_does_not_rewind() {
         let mut t = Tracker::new(cfg());
-        t.step(1.0, Some((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
+        t.step(1.0, obs((Vector3::new(2.0, 0.0, 0.0), r(0.05))));
         t.step(0.5, None);
         assert_eq!(t.state(), TrackState::Coasting);
         assert!(t.covariance().cholesky().is_some());
     }
 
+    /// The leader 3 m ahead, a little right, seen from a camera offset from the body origin,
+    /// tracked for 0.5 s with fixes whose range is good to 2 % (as a fitted range model gives).
+    const CAMERA: Vector3<f64> = Vector3::new(0.1, 0.0, -0.05);
+    fn leader() -> Vector3<f64> {
+        Vector3::new(3.0, 0.2, 0.0)
+    }
+    /// The covariance of a fix at `p` seen from CAMERA: 1 cm across the ray per metre of range,
+    /// `range_frac` of the range along it.
+    fn ray_cov(p: &Vector3<f64>, range_frac: f64) -> Matrix3<f64> {
+        let d = p - CAMERA;
+        let u = d.normalize();
+        let (across, along) = (0.01 * d.norm(), range_frac * d.norm());
+        Matrix3::identity() * across.powi(2) + u * u.transpose() * (along.powi(2) - across.powi(2))
+    }
+    fn seen(p: Vector3<f64>) -> Option<Observation> {
+        Some(Observation::new(p, ray_cov(&p, 0.02)).seen_from(CAMERA))
+    }
+    fn tracked() -> Tracker {
+        let mut t = Tracker::new(cfg());
+        for k in 0..=10 {
+            t.step(k as f64 * 0.05, seen(leader()));
+        }
+        assert_eq!(t.state(), TrackState::Tracking);
+        t
+    }
+    /// The distance from CAMERA along the ray to `towards`, of the point `p`.
+    fn along(p: &Vector3<f64>, towards: &Vector3<f64>) -> f64 {
+        (p - CAMERA).dot(&(towards - CAMERA).normalize())
+    }
+
+    #[test]
+    fn a_fix_at_the_right_bearing_but_twice_the_range_updates_the_bearing_only() {
+        let mut t = tracked();
+        // The leader has moved 10 cm right; its fix has the right bearing and twice the range.
+        let moved = leader() + Vector3::new(0.0, 0.1, 0.0);
+        let doubled = CAMERA + (moved - CAMERA) * 2.0;
+        let before = t.position().unwrap();
+        // Without its line of sight, that fix is gated, as before.
+        let mut plain = t.clone();
+        let out = plain.step(0.55, Some(Observation::new(doubled, ray_cov(&doubled, 0.02))));
+        assert!(matches!(out, FixOutcome::Gated { mahalanobis_sq } if mahalanobis_sq > 100.0), "{out:?}");
+        assert_eq!(plain.state(), TrackState::Coasting);
+        // With it: a bearing-only update, reporting the full fix's d^2.
+        let out = t.step(0.55, seen(doubled));
+        assert!(matches!(out, FixOutcome::BearingOnly { mahalanobis_sq } if mahalanobis_sq > 100.0), "{out:?}");
+        assert_eq!(t.state(), TrackState::Tracking);
+        let after = t.position().unwrap();
+        // Sideways towards the fix's ray, as far as a full fix with the right range would have
+        // moved it (the cross-ray spread is scaled to the track's range), ...
+        let mut full = plain.clone();
+        full.step(0.55, Some(Observation::new(moved, ray_cov(&moved, 0.02))));
+        let full_y = full.position().unwrap().y;
+        assert!(after.y - before.y > 0.01 && after.y < moved.y, "{before} -> {after}");
+        assert!(((after.y - before.y) / (full_y - before.y) - 1.0).abs() < 0.2, "{} vs {}", after.y, full_y);
+        // ... and the range along the ray within a few per cent of before, not doubled.
+        let (r0, r1) = (along(&before, &doubled), along(&after, &doubled));
+        assert!((r1 / r0 - 1.0).abs() < 0.03, "range {r0} -> {r1}");
+        assert!(t.covariance().cholesky().is_some());
+    }
+
+    #[test]
+    fn a_fix_off_in_bearing_too_is_gated() {
+        let mut t = tracked();
+        let mut coasted = t.clone();
+        coasted.step(0.55, None);
+        // Twice the range and 1 m to the side of the track.
+        let off = CAMERA + (leader() + Vector3::new(0.0, 1.0, 0.0) - CAMERA) * 2.0;
+        let out = t.step(0.55, seen(off));
+        assert!(matches!(out, FixOutcome::Gated { .. }), "{out:?}");
+        assert_eq!(t.state(), TrackState::Coasting);
+        // Gated: the filter is where it would be without the fix.
+        assert_eq!((t.x, t.p), (coasted.x, coasted.p));
+        // A ray that points away from the track (the track behind the camera along it) gives no
+        // bearing-only fix either.
+        let mut t = tracked();
+        let behind = CAMERA - (leader() - CAMERA);
+        assert!(matches!(t.step(0.55, seen(behind)), FixOutcome::Gated { .. }));
+    }
+
+    #[test]
+    fn a_range_that_keeps_disagreeing_restarts_the_track() {
+        let mut t = tracked();
+        let doubled = CAMERA + (leader() - CAMERA) * 2.0;
+        let outcomes: Vec<_> = (11..18).map(|k| t.step(k as f64 * 0.05, seen(doubled))).collect();
+        // Taken for the bearing at 0.55 .. 0.75; restarted at 0.80 (0.25 s after the first).
+        assert!(outcomes[..5].iter().all(|o| matches!(o, FixOutcome::BearingOnly { .. })), "{outcomes:?}");
+        assert_eq!(outcomes[5], FixOutcome::Initialised);
+        assert!(matches!(outcomes[6], FixOutcome::Accepted { .. }), "{outcomes:?}");
+        assert!((t.position().unwrap() - doubled).norm() < 1e-6);
+        // Bearing-only updates keep the track alive meanwhile, and a full fix between them
+        // breaks the run.
+        let mut t = tracked();
+        for k in 11..30 {
+            let fix = if k % 4 == 0 { seen(leader()) } else { seen(doubled) };
+            let out = t.step(k as f64 * 0.05, fix);
+            assert!(!matches!(out, FixOutcome::Initialised | FixOutcome::Gated { .. }), "k = {k}: {out:?}");
+            assert_eq!(t.state(), TrackState::Tracking, "k = {k}");
+        }
+    }
+
+    #[test]
+    fn bearing_only_updates_confirm_a_new_track() {
+        let defaults = Config::defaults(Path::new("/")).track;
+        assert_eq!(defaults.confirm_fixes, 3);
+        let mut t = Tracker::new(defaults);
+        assert_eq!(t.step(0.0, seen(leader())), FixOutcome::Initialised);
+        let doubled = CAMERA + (leader() - CAMERA) * 2.0;
+        assert!(matches!(t.step(0.04, seen(doubled)), FixOutcome::BearingOnly { .. }));
+        assert_eq!(t.state(), TrackState::Confirming);
+        assert!(matches!(t.step(0.08, seen(doubled)), FixOutcome::BearingOnly { .. }));
+        assert_eq!(t.state(), TrackState::Tracking);
+    }
+
+    #[test]
+    fn an_observation_seen_from_a_camera_carries_its_unit_ray() {
+        let o = Observation::new(Vector3::new(3.1, 0.4, -0.05), r(0.1)).seen_from(CAMERA);
+        let b = o.bearing.unwrap();
+        assert_eq!(b.origin_m, CAMERA);
+        assert!((b.direction - Vector3::new(3.0, 0.4, 0.0).normalize()).norm() < 1e-15);
+        assert_eq!(Observation::new(CAMERA, r(0.1)).seen_from(CAMERA).bearing, None, "a fix at the camera has no ray");
+    }
+
     proptest! {
-        /// Under any sequence of fixes, gaps and dt, P stays symmetric positive definite.
+        /// Under any sequence of fixes (with and without a line of sight, so that bearing-only
+        /// updates happen too), gaps and dt, P stays symmetric positive definite.
         #[test]
         fn covariance_stays_symmetric_positive_definite(
             steps in proptest::collection::vec(
-                (0.001f64..0.5, proptest::option::of((-5.0f64..5.0, -5.0f64..5.0, 0.3f64..10.0, 0.005f64..2.0))),
-                1..60)
+                (0.001f64..0.5, proptest::option::of((-5.0f64..5.0, -5.0f64..5.0, 0.3f64..10.0, 0.005f64..2.0, proptest::bool::ANY))),
+                1..60),
+            origin in (-0.3f64..0.3, -0.3f64..0.3, -0.3f64..0.3),
         ) {
             let mut tr = Tracker::new(cfg());
+            let origin = Vector3::new(origin.0, origin.1, origin.2);
             let mut time = 0.0;
             for (dt, fix) in steps {
                 time += dt;
-                let fix = fix.map(|(x, y, z, s)| (Vector3::new(z, x, y), Matrix3::from_diagonal(&Vector3::new(s * s, 0.5 * s * s, 2.0 * s * s))));
+                let fix = fix.map(|(x, y, z, s, ray)| {
+                    let o = Observation::new(Vector3::new(z, x, y), Matrix3::from_diagonal(&Vector3::new(s * s, 0.5 * s * s, 2.0 * s * s)));
+                    if ray { o.seen_from(origin) } else { o }
+                });
                 tr.step(time, fix);
                 let p = tr.covariance();
                 prop_assert!((p - p.transpose()).abs().max() <= 1e-12 * p.abs().max().max(1.0));

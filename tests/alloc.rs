@@ -4,7 +4,8 @@
 //! without an attitude to de-rotate by; and the blob selection of both `measure.blob` modes
 //! (the default "largest" labels 8-connected components with buffers sized once) on frames of
 //! many components, one image-filling component and none, with the blob features (a hysteresis
-//! growth on the flood fill's stack) and their telemetry lines.
+//! growth on the flood fill's stack) and their telemetry lines, once more with a model that
+//! declares a fitted range model (range from the blob features).
 //!
 //! It counts Rust allocations on the calling thread (ONNX Runtime's own C++ allocator is not
 //! the global allocator, and with one intra-op thread it plans its memory once on the first run).
@@ -17,6 +18,7 @@ use std::cell::Cell;
 use follower::frame::FrameRef;
 use follower::measure::BlobMode;
 use follower::pipeline::{Pipeline, Rejection};
+use follower::range::RangeEstimator;
 
 struct Counting;
 
@@ -182,8 +184,20 @@ fn blob_selection_allocates_nothing_in_either_mode() {
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "id.onnx", &common::onnx::elementwise("Identity", 96, 72));
     let frames = blob_frames();
-    for mode in [BlobMode::Largest, BlobMode::Track, BlobMode::All] {
-        let mut cfg = common::config_with_model(&model);
+    // The same identity model with a fitted range model in its metadata: the fixes of the
+    // "track" round are ranged by it (its blob features, its spread).
+    let fitted = common::write(
+        d.path(),
+        "id_fit.onnx",
+        &common::onnx::with_metadata(
+            common::onnx::elementwise("Identity", 96, 72),
+            follower::segment::RANGE_MODEL_KEY,
+            r#"{"version": 1, "features": ["ln_area_px", "ln_soft_mass", "ln_hysteresis_px", "ln_bbox_px", "touches_border"],
+                "intercept": 0.1, "coef": [0.7, 0.2, 0.1, 0.05, 0.3], "spread": {"base": 0.08, "per_sqrt_px": 0.5, "border": 0.3}}"#,
+        ),
+    );
+    for (mode, model) in [(BlobMode::Largest, &model), (BlobMode::Track, &model), (BlobMode::All, &model), (BlobMode::Track, &fitted)] {
+        let mut cfg = common::config_with_model(model);
         cfg.measure.blob = mode;
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
         pipe.step(FrameRef::new(&frames[0], 96, 72, 0.0, 0).unwrap());
@@ -191,19 +205,22 @@ fn blob_selection_allocates_nothing_in_either_mode() {
         // Each record's telemetry line too, blob features included, into a buffer of room.
         let mut line: Vec<u8> = Vec::with_capacity(1 << 12);
         let mut with_features = 0;
+        let mut fitted_fixes = 0;
         let (_, n) = count(|| {
             for round in 0..4 {
                 for (k, f) in frames.iter().enumerate() {
                     let i = (round * frames.len() + k + 1) as u64;
                     let r = pipe.step(FrameRef::new(f, 96, 72, i as f64 / 24.0, i).unwrap());
                     seen.push((k, r.blob.pixels, r.detected, r.rejection));
+                    fitted_fixes += (r.range_source == Some(RangeEstimator::Fitted)) as usize;
                     with_features += r.blob_features.is_some() as usize;
                     line.clear();
                     follower::telemetry::write_record(&mut line, r).unwrap();
                 }
             }
         });
-        assert_eq!(n, 0, "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?}");
+        assert_eq!(n, 0, "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?} ({})", model.display());
+        assert_eq!(fitted_fixes > 0, model == &fitted, "{mode:?} {}: {fitted_fixes} fixes ranged by the fit", model.display());
         // Every frame but the dark one has a blob, hence features (the image-filling ones too).
         assert_eq!(with_features, 4 * (frames.len() - 1), "{mode:?}");
 

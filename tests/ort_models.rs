@@ -136,3 +136,54 @@ fn the_model_declares_its_blob_area_gain_and_the_config_can_override_it() {
     let with_unit_gain = range(&cfg);
     assert!((with_model_gain / with_unit_gain - 0.5).abs() < 1e-9, "{with_model_gain} vs {with_unit_gain}");
 }
+
+#[test]
+fn the_model_declares_its_fitted_range_model_and_a_bad_one_is_a_load_error() {
+    use follower::range::{RangeEstimator, RangeModelMode};
+    use follower::segment::RANGE_MODEL_KEY;
+    let fit = |intercept: f64, extra: &str| {
+        format!(
+            r#"{{"version": 1, "features": ["ln_area_px", "ln_soft_mass", "ln_hysteresis_px", "ln_bbox_px", "touches_border"],
+               "intercept": {intercept}, "coef": [1, 0, 0, 0, 0], "spread": {{"base": 0.1, "per_sqrt_px": 0, "border": 0}}{extra}}}"#
+        )
+    };
+    let identity = || onnx::elementwise("Identity", 96, 72);
+    let (_d, s) = segmenter(&identity());
+    assert_eq!(s.unwrap().range_model(), None, "no metadata: no range model");
+    let (_d, s) = segmenter(&onnx::with_metadata(identity(), RANGE_MODEL_KEY, &fit(0.25, r#", "airframe": "procedural""#)));
+    let m = s.unwrap().range_model().expect("a range model");
+    assert_eq!((m.intercept, m.coef, m.spread_base), (0.25, [1.0, 0.0, 0.0, 0.0, 0.0], 0.1));
+    for (bad, why) in [
+        ("{}", "missing field"),
+        ("[1, 2]", "not a range model"),
+        (fit(0.25, "").replace("\"version\": 1", "\"version\": 3").as_str(), "version 3"),
+    ] {
+        let (_d, s) = segmenter(&onnx::with_metadata(identity(), RANGE_MODEL_KEY, bad));
+        let e = s.err().unwrap_or_else(|| panic!("{bad} accepted")).to_string();
+        assert!(e.contains(RANGE_MODEL_KEY) && e.contains(why), "{e}");
+    }
+
+    // The pipeline flies the fit ("model", the default) or range from area ("area"): with
+    // n_sil = 4 blob pixels (intercept ln 4), the fitted range is half the area range at gain 1.
+    let d = tempfile::tempdir().unwrap();
+    let p = common::write(d.path(), "r.onnx", &onnx::with_metadata(identity(), RANGE_MODEL_KEY, &fit(4f64.ln(), "")));
+    let mut frame = vec![0u8; 96 * 72];
+    for j in 30..40 {
+        for i in 40..60 {
+            frame[j * 96 + i] = 255;
+        }
+    }
+    let fix = |cfg: &follower::config::Config| {
+        let mut p = Pipeline::from_config(cfg).unwrap();
+        let r = p.step(FrameRef::new(&frame, 96, 72, 0.0, 0).unwrap());
+        (r.leader_cam_m.expect("a blob").z, r.range_source, r.range_std_frac)
+    };
+    let mut cfg = common::config_with_model(&p);
+    assert_eq!(cfg.inference.range_model, RangeModelMode::Model, "the shipped config's default");
+    let (fitted, source, std) = fix(&cfg);
+    assert_eq!((source, std), (Some(RangeEstimator::Fitted), Some(0.05)));
+    cfg.inference.range_model = RangeModelMode::Area;
+    let (area, source, std) = fix(&cfg);
+    assert_eq!((source, std), (Some(RangeEstimator::Area), Some(cfg.track.range_std_frac)));
+    assert!((fitted / area - 0.5).abs() < 1e-9, "{fitted} vs {area}");
+}
