@@ -31,7 +31,9 @@ Frames, two airframes, each with its own model:
   flies; stored as ``follower.range_model``): renders of followerml.render over photographs and
   indoor scenes with clutter, at a follower's poses (1-5 m, anywhere in 95 % of the image, so
   some blobs are cut by the border), at the working resolution and area-resized as the binary
-  does; the silhouette is the rendered coverage. Fitted on the default airframe (seed
+  does. The pose is exact, so the target is not the rendered silhouette's pixels but the
+  pixels that give the exact range through the binary's formulas (:func:`pose_target`): the
+  fit then also corrects the forward model's bias, and its spread is the range's. Fitted on the default airframe (seed
   ``FIT_SEED``); scored on a held-out seed of the same airframe (with the range ratio against
   the exact pose through followerml.forward, the binary's formulas) and on a held-out airframe
   variant (render.random_airframe: other arm and propeller sizes and shades).
@@ -324,10 +326,33 @@ def pose_score(model: dict[str, Any], frames: Frames, feats: list[dict[str, Any]
 
 
 def _xy(frames: Frames, feats: list[dict[str, Any] | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The usable frames, their design rows and their targets: ln of the pixels that give the
+    exact range through the binary's formulas where the pose is known (see :func:`pose_target`),
+    else ln of the mask's pixels."""
     idx = usable(frames, feats)
     x = np.stack([design_row(feats[i]) for i in idx]) if len(idx) else np.zeros((0, len(FEATURES)))
-    y = np.log(frames.cover[idx].reshape(len(idx), -1).sum(1))
+    if len(idx) and np.isfinite(frames.cam_m[idx]).all():
+        y = np.log(pose_target(frames, feats, idx))
+    else:
+        y = np.log(frames.cover[idx].reshape(len(idx), -1).sum(1))
     return idx, x, y
+
+
+def pose_target(frames: Frames, feats: list[dict[str, Any] | None], idx: np.ndarray) -> np.ndarray:
+    """n such that the binary's range from n pixels at the blob's centroid is the exact range:
+    a(q) fx fy / Z^2 (followerml.forward with the default [camera] and [leader], q the
+    centroid's ray, Z the true depth). Fitting to it folds the forward model's own error (the
+    apparent area of a leader seen at an angle, rolled or yawed) into the fit and its spread, so
+    the spread is that of the range the filter gets, not only of the blob's pixels."""
+    from . import forward
+
+    h, w = frames.frames.shape[1:]
+    cam = forward.CameraModel.from_config(w, h)
+    out = np.empty(len(idx))
+    for j, i in enumerate(idx):
+        z = float(frames.cam_m[i, 2])
+        out[j] = cam.shown_area_m2(cam.ray(feats[i]["centroid_px"])) * cam.fx * cam.fy / (z * z)
+    return out
 
 
 def fit_procedural(onnx_path: Path, n_fit: int, n_test: int, ideal: bool = False) -> dict[str, Any]:
@@ -400,6 +425,59 @@ def read_model(onnx_path: Path, key: str = RANGE_MODEL_KEY) -> dict[str, Any] | 
     return None
 
 
+def card_section(report: dict[str, Any]) -> str:
+    """The model card's "Fitted range model" section: each airframe's formula, where the
+    binary reads it, and its scores on held-out frames beside the gain estimator's."""
+    lines = ["## Fitted range model", "",
+             "Range from the blob's features (`followerml rangefit`, issue 13): ln n_sil, the leader's silhouette "
+             "pixels, is linear in the features of the chosen blob, and sigma_ln its predicted spread; range "
+             "Z = sqrt(a(q) fx fy / n_sil), relative spread sigma_ln / 2 (the binary's depth noise for that fix). "
+             f"Rerun: `{report['command']} --write`.", ""]
+    for air, key in (("procedural", RANGE_MODEL_KEY), ("greenscreen", GREENSCREEN_RANGE_MODEL_KEY)):
+        r = report.get(air)
+        if not r:
+            continue
+        m, sc = r["model"], r["scores"]
+        lines.append(f"- {air} airframe (metadata `{key}`, {m['fit']['frames']} fit frames): `{describe(m)}`")
+        if air == "procedural":
+            for k, what in (("held_out_seed", "held-out renders"), ("held_out_airframe", "held-out airframe variants")):
+                f, g = sc[k]["fitted"], sc[k]["gain"]
+                lines.append(f"  - {what} ({f['frames']} frames): mean |range ratio - 1| {f['range_error_frac_mean']:.3f} "
+                             f"(gain only {g['range_error_frac_mean']:.3f}), p90 |ln ratio| {f['abs_ln_ratio_p90']:.3f} "
+                             f"({g['abs_ln_ratio_p90']:.3f}), median ratio {f['range_ratio_median']:.3f} "
+                             f"({g['range_ratio_median']:.3f}); within 1 sigma {f.get('within_1_sigma', float('nan')):.2f}")
+            p = sc["held_out_seed"]["pose"]
+            lines.append(f"  - against the exact pose (held-out renders, the binary's formulas): mean |range ratio - 1| "
+                         f"{p['fitted']['range_error_frac_mean']:.3f} (gain only {p['gain']['range_error_frac_mean']:.3f})")
+        else:
+            for b, v in sc["held_out_block"].items():
+                f, g = v["fitted"], v["gain"]
+                lines.append(f"  - held-out fold block {b} (fitted on the other three, {f['frames']} frames): mean |range "
+                             f"ratio - 1| {f['range_error_frac_mean']:.3f} (gain only {g['range_error_frac_mean']:.3f}), "
+                             f"p90 |ln ratio| {f['abs_ln_ratio_p90']:.3f} ({g['abs_ln_ratio_p90']:.3f})")
+    return "\n".join(lines) + "\n"
+
+
+def update_card(onnx_path: Path, report: dict[str, Any]) -> Path | None:
+    """Puts :func:`card_section` into the model's card (``<stem>.md`` next to it), replacing an
+    earlier one, and its sha256 line to the file's new hash; None when there is no card."""
+    import re
+
+    from .export import sha256
+
+    card = Path(onnx_path).with_suffix(".md")
+    if not card.is_file():
+        return None
+    text = card.read_text()
+    text = re.sub(r"(- sha256: `)[0-9a-f]{64}(`)", lambda mt: mt.group(1) + sha256(Path(onnx_path)) + mt.group(2), text)
+    text = re.sub(r"## Fitted range model\n.*?(?=\n## |\nExported |\Z)", "", text, flags=re.S)
+    section = card_section(report)
+    at = text.find("\nExported ")
+    text = (text.rstrip("\n") + "\n\n" + section) if at < 0 else (text[:at].rstrip("\n") + "\n\n" + section + text[at:])
+    card.write_text(text)
+    return card
+
+
 def describe(model: dict[str, Any]) -> str:
     """One readable line: the formula with its numbers."""
     terms = " ".join(f"{c:+.3f} {n}" for c, n in zip(model["coef"], model["features"]))
@@ -417,11 +495,24 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-test", type=int, default=500, help="procedural frames per held-out set")
     p.add_argument("--n-pairs", type=int, default=200, help="greenscreen test pairs per fold block")
     p.add_argument("--out", default=None, help="JSON report (default models/range_fit_<stem>.json)")
-    p.add_argument("--write", action="store_true", help="store the models in the file's metadata")
+    p.add_argument("--write", action="store_true", help="store the models in the file's metadata and its card")
+    p.add_argument("--from-report", default=None, metavar="JSON",
+                   help="with --write: store the models of an earlier report of this file instead of fitting again")
 
 
 def run(args: argparse.Namespace) -> int:
     onnx_path = Path(args.onnx)
+    if args.from_report:
+        report = json.loads(Path(args.from_report).read_text())
+        if not args.write:
+            raise SystemExit("rangefit: --from-report only makes sense with --write")
+        for name, key in (("procedural", RANGE_MODEL_KEY), ("greenscreen", GREENSCREEN_RANGE_MODEL_KEY)):
+            if name in report:
+                write_model(onnx_path, report[name]["model"], key)
+                print(f"{onnx_path.name} [{name}] {describe(report[name]['model'])}\nstored as {key}")
+        if card := update_card(onnx_path, report):
+            print(f"model card: {card}")
+        return 0
     report: dict[str, Any] = {"onnx": str(onnx_path), "command": "python -m followerml rangefit " + " ".join(
         [args.onnx, "--airframe", args.airframe, "--n-fit", str(args.n_fit), "--n-test", str(args.n_test),
          "--n-pairs", str(args.n_pairs)] + (["--ideal"] if args.ideal else []))}
@@ -441,4 +532,6 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else paths.REPO_ROOT / "models" / f"range_fit_{onnx_path.stem}.json"
     out.write_text(json.dumps(report, indent=1) + "\n")
     print(f"report: {out}")
+    if args.write and (card := update_card(onnx_path, report)):
+        print(f"model card: {card}")
     return 0

@@ -12,6 +12,12 @@ the viewing angle and perspective, which the binary's front/side/top area model,
 follows only approximately), of the centroid as
 position, and of the Kalman filter's lag; its track error adds the control law's. A CNN cannot
 do better than this on these paths, so it separates "the network" from "the rest".
+
+Like a shipped model, the threshold model carries its own fitted range model
+(``follower.range_model``, from :data:`RANGE_FIT`, the committed report of ``followerml
+rangefit OUT/ideal_threshold.onnx --ideal --airframe procedural``: renders in this look), so
+the binary's ``inference.range_model = "model"`` runs with exact segmentation too; ``"area"``
+is range from area with gain 1.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from followerml.render import EXACT_LOOK_BACKGROUND_GRAY as BACKGROUND_GRAY
 from followerml.render import EXACT_LOOK_LEADER_GRAY as LEADER_GRAY
 
 CUT = (LEADER_GRAY + BACKGROUND_GRAY) / 2  # half coverage
+RANGE_FIT = Path(__file__).resolve().parents[2] / "benches" / "sim" / "range_fit_ideal_threshold.json"
 GAIN = 100.0
 H_M = 0.85
 
@@ -38,7 +45,7 @@ def ideal_scenario(sc: Scenario) -> Scenario:
                                clutter=ClutterSpec())
 
 
-def write_threshold_model(path: Path, width: int = 96, height: int = 72) -> Path:
+def write_threshold_model(path: Path, width: int = 96, height: int = 72, range_model: bool = True) -> Path:
     import numpy as np
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -56,4 +63,10 @@ def write_threshold_model(path: Path, width: int = 96, height: int = 72) -> Path
     onnx.checker.check_model(m)
     path.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(m, str(path))
+    if range_model and RANGE_FIT.is_file():
+        import json
+
+        from followerml import rangefit
+
+        rangefit.write_model(path, json.loads(RANGE_FIT.read_text())["procedural"]["model"], rangefit.RANGE_MODEL_KEY)
     return path
