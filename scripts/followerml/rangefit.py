@@ -29,8 +29,8 @@ one pixel (the network found the leader, not clutter) and the mask has at least
 Frames, two airframes, each with its own model:
 - ``procedural`` (the airframe the default ``[leader]`` section describes, which the simulator
   flies; stored as ``follower.range_model``): renders of followerml.render over photographs and
-  indoor scenes with clutter, at a follower's poses (1-5 m, anywhere in 95 % of the image, so
-  some blobs are cut by the border), at the working resolution and area-resized as the binary
+  indoor scenes with clutter, at a follower's poses (0.9-5 m log-uniform, the box centre in the
+  central 80 % of the image, so some blobs are cut by the border; :data:`FIT_EXTENT`), at the working resolution and area-resized as the binary
   does. The pose is exact, so the target is not the rendered silhouette's pixels but the
   pixels that give the exact range through the binary's formulas (:func:`pose_target`): the
   fit then also corrects the forward model's bias, and its spread is the range's. Fitted on the default airframe (seed
@@ -42,7 +42,9 @@ Frames, two airframes, each with its own model:
   through the injection scale, so the target is the mask's pixels. Scored by 4-fold cross-
   validation over the banks' fold blocks (fit on three, score on the fourth), then fitted on all.
 
-Fitting: Huber-weighted least squares on ln n_sil (delta 0.25), then the spread terms by
+Fitting: Huber-weighted least squares on ln n_sil (delta 0.25), with the four area-like
+coefficients constrained to sum to 1 (:func:`scale_free_fit`: scale-equivariant, so the fit
+frames' distances do not bias the near and far ends), then the spread terms by
 non-negative least squares on the squared out-of-fold residuals (5 interleaved folds of the fit
 frames), so the spread is that of frames the coefficients did not see. Each score is also given
 for the gain-only estimator (the median gain of the same fit frames), side by side.
@@ -97,14 +99,24 @@ class Frames:
 
 
 # -- frames ----------------------------------------------------------------------------------
+# Where the fit's renders put the leader: the bounding-box centre in the central FIT_EXTENT of
+# the image (a follower keeps its leader near the middle; a fit dominated by blobs cut at the
+# border mis-corrects the central ones), at a depth log-uniform in FIT_DEPTH_M (as many frames
+# at 1-2 m as at 2-4 m).
+FIT_EXTENT = 0.8
+FIT_DEPTH_M = (0.9, 5.0)
+
+
 def procedural_frames(n: int, width: int, height: int, seed: int, variant: bool = False, ideal: bool = False) -> Frames:
-    """:func:`render_frames`, cached under out/cache/ (rendering is the slow part of a fit)."""
-    name = f"rangefit_{seed}_{n}_{width}x{height}{'_variant' if variant else ''}{'_ideal' if ideal else ''}.npz"
+    """:func:`render_frames` at the fit's poses, cached under out/cache/ (rendering is the slow
+    part of a fit)."""
+    name = (f"rangefit_{seed}_{n}_{width}x{height}{'_variant' if variant else ''}{'_ideal' if ideal else ''}"
+            f"_e{FIT_EXTENT:g}_z{FIT_DEPTH_M[0]:g}-{FIT_DEPTH_M[1]:g}log.npz")
     path = paths.CACHE_DIR / name
     if path.is_file():
         z = np.load(path)
         return Frames(z["frames"], z["cover"], z["cam_m"], z["group"])
-    fr = render_frames(n, width, height, seed, variant, ideal)
+    fr = render_frames(n, width, height, seed, variant, ideal, extent=FIT_EXTENT, depth_m=FIT_DEPTH_M, log_depth=True)
     paths.ensure_dir(paths.CACHE_DIR)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, frames=fr.frames, cover=fr.cover, cam_m=fr.cam_m, group=fr.group)
@@ -113,9 +125,10 @@ def procedural_frames(n: int, width: int, height: int, seed: int, variant: bool 
 
 
 def render_frames(n: int, width: int, height: int, seed: int, variant: bool = False, ideal: bool = False,
-                  extent: float = 0.95, indoor_frac: float = 0.5) -> Frames:
+                  extent: float = 0.95, indoor_frac: float = 0.5, depth_m: tuple[float, float] = (1.0, 5.0),
+                  log_depth: bool = False) -> Frames:
     """Renders of the procedural airframe (a random variant per frame with ``variant``) at a
-    follower's poses: 1-5 m, the bounding-box centre anywhere in the central ``extent`` of the
+    follower's poses: ``depth_m`` (uniform, or log-uniform with ``log_depth``), the bounding-box centre anywhere in the central ``extent`` of the
     image, roll and pitch 0.1 rad, yaw 0.2 rad (1 sigma), over an indoor scene (a fraction
     ``indoor_frac``) or a photograph, with moving-clutter items; drawn at 320x240 and
     area-resized to the model input. Deterministic in ``seed``. With ``ideal``, the simulator's
@@ -150,7 +163,8 @@ def render_frames(n: int, width: int, height: int, seed: int, variant: bool = Fa
         if variant:
             af = exact_look(render.random_airframe(rng)) if ideal else render.random_airframe(rng)
             parts = render.build_parts(af)
-        z = float(rng.uniform(1.0, 5.0))
+        lo, hi = depth_m
+        z = float(math.exp(rng.uniform(math.log(lo), math.log(hi))) if log_depth else rng.uniform(lo, hi))
         u, v = rng.uniform(-extent, extent, size=2)
         pose = render.Pose((float(u) * z * half_w, float(v) * z * half_h, z), roll=float(rng.normal(0, 0.1)),
                            pitch=float(rng.normal(0, 0.1)), yaw=float(rng.normal(0, 0.2)))
@@ -268,13 +282,26 @@ def predicted_spread(model: dict[str, Any], x: np.ndarray) -> np.ndarray:
     return np.sqrt(s["base"] ** 2 + s["per_sqrt_px"] ** 2 / np.exp(x[:, 0]) + s["border"] ** 2 * x[:, 4])
 
 
+def scale_free_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+    """:func:`huber_fit` with the four area-like coefficients summing to 1: the fit is of
+    ln(n_sil / area_px) on the ratios ln(soft_mass / area_px), ln(hysteresis_px / area_px),
+    ln(bbox / area_px) and touches_border. So a leader twice as near (every area feature x4)
+    gives 4x the pixels, whatever the distances the fit frames were drawn at: an unconstrained
+    fit regresses towards the frames' mean distance (its coefficients summed to 0.74 on the
+    shipped model), which put the replay clip's 1.1 m leader at 1.6 m and a 4.3 m blob of clutter
+    inside the acquisition range. The ridge then shrinks towards the gain model."""
+    xr = np.column_stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0], x[:, 4]])
+    b, c = huber_fit(xr, y - x[:, 0])
+    return b, np.array([1.0 - c[0] - c[1] - c[2], c[0], c[1], c[2], c[3]])
+
+
 def fit(x: np.ndarray, y: np.ndarray, n_folds: int = 5) -> dict[str, Any]:
     """The range model on these frames (x: design rows, y: ln silhouette pixels)."""
-    b, c = huber_fit(x, y)
+    b, c = scale_free_fit(x, y)
     oof = np.zeros(len(y))
     for k in range(n_folds):
         test = np.arange(len(y)) % n_folds == k
-        bk, ck = huber_fit(x[~test], y[~test])
+        bk, ck = scale_free_fit(x[~test], y[~test])
         oof[test] = y[test] - (bk + x[test] @ ck)
     if np.abs(c).max() > MAX_ABS_COEF or abs(b) > MAX_ABS_COEF:
         raise RuntimeError(f"range fit diverged: intercept {b}, coef {c}")
@@ -315,14 +342,21 @@ def pose_score(model: dict[str, Any], frames: Frames, feats: list[dict[str, Any]
     h, w = frames.frames.shape[1:]
     cam = forward.CameraModel.from_config(w, h)
     n_pred = np.exp(predict(model, x))
-    ratios = []
+    ratios, true_z = [], []
     for j, i in enumerate(idx):
         z = cam.range_m(feats[i]["centroid_px"], n_pred[j] / (w * h))
         if z is not None:
             ratios.append(z / frames.cam_m[i, 2])
-    r = np.asarray(ratios)
+            true_z.append(frames.cam_m[i, 2])
+    r, z = np.asarray(ratios), np.asarray(true_z)
+    by = {}
+    for lo, hi in ((0.0, 1.5), (1.5, 3.0), (3.0, 99.0)):
+        sel = (z >= lo) & (z < hi)
+        if sel.any():
+            by[f"{lo:g}-{hi:g}m"] = {"frames": int(sel.sum()), "range_ratio_median": float(np.median(r[sel]))}
     return {"frames": int(len(r)), "range_ratio_median": float(np.median(r)),
-            "range_ratio_p90_abs_dev": float(np.quantile(np.abs(r - 1), 0.9)), "range_error_frac_mean": float(np.mean(np.abs(r - 1)))}
+            "range_ratio_p90_abs_dev": float(np.quantile(np.abs(r - 1), 0.9)), "range_error_frac_mean": float(np.mean(np.abs(r - 1))),
+            "by_true_range": by}
 
 
 def _xy(frames: Frames, feats: list[dict[str, Any] | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
