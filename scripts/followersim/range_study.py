@@ -67,8 +67,9 @@ def scenario_at(distance_m: float, width: int, height: int, duration_s: float, s
 def fix_errors(run_dir: Path) -> dict[str, float | None]:
     """From the binary's raw per-frame fixes (telemetry ``leader_cam_m``) against the truth:
     the median lateral (bearing) error in metres, and the median ratio of estimated to true
-    range with the 90th percentile of its distance from 1, over the visible frames with a fix. Bearing comes from the centroid, range from the
-    area: the two fail differently, so they are shown apart."""
+    range with the 90th percentile of its distance from 1, over the visible frames with a fix.
+    Bearing comes from the centroid, range from the blob: the two fail differently, so they are
+    shown apart."""
     tel_path = binmod.find_telemetry(run_dir)
     truth = {f["k"]: f for f in map(json.loads, (run_dir / "frames.jsonl").read_text().splitlines())}
     lat, ratio = [], []
