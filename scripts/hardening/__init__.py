@@ -7,6 +7,8 @@
 - ``faults``  ``scripts/faults``: fault injection against ``follower fly`` from the autopilot's
               side (frame stalls, corrupt and truncated frames, link drop, autopilot reboot,
               random bytes, a NaN model, a full disk, SIGTERM), with a table of reactions.
-- ``soak``    ``scripts/soak``: an hour of simulated flight, faster than real time: RSS over
-              time, frames lost, gaps in the setpoint stream.
+- ``soak``    ``scripts/soak``: an hour of simulated flight, faster than real time (RSS over
+              time, frames lost, gaps in frame time), or ``--realtime --minutes 10``: frames
+              paced by the wall clock, the longest setpoint gap in wall-clock time; both write
+              their figures with provenance to benches/soak/.
 """
