@@ -202,11 +202,11 @@ pub struct RawInference {
     /// (`follower.blob_area_gain`, written by the export) and takes 1.0 when the file has none;
     /// a number in [0.05, 20] overrides it. Range from area divides the blob area by it.
     pub blob_area_gain: RawGain,
-    /// Which range estimator flies: `"model"` (default) the model file's fitted range model
+    /// Which range estimator flies: `"area"` (default) range from area with the blob area gain;
+    /// `"model"` the model file's fitted range model
     /// (metadata `follower.range_model`, [`crate::range::RangeModel`]) when it has one, else
     /// range from area with the blob area gain; `"model_greenscreen"` the same with the range
-    /// model fitted on the authors' real quadcopter (`follower.range_model_greenscreen`);
-    /// `"area"` always range from area with the gain (for comparison benches).
+    /// model fitted on the authors' real quadcopter (`follower.range_model_greenscreen`).
     pub range_model: String,
 }
 
@@ -707,7 +707,7 @@ mod tests {
 
     #[test]
     fn inference_range_model_takes_model_or_area_and_names_the_key_otherwise() {
-        assert_eq!(parse("").unwrap().inference.range_model, RangeModelMode::Model, "the default");
+        assert_eq!(parse("").unwrap().inference.range_model, RangeModelMode::Area, "the default");
         assert_eq!(parse("[inference]\nrange_model = \"model\"\n").unwrap().inference.range_model, RangeModelMode::Model);
         assert_eq!(parse("[inference]\nrange_model = \"area\"\n").unwrap().inference.range_model, RangeModelMode::Area);
         assert_eq!(

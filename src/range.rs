@@ -44,15 +44,19 @@ pub const MAX_ABS_COEF: f64 = 50.0;
 /// Which range estimator flies: config key `inference.range_model`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum RangeModelMode {
-    /// `"model"` (default): the model file's fitted range model when it has one, else range
-    /// from area with the blob area gain.
-    #[default]
+    /// `"model"`: the model file's fitted range model when it has one, else range from area
+    /// with the blob area gain.
     Model,
     /// `"model_greenscreen"`: the model file's range model fitted on the authors' real
     /// quadcopter (metadata `follower.range_model_greenscreen`), for flying that airframe (with
     /// its own `[leader]` measurements), else range from area with the blob area gain.
     ModelGreenscreen,
-    /// `"area"`: always range from area with the blob area gain (for comparison benches).
+    /// `"area"` (default): range from area with the blob area gain. The default because in
+    /// the simulator's closed loop the fitted models, which are better on held-out frames of
+    /// the look they were fitted on, made every scenario's track worse (ci_short with the
+    /// shipped Siamese model: 41.1 cm against 27.4 cm; `benches/sim/bench.md`): their
+    /// correction does not carry over to another look.
+    #[default]
     Area,
 }
 
@@ -311,6 +315,6 @@ mod tests {
             assert_eq!(RangeModelMode::from_name(n).unwrap().as_str(), n);
         }
         assert_eq!(RangeModelMode::from_name("fitted"), None);
-        assert_eq!(RangeModelMode::default(), RangeModelMode::Model);
+        assert_eq!(RangeModelMode::default(), RangeModelMode::Area);
     }
 }

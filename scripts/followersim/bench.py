@@ -8,10 +8,10 @@ each model (default ``siamese`` and ``baseline``), the real binary with exact se
 ("ideal", see ``followersim.ideal``: what range from area, the filter and the control law cost),
 and the ground-truth stand-in controller ("floor": what the airframe dynamics and the control
 law alone cost, with perfect perception),
-each with every range estimator asked for (``--estimators``, default both: ``fitted``, the
-model's fitted range model from blob features, ``inference.range_model = "model"``, labelled
-by the model's name; ``area``, range from blob area with the one blob area gain,
-``inference.range_model = "area"``, labelled ``NAME:area``), in the same run,
+each with every range estimator asked for (``--estimators``, default both: ``area``, range
+from blob area with the one blob area gain, ``inference.range_model = "area"``, the default,
+labelled by the model's name; ``fitted``, the model's fitted range model from blob features,
+``inference.range_model = "model"``, labelled ``NAME:fitted``), in the same run,
 then prints the table side by side and writes ``DIR/bench.json`` and ``DIR/bench.md`` (the
 table for the README), with each run's results and plots under ``DIR/<scenario>/<model>/``.
 ``--quick`` caps every scenario at 20 simulated seconds (a smoke run; not for reporting);
@@ -193,9 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
     shown = labels + ([] if a.no_floor else ["floor"])
-    note = (f"Each cell: {' / '.join(shown)}. NAME = the model with its fitted range model (blob "
-            "features -> silhouette pixels, followerml rangefit), NAME:area = the same model with range "
-            "from area and one blob area gain; ideal = the real binary with exact segmentation (flat "
+    note = (f"Each cell: {' / '.join(shown)}. NAME = the model with range from area and one blob area "
+            "gain (the default), NAME:fitted = the same model with its fitted range model (blob features -> "
+            "silhouette pixels, followerml rangefit); ideal = the real binary with exact segmentation (flat "
             "background, uniformly dark leader, a threshold 'model': what localisation, the filter "
             "and the control law cost); floor = ground-truth controller (what the airframe and the "
             "control law alone cost). "

@@ -41,12 +41,14 @@ MODELS = {
 
 find_binary = flightbin.find_binary
 
-# Range estimators the benches compare -> (label suffix, the binary's config for it): the
-# model's fitted range model (blob features -> silhouette pixels; range from area with the gain
-# when the file has none), and range from area with the one blob area gain.
+# Range estimators the benches compare -> (label suffix, the binary's config for it): range
+# from area with the one blob area gain (the default, unlabelled), and the model's fitted range
+# model (blob features -> silhouette pixels; range from area with the gain when the file has
+# none). With the real quadcopter's cut-outs, "fitted" is the model's greenscreen fit
+# (scene.GreenscreenLeader.leader_config).
 RANGE_ESTIMATORS: dict[str, tuple[str, dict[str, Any] | None]] = {
-    "fitted": ("", None),
-    "area": (":area", {"inference": {"range_model": "area"}}),
+    "area": ("", {"inference": {"range_model": "area"}}),
+    "fitted": (":fitted", {"inference": {"range_model": "model"}}),
 }
 
 

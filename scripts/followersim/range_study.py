@@ -14,8 +14,8 @@ distance: the leader's size in pixels, detection rate, localisation error and fa
 Bearing (from the centroid) and range (from the area) are shown apart: the median lateral
 error and the median ratio of estimated to true range of the raw fixes (with the 90th
 percentile of its distance from 1). Each model runs with each range estimator asked for,
-side by side: ``WxH`` with its fitted range model, ``WxH:area`` with range from area and the
-one blob area gain. "Resolved" here means
+side by side: ``WxH`` with range from area and the one blob area gain (the default),
+``WxH:fitted`` with its fitted range model. "Resolved" here means
 detected on at least half of the frames with a median lateral error under 5 % of the
 distance; the script's last line names the farthest such distance for each model.
 
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimators", nargs="+", choices=tuple(binmod.RANGE_ESTIMATORS),
                     default=list(binmod.RANGE_ESTIMATORS),
                     help="range estimators to run each model with, side by side (default: both; "
-                         "SIZE is the fitted one, SIZE:area range from area with the gain)")
+                         "SIZE is range from area with the gain, SIZE:fitted the fitted range model)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
     if binmod.find_binary() is None:

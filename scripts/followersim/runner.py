@@ -201,8 +201,14 @@ def run(sc: Scenario, out_dir: Path, model: Path | str | None = None, controller
         model_path = binmod.resolve_model(str(model) if model else None)
         if isinstance(camera.leader, GreenscreenLeader):
             # The real quadcopter, not the procedural airframe the project config describes:
-            # configure the binary for it, as its pilot would (the caller's extra still wins).
-            config_extra = binmod.merge_config(camera.leader.leader_config(model_path), config_extra or {})
+            # configure the binary for it, as its pilot would (the caller's extra still wins,
+            # except that asking for the model's fitted range model means its fit on this
+            # airframe when the file has one).
+            own = camera.leader.leader_config(model_path)
+            asked = (config_extra or {}).get("inference", {}).get("range_model")
+            config_extra = binmod.merge_config(own, config_extra or {})
+            if asked == "model" and own.get("inference", {}).get("range_model") == "model_greenscreen":
+                config_extra["inference"]["range_model"] = "model_greenscreen"
         driver = _BinaryDriver(sc, out_dir, core, model_path, config_extra, fly_args)
     elif controller == "oracle":
         oracle = Oracle.from_config(offset)

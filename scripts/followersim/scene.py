@@ -416,8 +416,9 @@ class GreenscreenLeader:
         (as silhouette_fill of the 0.50 x 0.15 m box), no side or top growth (the cut-outs are
         flat: they look the same from any elevation), and the model's blob area gain measured
         on the real quadcopter (its follower.blob_area_gain_greenscreen, when the file has it),
-        and the range model fitted on it (``inference.range_model = "model_greenscreen"``, when
-        the file has follower.range_model_greenscreen)."""
+        and, when the file has follower.range_model_greenscreen, ``inference.range_model =
+        "model_greenscreen"`` (the range model fitted on it; the runner keeps it when a bench
+        asks for the fitted estimator, and the area estimator overrides it)."""
         from followerml import calibrate, rangefit
 
         cfg: dict = {"leader": {"silhouette_fill": min(1.0, self.front_area_m2 / (WIDTH_M * HEIGHT_M)),

@@ -87,3 +87,29 @@ def test_features_come_from_the_binary_on_rendered_frames(tmp_path) -> None:
     back = rangefit.read_model(copy)
     assert back is not None and back["coef"] == m["coef"] and back["features"] == list(rangefit.FEATURES)
     assert "fit" not in back
+
+
+def test_shipped_models_carry_their_committed_fit_and_it_helps_on_held_out_frames() -> None:
+    """The coefficients in each shipped model are those of its committed report (a rerunnable
+    fit), and that report scores the fit on frames it was not fitted on, where it beats the
+    gain estimator: a refit that does worse there fails here."""
+    import json
+
+    from followerml import paths
+
+    for stem in ("follower_siamese_96x72", "follower_baseline_96x72"):
+        onnx, report = paths.MODELS_DIR / f"{stem}.onnx", paths.MODELS_DIR / f"range_fit_{stem}.json"
+        rep = json.loads(report.read_text())
+        assert f"rangefit models/{stem}.onnx" in rep["command"]
+        for air, key in (("procedural", rangefit.RANGE_MODEL_KEY), ("greenscreen", rangefit.GREENSCREEN_RANGE_MODEL_KEY)):
+            stored = rangefit.read_model(onnx, key)
+            assert stored is not None, f"{onnx} has no {key}"
+            assert stored["coef"] == rep[air]["model"]["coef"] and stored["intercept"] == rep[air]["model"]["intercept"]
+            assert abs(sum(stored["coef"][:4]) - 1) < 1e-5, "the fit is scale-free"
+        sc = rep["procedural"]["scores"]
+        for held in ("held_out_seed", "held_out_airframe"):
+            f, g = sc[held]["fitted"], sc[held]["gain"]
+            assert f["frames"] >= 200 and f["range_error_frac_mean"] < g["range_error_frac_mean"], (stem, held, f, g)
+            assert 0.5 < f["within_1_sigma"] < 0.85, "the spread is roughly calibrated"
+        for block, v in rep["greenscreen"]["scores"]["held_out_block"].items():
+            assert v["fitted"]["range_error_frac_mean"] < v["gain"]["range_error_frac_mean"], (stem, block, v)
