@@ -139,7 +139,9 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
 
 
 def _lock_is_stale(lock: Path) -> bool:
-    """A lock whose owner (the pid written in it) is gone, or one older than three hours."""
+    """A lock whose owner (the pid written in it) is gone, one older than three hours, or one
+    still empty a minute after it was made (its owner died between creating it and writing its
+    pid: a session ended there once, and both campaign runs then waited on it for 3 hours)."""
     try:
         pid = int(lock.read_text().strip() or "0")
         age = time.time() - lock.stat().st_mtime
@@ -148,7 +150,7 @@ def _lock_is_stale(lock: Path) -> bool:
     if age > 3 * 3600:
         return True
     if pid <= 0:
-        return False
+        return age > 60
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -202,6 +202,14 @@ def test_a_bank_lock_left_by_a_dead_process_is_taken_over(tmp_path: Path, monkey
     assert train._lock_is_stale(lock)
     lock.write_text(str(__import__("os").getpid()))  # a live owner: not stale
     assert not train._lock_is_stale(lock)
+    import os
+    import time
+
+    lock.write_text("")  # being written: not stale at first ...
+    assert not train._lock_is_stale(lock)
+    old = time.time() - 120
+    os.utime(lock, (old, old))  # ... but still empty two minutes on: its owner died
+    assert train._lock_is_stale(lock)
     lock.write_text(str(proc.pid))
     monkeypatch.setattr(inject, "load_or_build", lambda spec, **kw: "built")
     assert train.shared_bank(spec, need_greenscreen=True) == "built"
