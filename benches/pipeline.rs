@@ -37,7 +37,10 @@ fn setup() -> Setup {
     } else if let Some(m) = common::shipped_model() {
         (m, "models/follower_siamese_96x72.onnx".into())
     } else {
-        (common::write(dir.path(), "t1.onnx", &common::onnx::table1(96, 72, 5)), "generated Table I network (random weights)".into())
+        (
+            common::write(dir.path(), "t1.onnx", &common::onnx::table1(96, 72, 5)),
+            "generated Table I network (random weights)".into(),
+        )
     };
     let cfg = common::config_with_model(&model);
     let (clip, _) = common::synthetic_clip(&cfg);
@@ -91,7 +94,9 @@ fn stages(c: &mut Criterion) {
         })
     });
     let ctl = Controller::new(s.cfg.control.clone());
-    c.bench_function("control", |b| b.iter(|| ctl.update(TrackState::Tracking, Some(black_box(Vector3::new(2.7, 0.2, -0.1))))));
+    c.bench_function("control", |b| {
+        b.iter(|| ctl.update(TrackState::Tracking, Some(black_box(Vector3::new(2.7, 0.2, -0.1)))))
+    });
 
     let mut pipe = Pipeline::from_config(&s.cfg).unwrap();
     let mut k = 0usize;

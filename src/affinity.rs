@@ -84,7 +84,8 @@ pub fn check_allowed(cpus: &[usize]) -> Result<(), String> {
     if cpus.is_empty() {
         return Ok(());
     }
-    let allowed = current_thread_cpus().map_err(|e| format!("inference.cpu_affinity: cannot read this process's CPUs: {e}"))?;
+    let allowed =
+        current_thread_cpus().map_err(|e| format!("inference.cpu_affinity: cannot read this process's CPUs: {e}"))?;
     let missing: Vec<usize> = cpus.iter().copied().filter(|c| !allowed.contains(c)).collect();
     if missing.is_empty() {
         Ok(())

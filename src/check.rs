@@ -141,7 +141,12 @@ pub fn run_cli(args: &CheckArgs) -> anyhow::Result<ExitCode> {
     if failed.is_empty() {
         let _ = writeln!(out, "preflight: PASS ({pass} passed, {skip} skipped)");
     } else {
-        let _ = writeln!(out, "preflight: FAIL ({} failed: {}; {pass} passed, {skip} skipped)", failed.len(), failed.join(", "));
+        let _ = writeln!(
+            out,
+            "preflight: FAIL ({} failed: {}; {pass} passed, {skip} skipped)",
+            failed.len(),
+            failed.join(", ")
+        );
     }
     let _ = out.flush();
     Ok(if failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
@@ -209,7 +214,9 @@ fn within<T: Send + 'static>(limit: Duration, name: &str, f: impl FnOnce() -> T 
         })
         .map_err(|e| format!("cannot start a thread: {e}"))?;
     rx.recv_timeout(limit).map_err(|e| match e {
-        mpsc::RecvTimeoutError::Timeout => format!("no answer within {:.1} s (a hung driver or device?)", limit.as_secs_f64()),
+        mpsc::RecvTimeoutError::Timeout => {
+            format!("no answer within {:.1} s (a hung driver or device?)", limit.as_secs_f64())
+        }
         mpsc::RecvTimeoutError::Disconnected => "the check panicked".to_string(),
     })
 }
@@ -224,7 +231,10 @@ fn check_config(args: &CheckArgs) -> Result<(Checked, String), String> {
         Some(p) => (Config::load(p).map_err(|e| e.to_string())?, p.display().to_string()),
         None => {
             let cwd = std::env::current_dir().map_err(|e| format!("no current folder: {e}"))?;
-            (Config::defaults(&cwd), "no config file found (looked for config/follower.toml): the built-in defaults".to_string())
+            (
+                Config::defaults(&cwd),
+                "no config file found (looked for config/follower.toml): the built-in defaults".to_string(),
+            )
         }
     };
     if let Some(m) = &args.model {
@@ -283,12 +293,22 @@ fn check_onnxruntime(cfg: &Config) -> Line {
         Ok(v) => {
             let minor = v.split('.').nth(1).and_then(|m| m.parse::<u32>().ok()).unwrap_or(0);
             if minor >= MIN_ORT_MINOR {
-                Line::new("onnxruntime", Status::Pass, format!("version {v} from {from}; 1.{MIN_ORT_MINOR} or newer needed"))
+                Line::new(
+                    "onnxruntime",
+                    Status::Pass,
+                    format!("version {v} from {from}; 1.{MIN_ORT_MINOR} or newer needed"),
+                )
             } else {
-                Line::new("onnxruntime", Status::Fail, format!("version {v} from {from} is too old: 1.{MIN_ORT_MINOR} or newer needed"))
+                Line::new(
+                    "onnxruntime",
+                    Status::Fail,
+                    format!("version {v} from {from} is too old: 1.{MIN_ORT_MINOR} or newer needed"),
+                )
             }
         }
-        Err(e) => Line::new("onnxruntime", Status::Fail, format!("loaded from {from}, but its version is unknown: {e}")),
+        Err(e) => {
+            Line::new("onnxruntime", Status::Fail, format!("loaded from {from}, but its version is unknown: {e}"))
+        }
     }
 }
 
@@ -305,7 +325,11 @@ pub fn ort_version(lib: &Path) -> Result<String, String> {
         let h = libc::dlopen(c.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL);
         if h.is_null() {
             let e = libc::dlerror();
-            return Err(if e.is_null() { "dlopen failed".into() } else { CStr::from_ptr(e).to_string_lossy().into_owned() });
+            return Err(if e.is_null() {
+                "dlopen failed".into()
+            } else {
+                CStr::from_ptr(e).to_string_lossy().into_owned()
+            });
         }
         let sym = libc::dlsym(h, c"OrtGetApiBase".as_ptr());
         let result = if sym.is_null() {
@@ -333,7 +357,9 @@ fn check_model(cfg: &Config) -> Line {
     let t0 = Instant::now();
     let mut seg = match segment::OrtSegmenter::new(&cfg.inference, &cfg.base_dir) {
         Ok(s) => s,
-        Err(e @ segment::SegmentError::ModelMissing { .. }) => return Line::new("model", Status::Fail, format!("missing: {e}")),
+        Err(e @ segment::SegmentError::ModelMissing { .. }) => {
+            return Line::new("model", Status::Fail, format!("missing: {e}"))
+        }
         Err(e) => return Line::new("model", Status::Fail, e.to_string()),
     };
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -348,7 +374,11 @@ fn check_model(cfg: &Config) -> Line {
     let mut heat = vec![0f32; w * h];
     let t1 = Instant::now();
     if let Err(e) = seg.segment(&input, &mut heat) {
-        return Line::new("model", Status::Fail, format!("{} loaded, but inference failed: {e}", cfg.inference.model.display()));
+        return Line::new(
+            "model",
+            Status::Fail,
+            format!("{} loaded, but inference failed: {e}", cfg.inference.model.display()),
+        );
     }
     let run_ms = t1.elapsed().as_secs_f64() * 1e3;
     let mut line = finite_verdict(&cfg.inference.model, w, h, &heat, load_ms, run_ms);
@@ -372,7 +402,11 @@ fn check_model(cfg: &Config) -> Line {
 fn finite_verdict(model: &Path, w: usize, h: usize, heat: &[f32], load_ms: f64, run_ms: f64) -> Line {
     let bad = heat.iter().filter(|v| !v.is_finite()).count();
     if bad > 0 {
-        return Line::new("model", Status::Fail, format!("{}: {bad} of {} output values are not finite (NaN or infinite)", model.display(), heat.len()));
+        return Line::new(
+            "model",
+            Status::Fail,
+            format!("{}: {bad} of {} output values are not finite (NaN or infinite)", model.display(), heat.len()),
+        );
     }
     let (lo, hi) = heat.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
     Line::new(
@@ -389,17 +423,31 @@ fn finite_verdict(model: &Path, w: usize, h: usize, heat: &[f32], load_ms: f64, 
 /// `/dev/video*` present now, for the reason of a missing camera.
 fn video_devices() -> String {
     let mut v: Vec<String> = std::fs::read_dir("/dev")
-        .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("video")).map(|n| format!("/dev/{n}")).collect())
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with("video"))
+                .map(|n| format!("/dev/{n}"))
+                .collect()
+        })
         .unwrap_or_default();
     v.sort();
-    if v.is_empty() { "none".into() } else { v.join(", ") }
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
 }
 
 fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
     match spec {
-        SourceSpec::Y4mStdin => Line::new("camera", Status::Skip, "source is Y4M on stdin (y4m:-, the simulator): no camera to open"),
+        SourceSpec::Y4mStdin => {
+            Line::new("camera", Status::Skip, "source is Y4M on stdin (y4m:-, the simulator): no camera to open")
+        }
         SourceSpec::Y4mFile(p) => match crate::source::open_recording(p, None) {
-            Ok(src) => Line::new("camera", Status::Pass, format!("source is a recording, not a camera: {}", src.describe())),
+            Ok(src) => {
+                Line::new("camera", Status::Pass, format!("source is a recording, not a camera: {}", src.describe()))
+            }
             Err(e) => Line::new("camera", Status::Fail, format!("source y4m:{}: {e}", p.display())),
         },
         SourceSpec::V4l(dev) => {
@@ -407,7 +455,11 @@ fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
                 return Line::new(
                     "camera",
                     Status::Fail,
-                    format!("missing: {} does not exist: no camera connected? (video devices present: {})", dev.display(), video_devices()),
+                    format!(
+                        "missing: {} does not exist: no camera connected? (video devices present: {})",
+                        dev.display(),
+                        video_devices()
+                    ),
                 );
             }
             let (dev, req) = (dev.clone(), *req);
@@ -428,7 +480,12 @@ fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
                     req.fps
                 );
                 match cam.next_frame() {
-                    Ok(Some(f)) => Ok(format!("{opened}; first frame {}x{} after {:.2} s", f.width(), f.height(), t0.elapsed().as_secs_f64())),
+                    Ok(Some(f)) => Ok(format!(
+                        "{opened}; first frame {}x{} after {:.2} s",
+                        f.width(),
+                        f.height(),
+                        t0.elapsed().as_secs_f64()
+                    )),
                     Ok(None) => Err(format!("{opened}; but the stream ended before a frame")),
                     Err(e) => Err(format!("{opened}; but no frame: {e}")),
                 }
@@ -450,7 +507,10 @@ fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
 pub fn parse_serial(address: &str) -> Option<Result<(String, u32), String>> {
     let rest = address.strip_prefix("serial:")?;
     Some(match rest.rsplit_once(':') {
-        Some((port, baud)) if !port.is_empty() => baud.parse::<u32>().map(|b| (port.to_string(), b)).map_err(|_| format!("bad baud rate {baud:?} in {address}")),
+        Some((port, baud)) if !port.is_empty() => baud
+            .parse::<u32>()
+            .map(|b| (port.to_string(), b))
+            .map_err(|_| format!("bad baud rate {baud:?} in {address}")),
         _ => Err(format!("{address} is not serial:PORT:BAUD")),
     })
 }
@@ -468,7 +528,11 @@ fn serial_ports() -> String {
         })
         .unwrap_or_default();
     v.sort();
-    if v.is_empty() { "none".into() } else { v.join(", ") }
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
 }
 
 fn check_serial(address: &str) -> Line {
@@ -481,7 +545,10 @@ fn check_serial(address: &str) -> Line {
         return Line::new(
             "serial",
             Status::Fail,
-            format!("missing: {port} does not exist: autopilot not connected or not powered? (serial ports present: {})", serial_ports()),
+            format!(
+                "missing: {port} does not exist: autopilot not connected or not powered? (serial ports present: {})",
+                serial_ports()
+            ),
         );
     }
     let p = port.clone();
@@ -490,7 +557,11 @@ fn check_serial(address: &str) -> Line {
     });
     match r {
         Ok(Ok(())) => Line::new("serial", Status::Pass, format!("{port} opens at {baud} baud")),
-        Ok(Err(e)) => Line::new("serial", Status::Fail, format!("{port} exists but does not open: {e} (permission: is the user in group dialout?)")),
+        Ok(Err(e)) => Line::new(
+            "serial",
+            Status::Fail,
+            format!("{port} exists but does not open: {e} (permission: is the user in group dialout?)"),
+        ),
         Err(e) => Line::new("serial", Status::Fail, format!("{port}: {e}")),
     }
 }
@@ -546,7 +617,11 @@ fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
                 let _ = std::thread::Builder::new().name("check-heartbeat-tx".into()).spawn(move || {
                     let mut seq = 0u8;
                     while !stop.load(Ordering::SeqCst) {
-                        let h = mavlink::MavHeader { system_id: u32::from(sysid), component_id: messages::COMPONENT_ID, sequence: seq };
+                        let h = mavlink::MavHeader {
+                            system_id: u32::from(sysid),
+                            component_id: messages::COMPONENT_ID,
+                            sequence: seq,
+                        };
                         seq = seq.wrapping_add(1);
                         let _ = conn.send(&h, &messages::heartbeat());
                         for _ in 0..10 {
@@ -594,16 +669,28 @@ fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
     stop.store(true, Ordering::SeqCst);
     let heard = heard.lock().unwrap_or_else(|e| e.into_inner()).clone();
     match r {
-        Ok(Ok(d)) => Line::new("heartbeat", Status::Pass, format!("{d} (after {:.1} s on {address})", t0.elapsed().as_secs_f64())),
+        Ok(Ok(d)) => Line::new(
+            "heartbeat",
+            Status::Pass,
+            format!("{d} (after {:.1} s on {address})", t0.elapsed().as_secs_f64()),
+        ),
         Ok(Err(e)) => Line::new("heartbeat", Status::Fail, e),
         Err(_) => {
             let seen = if heard.messages == 0 {
                 "nothing received".to_string()
             } else {
-                format!("{} messages received, {} heartbeats from others (ground station, companion, or another system id)", heard.messages, heard.other_heartbeats)
+                format!(
+                    "{} messages received, {} heartbeats from others (ground station, companion, or another system id)",
+                    heard.messages, heard.other_heartbeats
+                )
             };
-            let who = params.autopilot_system_id.map_or("an autopilot".to_string(), |s| format!("autopilot system {s}"));
-            Line::new("heartbeat", Status::Fail, format!("missing: no HEARTBEAT from {who} on {address} within {:.1} s ({seen})", timeout.as_secs_f64()))
+            let who =
+                params.autopilot_system_id.map_or("an autopilot".to_string(), |s| format!("autopilot system {s}"));
+            Line::new(
+                "heartbeat",
+                Status::Fail,
+                format!("missing: no HEARTBEAT from {who} on {address} within {:.1} s ({seen})", timeout.as_secs_f64()),
+            )
         }
     }
 }
@@ -654,7 +741,13 @@ pub fn space_verdict(dir: &Path, free: u64, used: u64, cap: u64, rate: f64) -> (
         mib(rate * 60.0)
     );
     if headroom < need {
-        return (Status::Fail, format!("{summary}: only {:.1} min left under recorder.max_total_mb; delete old flights or raise the cap", minutes(headroom)));
+        return (
+            Status::Fail,
+            format!(
+                "{summary}: only {:.1} min left under recorder.max_total_mb; delete old flights or raise the cap",
+                minutes(headroom)
+            ),
+        );
     }
     if free < need {
         return (Status::Fail, format!("{summary}: only {:.1} min of disk left; free some space", minutes(free)));
@@ -672,12 +765,22 @@ fn check_recorder(p: &RecorderParams, cfg: &Config, req: &CaptureRequest) -> Lin
         return Line::new("recorder", Status::Fail, format!("{}: no existing folder above it", p.dir.display()));
     };
     if !writable(&probe) {
-        let what = if probe == p.dir { "is not writable".to_string() } else { format!("does not exist and {} is not writable", probe.display()) };
-        return Line::new("recorder", Status::Fail, format!("{} {what} by this user: flights would not be recorded", p.dir.display()));
+        let what = if probe == p.dir {
+            "is not writable".to_string()
+        } else {
+            format!("does not exist and {} is not writable", probe.display())
+        };
+        return Line::new(
+            "recorder",
+            Status::Fail,
+            format!("{} {what} by this user: flights would not be recorded", p.dir.display()),
+        );
     }
     let free = match free_bytes(&probe) {
         Ok(f) => f,
-        Err(e) => return Line::new("recorder", Status::Fail, format!("{}: cannot read the free space: {e}", probe.display())),
+        Err(e) => {
+            return Line::new("recorder", Status::Fail, format!("{}: cannot read the free space: {e}", probe.display()))
+        }
     };
     let used = crate::recorder::dir_size(&p.dir);
     let frame_bytes = match p.frames {

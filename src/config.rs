@@ -145,7 +145,14 @@ pub struct RawCamera {
 
 impl Default for RawCamera {
     fn default() -> Self {
-        Self { hfov_deg: 37.0, vfov_deg: 28.0, mount_roll_deg: 0.0, mount_pitch_deg: 0.0, mount_yaw_deg: 0.0, offset_body_m: [0.0; 3] }
+        Self {
+            hfov_deg: 37.0,
+            vfov_deg: 28.0,
+            mount_roll_deg: 0.0,
+            mount_pitch_deg: 0.0,
+            mount_yaw_deg: 0.0,
+            offset_body_m: [0.0; 3],
+        }
     }
 }
 
@@ -268,7 +275,13 @@ pub const DEFAULT_HYSTERESIS: f64 = 0.5;
 
 impl Default for RawMeasure {
     fn default() -> Self {
-        Self { threshold: 0.85, min_area_px: 6, max_area_frac: 0.5, blob: BlobMode::default().as_str().into(), hysteresis_threshold: None }
+        Self {
+            threshold: 0.85,
+            min_area_px: 6,
+            max_area_frac: 0.5,
+            blob: BlobMode::default().as_str().into(),
+            hysteresis_threshold: None,
+        }
     }
 }
 
@@ -516,7 +529,10 @@ impl RawConfig {
             top_area_m2: non_negative("leader.top_area_m2", l.top_area_m2)?,
         };
         if leader.silhouette_fill > 1.0 {
-            return Err(ConfigError::invalid("leader.silhouette_fill", format!("must be in (0, 1], got {}", leader.silhouette_fill)));
+            return Err(ConfigError::invalid(
+                "leader.silhouette_fill",
+                format!("must be in (0, 1], got {}", leader.silhouette_fill),
+            ));
         }
 
         let i = &self.inference;
@@ -534,7 +550,10 @@ impl RawConfig {
             }
         }
         if !(1..=64).contains(&i.intra_threads) {
-            return Err(ConfigError::invalid("inference.intra_threads", format!("must be in [1, 64], got {}", i.intra_threads)));
+            return Err(ConfigError::invalid(
+                "inference.intra_threads",
+                format!("must be in [1, 64], got {}", i.intra_threads),
+            ));
         }
         let inference = InferenceConfig {
             model: resolve(base_dir, &i.model),
@@ -553,13 +572,21 @@ impl RawConfig {
             blob_area_gain: match &i.blob_area_gain {
                 RawGain::Word(w) if w == "model" => None,
                 RawGain::Word(w) => {
-                    return Err(ConfigError::invalid("inference.blob_area_gain", format!("expected \"model\" or a number, got \"{w}\"")))
+                    return Err(ConfigError::invalid(
+                        "inference.blob_area_gain",
+                        format!("expected \"model\" or a number, got \"{w}\""),
+                    ))
                 }
-                RawGain::Number(g) => Some(in_range("inference.blob_area_gain", *g, BLOB_AREA_GAIN_RANGE.0, BLOB_AREA_GAIN_RANGE.1)?),
+                RawGain::Number(g) => {
+                    Some(in_range("inference.blob_area_gain", *g, BLOB_AREA_GAIN_RANGE.0, BLOB_AREA_GAIN_RANGE.1)?)
+                }
             },
             range_model: RangeModelMode::from_name(&i.range_model).ok_or_else(|| {
                 let want = RangeModelMode::NAMES.map(|n| format!("\"{n}\"")).join(" or ");
-                ConfigError::invalid("inference.range_model", format!("unknown variant \"{}\", expected {want}", i.range_model))
+                ConfigError::invalid(
+                    "inference.range_model",
+                    format!("unknown variant \"{}\", expected {want}", i.range_model),
+                )
             })?,
         };
 
@@ -570,19 +597,29 @@ impl RawConfig {
         }
         let max_area_frac = positive("measure.max_area_frac", m.max_area_frac)?;
         if max_area_frac > 1.0 {
-            return Err(ConfigError::invalid("measure.max_area_frac", format!("must be in (0, 1], got {max_area_frac}")));
+            return Err(ConfigError::invalid(
+                "measure.max_area_frac",
+                format!("must be in (0, 1], got {max_area_frac}"),
+            ));
         }
         if m.min_area_px == 0 {
             return Err(ConfigError::invalid("measure.min_area_px", "must be >= 1 pixel"));
         }
         let pixels = (inference.input_width * inference.input_height) as f64;
-        ordered("measure.min_area_px", m.min_area_px as f64, "measure.max_area_frac (in pixels)", max_area_frac * pixels)?;
+        ordered(
+            "measure.min_area_px",
+            m.min_area_px as f64,
+            "measure.max_area_frac (in pixels)",
+            max_area_frac * pixels,
+        )?;
         let blob = BlobMode::from_name(&m.blob).ok_or_else(|| {
             let want = BlobMode::NAMES.map(|n| format!("\"{n}\"")).join(" or ");
             ConfigError::invalid("measure.blob", format!("unknown variant \"{}\", expected {want}", m.blob))
         })?;
-        let hysteresis_threshold =
-            finite("measure.hysteresis_threshold", m.hysteresis_threshold.unwrap_or(DEFAULT_HYSTERESIS.min(threshold)))?;
+        let hysteresis_threshold = finite(
+            "measure.hysteresis_threshold",
+            m.hysteresis_threshold.unwrap_or(DEFAULT_HYSTERESIS.min(threshold)),
+        )?;
         // Checked as the f32 the finder compares with too (a tiny positive f64 rounds to 0).
         if !(hysteresis_threshold > 0.0 && hysteresis_threshold as f32 > 0.0 && hysteresis_threshold <= threshold) {
             return Err(ConfigError::invalid(
@@ -643,7 +680,8 @@ impl Config {
     /// Read and validate a config file. Relative paths in it resolve against the parent of the
     /// file's folder (the repository root for `config/follower.toml`).
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read { path: path.to_path_buf(), source: e })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| ConfigError::Read { path: path.to_path_buf(), source: e })?;
         Self::from_toml_str(&text, path)
     }
 
@@ -699,7 +737,12 @@ mod tests {
         assert_eq!(parse("[measure]\nblob = \"track\"\n").unwrap().measure.blob, BlobMode::Track);
         for bad in ["\"biggest\"", "\"Largest\"", "\"\""] {
             let e = err(&format!("[measure]\nblob = {bad}\n"));
-            assert!(e.contains("measure.blob") && e.contains("unknown variant") && e.contains("\"all\" or \"largest\" or \"track\""), "{e}");
+            assert!(
+                e.contains("measure.blob")
+                    && e.contains("unknown variant")
+                    && e.contains("\"all\" or \"largest\" or \"track\""),
+                "{e}"
+            );
         }
         let e = err("[measure]\nblob = 1\n");
         assert!(e.contains("blob"), "{e}");
@@ -708,7 +751,10 @@ mod tests {
     #[test]
     fn inference_range_model_takes_model_or_area_and_names_the_key_otherwise() {
         assert_eq!(parse("").unwrap().inference.range_model, RangeModelMode::Area, "the default");
-        assert_eq!(parse("[inference]\nrange_model = \"model\"\n").unwrap().inference.range_model, RangeModelMode::Model);
+        assert_eq!(
+            parse("[inference]\nrange_model = \"model\"\n").unwrap().inference.range_model,
+            RangeModelMode::Model
+        );
         assert_eq!(parse("[inference]\nrange_model = \"area\"\n").unwrap().inference.range_model, RangeModelMode::Area);
         assert_eq!(
             parse("[inference]\nrange_model = \"model_greenscreen\"\n").unwrap().inference.range_model,
@@ -717,7 +763,9 @@ mod tests {
         for bad in ["\"fitted\"", "\"Model\"", "\"\""] {
             let e = err(&format!("[inference]\nrange_model = {bad}\n"));
             assert!(
-                e.contains("inference.range_model") && e.contains("unknown variant") && e.contains("\"model\" or \"model_greenscreen\" or \"area\""),
+                e.contains("inference.range_model")
+                    && e.contains("unknown variant")
+                    && e.contains("\"model\" or \"model_greenscreen\" or \"area\""),
                 "{bad}: {e}"
             );
         }
@@ -773,7 +821,9 @@ mod tests {
         // Above a lowered threshold (the default 0.5 included) it is refused too; at it, taken.
         // Left out, it follows a threshold below its default; set above the threshold, it is refused.
         assert_eq!(parse("[measure]\nthreshold = 0.4\n").unwrap().measure.hysteresis_threshold, 0.4);
-        assert!(err("[measure]\nthreshold = 0.4\nhysteresis_threshold = 0.5\n").contains("measure.hysteresis_threshold"));
+        assert!(
+            err("[measure]\nthreshold = 0.4\nhysteresis_threshold = 0.5\n").contains("measure.hysteresis_threshold")
+        );
         let c = parse("[measure]\nthreshold = 0.4\nhysteresis_threshold = 0.4\n").unwrap();
         assert_eq!((c.measure.threshold, c.measure.hysteresis_threshold), (0.4, 0.4));
         assert!(err("[inference]\nintra_threads = 0\n").contains("inference.intra_threads"));
@@ -796,7 +846,8 @@ mod tests {
 
     #[test]
     fn relative_paths_resolve_against_the_config_folders_parent() {
-        let c = parse("[inference]\nmodel = \"m/x.onnx\"\nonnxruntime_library = \"lib/libonnxruntime.so.1\"\n").unwrap();
+        let c =
+            parse("[inference]\nmodel = \"m/x.onnx\"\nonnxruntime_library = \"lib/libonnxruntime.so.1\"\n").unwrap();
         assert_eq!(c.inference.model, Path::new("/repo/m/x.onnx"));
         assert_eq!(c.inference.onnxruntime_library.as_deref(), Some(Path::new("/repo/lib/libonnxruntime.so.1")));
         let c = parse("[inference]\nmodel = \"/abs/x.onnx\"\n").unwrap();

@@ -256,8 +256,7 @@ fn at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<f64, String> {
 impl FailsafeConfig {
     /// Checks every field; the error names the key.
     pub fn validate(&self) -> Result<FailsafeParams, String> {
-        let frame_timeout_periods =
-            positive("failsafe.frame_timeout_periods", self.frame_timeout_periods)?;
+        let frame_timeout_periods = positive("failsafe.frame_timeout_periods", self.frame_timeout_periods)?;
         if frame_timeout_periods < 1.0 {
             return Err(format!(
                 "failsafe.frame_timeout_periods must be at least 1 frame period, got {}",
@@ -270,7 +269,12 @@ impl FailsafeConfig {
         Ok(FailsafeParams {
             frame_timeout_periods,
             autopilot_timeout_s: at_most("failsafe.autopilot_timeout_s", autopilot_timeout_s, MAX_TIMEOUT_S, "s")?,
-            lost_leader_timeout_s: at_most("failsafe.lost_leader_timeout_s", lost_leader_timeout_s, MAX_TIMEOUT_S, "s")?,
+            lost_leader_timeout_s: at_most(
+                "failsafe.lost_leader_timeout_s",
+                lost_leader_timeout_s,
+                MAX_TIMEOUT_S,
+                "s",
+            )?,
             lost_leader_action: self.lost_leader_action,
         })
     }
@@ -338,8 +342,7 @@ impl Failsafe {
         }
 
         let frame_fresh = matches!(i.frame_age_s, Some(a) if a < s.frame_timeout_s);
-        let leader_seen =
-            frame_fresh && matches!(i.track, TrackInput::Tracking | TrackInput::Coasting);
+        let leader_seen = frame_fresh && matches!(i.track, TrackInput::Tracking | TrackInput::Coasting);
         if leader_seen {
             self.missing_since_s = None;
             self.land_requested = false;
@@ -348,11 +351,7 @@ impl Failsafe {
         }
 
         if !heartbeat_fresh {
-            return zero(if i.heartbeat_age_s.is_none() {
-                Reason::NoAutopilot
-            } else {
-                Reason::AutopilotLost
-            });
+            return zero(if i.heartbeat_age_s.is_none() { Reason::NoAutopilot } else { Reason::AutopilotLost });
         }
         if !i.armed {
             return zero(Reason::Disarmed);
@@ -498,7 +497,11 @@ mod tests {
                                     let _ = fs.update(&Inputs { now_s: 0.005, ..i });
                                     let d = fs.update(&Inputs { now_s: t, ..i });
                                     let (o, r) = oracle(&i, action, long);
-                                    assert_eq!((d.output, d.reason), (o, r), "inputs {i:?} action {action:?} long {long}");
+                                    assert_eq!(
+                                        (d.output, d.reason),
+                                        (o, r),
+                                        "inputs {i:?} action {action:?} long {long}"
+                                    );
                                     // Invariant: only Follow when everything is good.
                                     if d.output == Output::Follow {
                                         assert!(armed && mode == ModeInput::Control);
@@ -563,8 +566,14 @@ mod tests {
         }
         let t0 = 10.0;
         assert_eq!(fs.update(&controlled(t0, TrackInput::Searching, Some(0.0))).reason, Reason::LeaderSearching);
-        assert_eq!(fs.update(&controlled(t0 + LOST_TIMEOUT - 0.1, TrackInput::Searching, Some(0.0))).output, Output::Zero);
-        assert_eq!(fs.update(&controlled(t0 + LOST_TIMEOUT, TrackInput::Searching, Some(0.0))).output, Output::StopStreaming);
+        assert_eq!(
+            fs.update(&controlled(t0 + LOST_TIMEOUT - 0.1, TrackInput::Searching, Some(0.0))).output,
+            Output::Zero
+        );
+        assert_eq!(
+            fs.update(&controlled(t0 + LOST_TIMEOUT, TrackInput::Searching, Some(0.0))).output,
+            Output::StopStreaming
+        );
         // The pilot leaves the mode: streaming (of zero) resumes at once.
         let mut other = controlled(t0 + LOST_TIMEOUT + 0.1, TrackInput::Searching, Some(0.0));
         other.mode = ModeInput::Other;
@@ -606,11 +615,9 @@ mod tests {
         assert_eq!(c.validate().unwrap().lost_leader_action, LostLeaderAction::StopStreaming);
         assert!(toml::from_str::<FailsafeConfig>("bogus = 1").is_err());
         assert!(toml::from_str::<FailsafeConfig>("lost_leader_action = \"panic\"").is_err());
-        for (k, v) in [
-            ("autopilot_timeout_s", "-1.0"),
-            ("lost_leader_timeout_s", "nan"),
-            ("frame_timeout_periods", "0.5"),
-        ] {
+        for (k, v) in
+            [("autopilot_timeout_s", "-1.0"), ("lost_leader_timeout_s", "nan"), ("frame_timeout_periods", "0.5")]
+        {
             let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
             let e = c.validate().unwrap_err();
             assert!(e.contains(&format!("failsafe.{k}")), "{e}");
@@ -623,7 +630,12 @@ mod tests {
     /// any frame rate a source may report.
     #[test]
     fn issue7_huge_timeouts_are_refused_and_accepted_ones_are_durations() {
-        for (k, v) in [("frame_timeout_periods", "1e300"), ("frame_timeout_periods", "101"), ("autopilot_timeout_s", "1e300"), ("lost_leader_timeout_s", "3601")] {
+        for (k, v) in [
+            ("frame_timeout_periods", "1e300"),
+            ("frame_timeout_periods", "101"),
+            ("autopilot_timeout_s", "1e300"),
+            ("lost_leader_timeout_s", "3601"),
+        ] {
             let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
             let e = c.validate().unwrap_err();
             assert!(e.contains(&format!("failsafe.{k}")) && e.contains("at most"), "{k}: {e}");

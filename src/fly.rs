@@ -175,7 +175,6 @@ impl LoopPulse {
     }
 }
 
-
 /// What a flight did, printed at the end.
 #[derive(Debug, Clone, Default)]
 pub struct FlySummary {
@@ -203,7 +202,11 @@ impl std::fmt::Display for FlySummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let rate = if self.frames == 0 { 0.0 } else { 100.0 * self.detections as f64 / self.frames as f64 };
         writeln!(f, "ended by:         {}", self.ended_by)?;
-        writeln!(f, "frames:           {} ({} dropped by the source, camera lost {} times)", self.frames, self.dropped_frames, self.camera_losses)?;
+        writeln!(
+            f,
+            "frames:           {} ({} dropped by the source, camera lost {} times)",
+            self.frames, self.dropped_frames, self.camera_losses
+        )?;
         writeln!(f, "detection rate:   {rate:.1} % ({} frames)", self.detections)?;
         writeln!(f, "core commands:    {} frames with a non-zero velocity", self.commands)?;
         let l = &self.link;
@@ -212,8 +215,13 @@ impl std::fmt::Display for FlySummary {
             "setpoints sent:   {} ({} non-zero, {} keepalives); heartbeats {}; statustexts {} ({} dropped)",
             l.setpoints, l.setpoints_nonzero, l.keepalives, l.heartbeats_sent, l.statustexts, l.statustexts_dropped
         )?;
-        let port = if l.port_losses > 0 { format!("; serial port lost {} times", l.port_losses) } else { String::new() };
-        writeln!(f, "messages in:      {} ({} receive errors, {} send errors{port})", l.received, l.recv_errors, l.send_errors)?;
+        let port =
+            if l.port_losses > 0 { format!("; serial port lost {} times", l.port_losses) } else { String::new() };
+        writeln!(
+            f,
+            "messages in:      {} ({} receive errors, {} send errors{port})",
+            l.received, l.recv_errors, l.send_errors
+        )?;
         match (&self.recorder, &self.folder) {
             (Some(r), Some(p)) => writeln!(
                 f,
@@ -273,7 +281,8 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     //    a second one, while the first is being handled, exits at once (code 1).
     let term = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 1, term.clone()).context("cannot install the signal handlers")?;
+        signal_hook::flag::register_conditional_shutdown(sig, 1, term.clone())
+            .context("cannot install the signal handlers")?;
         signal_hook::flag::register(sig, term.clone()).context("cannot install the signal handlers")?;
     }
 
@@ -543,9 +552,9 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
     use crate::failsafe::TrackInput;
     use crate::track::TrackState;
-    use crate::config::Config;
     use std::path::Path;
 
     #[test]
@@ -566,7 +575,9 @@ mod tests {
     #[test]
     fn unknown_keys_in_the_live_sections_are_errors_naming_them() {
         for (section, key) in [("source", "device"), ("link", "baud"), ("failsafe", "timeout"), ("recorder", "path")] {
-            let e = Config::from_toml_str(&format!("[{section}]\n{key} = 1\n"), Path::new("/r/config/f.toml")).unwrap_err().to_string();
+            let e = Config::from_toml_str(&format!("[{section}]\n{key} = 1\n"), Path::new("/r/config/f.toml"))
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(key), "{section}.{key}: {e}");
         }
     }

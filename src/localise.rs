@@ -166,7 +166,12 @@ impl CameraModel {
 
     /// Camera-frame position from centroid (pixels) and area fraction, for a follower whose
     /// attitude gives `level` (None: assume it level); None if the area is not positive.
-    pub fn camera_point(&self, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Vector3<f64>> {
+    pub fn camera_point(
+        &self,
+        centroid_px: [f64; 2],
+        area_frac: f64,
+        level: Option<&Matrix3<f64>>,
+    ) -> Option<Vector3<f64>> {
         if area_frac.is_nan() || area_frac <= 0.0 {
             return None;
         }

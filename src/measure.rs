@@ -295,8 +295,19 @@ impl BlobFinder {
     /// `"all"` and `"largest"` ignore `cost`.
     ///
     /// Also computes the features of the chosen blob ([`BlobFinder::features`]).
-    pub fn measure_preferring(&mut self, heatmap: &[f32], cfg: &MeasureConfig, mut cost: impl FnMut(&Component) -> Option<f64>) -> Measurement {
-        assert_eq!(heatmap.len(), self.w * self.h, "heatmap size does not match the BlobFinder's {}x{}", self.w, self.h);
+    pub fn measure_preferring(
+        &mut self,
+        heatmap: &[f32],
+        cfg: &MeasureConfig,
+        mut cost: impl FnMut(&Component) -> Option<f64>,
+    ) -> Measurement {
+        assert_eq!(
+            heatmap.len(),
+            self.w * self.h,
+            "heatmap size does not match the BlobFinder's {}x{}",
+            self.w,
+            self.h
+        );
         self.features = None;
         if let Some(index) = first_non_finite(heatmap) {
             return Measurement::NonFinite { index };
@@ -530,7 +541,13 @@ mod tests {
     use proptest::prelude::*;
 
     fn cfg() -> MeasureConfig {
-        MeasureConfig { threshold: 0.85, min_area_px: 3, max_area_frac: 0.5, blob: BlobMode::All, hysteresis_threshold: 0.5 }
+        MeasureConfig {
+            threshold: 0.85,
+            min_area_px: 3,
+            max_area_frac: 0.5,
+            blob: BlobMode::All,
+            hysteresis_threshold: 0.5,
+        }
     }
 
     fn cfg_largest() -> MeasureConfig {
@@ -597,7 +614,9 @@ mod tests {
             let hm = vec![0.9f32; 100];
             assert!(matches!(measure(&hm, 10, 10, &c), Measurement::TooLarge(_)));
             let hm = vec![0.0f32; 100];
-            assert!(matches!(measure(&hm, 10, 10, &c), Measurement::TooSmall(b) if b.centroid_px.is_none() && b.mass == 0.0));
+            assert!(
+                matches!(measure(&hm, 10, 10, &c), Measurement::TooSmall(b) if b.centroid_px.is_none() && b.mass == 0.0)
+            );
         }
     }
 
@@ -668,7 +687,10 @@ mod tests {
             let Measurement::Detected(got) = measure(&hm, w, h, &cfg_largest()) else { panic!() };
             assert_eq!(got.pixels, 6);
             let c = got.centroid_px.unwrap();
-            assert!((c[0] - want[0]).abs() < 1e-12 && (c[1] - want[1]).abs() < 1e-12, "heavy first {heavy_first}: {c:?}");
+            assert!(
+                (c[0] - want[0]).abs() < 1e-12 && (c[1] - want[1]).abs() < 1e-12,
+                "heavy first {heavy_first}: {c:?}"
+            );
             assert!((got.mass - 6.0 * 0.95f32 as f64).abs() < 1e-9);
         }
         // Exact ties (count and mass): the first in row-major order, deterministically.
@@ -797,14 +819,22 @@ mod tests {
         let Measurement::Detected(b) = m else { panic!("{m:?}") };
         assert_eq!(b.pixels, 36);
         // NaN costs are not acceptable either.
-        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(if k.pixels == 16 { f64::NAN } else { 5.0 })) else { panic!() };
+        let Measurement::Detected(b) =
+            f.measure_preferring(&hm, &c, |k| Some(if k.pixels == 16 { f64::NAN } else { 5.0 }))
+        else {
+            panic!()
+        };
         assert_eq!(b.pixels, 36);
         // "largest" ignores the cost.
-        let Measurement::Detected(b) = f.measure_preferring(&hm, &cfg_largest(), |k| Some(-(k.pixels as f64))) else { panic!() };
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &cfg_largest(), |k| Some(-(k.pixels as f64))) else {
+            panic!()
+        };
         assert_eq!(b.pixels, 36);
         // The gates still apply to the chosen component as before.
         let tight = MeasureConfig { max_area_frac: 0.2, ..c.clone() };
-        assert!(matches!(f.measure_preferring(&hm, &tight, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16));
+        assert!(
+            matches!(f.measure_preferring(&hm, &tight, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16)
+        );
     }
 
     /// Measures `hm` with a finder in `c`'s mode and returns the blob and its features.

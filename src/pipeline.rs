@@ -511,7 +511,9 @@ impl Pipeline {
         let r = &mut self.record.stage_us;
         r.control = (t6 - t5).as_secs_f64() * 1e6;
         r.total = (t6 - t0).as_secs_f64() * 1e6;
-        for v in [&mut r.resize, &mut r.segment, &mut r.measure, &mut r.localise, &mut r.track, &mut r.control, &mut r.total] {
+        for v in
+            [&mut r.resize, &mut r.segment, &mut r.measure, &mut r.localise, &mut r.track, &mut r.control, &mut r.total]
+        {
             *v = (*v * 10.0).round() / 10.0;
         }
         &self.record
@@ -604,7 +606,10 @@ mod tests {
         assert!((m - level).norm() < 0.15 && m.z.abs() < 0.03, "de-rotated {m}, level {level}");
         // Same camera-frame fix either way: only the frame it is expressed in changed.
         let level = level_from_body(roll, pitch);
-        assert_eq!(r.leader_cam_m, Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac, Some(&level)).unwrap()));
+        assert_eq!(
+            r.leader_cam_m,
+            Some(p.camera().camera_point(r.blob.centroid_px.unwrap(), r.blob.area_frac, Some(&level)).unwrap())
+        );
         assert!(r.detected, "the level fix reached the filter");
     }
 
@@ -630,7 +635,12 @@ mod tests {
             let luma = frame_with_leader(&p, &Vector3::new(x, 0.0, 0.0));
             let r = p.step(FrameRef::new(&luma, w, h, k as f64 / 24.0, k as u64).unwrap()).clone();
             if k >= 3 {
-                assert!(r.detected && r.track == TrackState::Tracking, "frame {k} at {x} m: {:?} {:?}", r.track, r.rejection);
+                assert!(
+                    r.detected && r.track == TrackState::Tracking,
+                    "frame {k} at {x} m: {:?} {:?}",
+                    r.track,
+                    r.rejection
+                );
             }
             if k == n {
                 assert!((r.leader_body_m.unwrap().x - 6.0).abs() < 0.5, "{:?}", r.leader_body_m);
@@ -764,7 +774,13 @@ mod tests {
 
     /// A range model on the blob area alone: n_sil = exp(intercept) area_px.
     fn area_only(intercept: f64, base: f64) -> RangeModel {
-        RangeModel { intercept, coef: [1.0, 0.0, 0.0, 0.0, 0.0], spread_base: base, spread_per_sqrt_px: 0.0, spread_border: 0.0 }
+        RangeModel {
+            intercept,
+            coef: [1.0, 0.0, 0.0, 0.0, 0.0],
+            spread_base: base,
+            spread_per_sqrt_px: 0.0,
+            spread_border: 0.0,
+        }
     }
 
     #[test]
@@ -788,7 +804,10 @@ mod tests {
         let (held, area) = first(Some(0.5), None, RangeModelMode::Model);
         assert_eq!((held, area.range_source, area.range_std_frac), (None, Some(RangeEstimator::Area), Some(0.15)));
         let (held, fitted) = first(Some(0.5), Some(gain_fit), RangeModelMode::Model);
-        assert_eq!((held, fitted.range_source, fitted.range_std_frac), (Some(gain_fit), Some(RangeEstimator::Fitted), Some(0.0)));
+        assert_eq!(
+            (held, fitted.range_source, fitted.range_std_frac),
+            (Some(gain_fit), Some(RangeEstimator::Fitted), Some(0.0))
+        );
         let (a, f) = (area.leader_cam_m.unwrap(), fitted.leader_cam_m.unwrap());
         assert!((a - f).norm() < 1e-9 * a.norm(), "{a} vs {f}");
         assert!((f.z - 3.0).abs() < 0.15, "{f}");

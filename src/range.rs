@@ -146,8 +146,11 @@ impl RangeModel {
         if raw.features.len() != FEATURE_NAMES.len() || raw.features.iter().zip(FEATURE_NAMES).any(|(a, b)| a != b) {
             return Err(format!("features {:?} are not {:?} (in that order)", raw.features, FEATURE_NAMES));
         }
-        let coef: [f64; 5] =
-            raw.coef.as_slice().try_into().map_err(|_| format!("{} coefficients, expected {}", raw.coef.len(), FEATURE_NAMES.len()))?;
+        let coef: [f64; 5] = raw
+            .coef
+            .as_slice()
+            .try_into()
+            .map_err(|_| format!("{} coefficients, expected {}", raw.coef.len(), FEATURE_NAMES.len()))?;
         for (name, v) in std::iter::once(("intercept", raw.intercept)).chain(FEATURE_NAMES.into_iter().zip(coef)) {
             if !v.is_finite() {
                 return Err(format!("{name} is {v}, not a finite number"));
@@ -162,7 +165,13 @@ impl RangeModel {
                 return Err(format!("{name} is {v}, expected a finite number >= 0"));
             }
         }
-        Ok(RangeModel { intercept: raw.intercept, coef, spread_base: s.base, spread_per_sqrt_px: s.per_sqrt_px, spread_border: s.border })
+        Ok(RangeModel {
+            intercept: raw.intercept,
+            coef,
+            spread_base: s.base,
+            spread_per_sqrt_px: s.per_sqrt_px,
+            spread_border: s.border,
+        })
     }
 
     /// The features x of a blob, in the order of [`FEATURE_NAMES`] (a log of 0 is -inf).
@@ -193,7 +202,8 @@ impl RangeModel {
     /// range std is half of it. Infinite for an empty blob.
     pub fn log_spread(&self, f: &BlobFeatures) -> f64 {
         let b = touches_border(f);
-        (self.spread_base.powi(2) + self.spread_per_sqrt_px.powi(2) / f.area_px as f64 + self.spread_border.powi(2) * b).sqrt()
+        (self.spread_base.powi(2) + self.spread_per_sqrt_px.powi(2) / f.area_px as f64 + self.spread_border.powi(2) * b)
+            .sqrt()
     }
 }
 
@@ -249,7 +259,13 @@ mod tests {
             ("{}".into(), "missing field"),
             (with("version", "2"), "version 2"),
             (with("version", "\"1\""), "version"),
-            (with("features", r#"["ln_area_px", "ln_soft_mass", "ln_hysteresis_px", "touches_border", "ln_bbox_px"]"#), "features"),
+            (
+                with(
+                    "features",
+                    r#"["ln_area_px", "ln_soft_mass", "ln_hysteresis_px", "touches_border", "ln_bbox_px"]"#,
+                ),
+                "features",
+            ),
             (with("features", r#"["ln_area_px", "ln_soft_mass", "ln_hysteresis_px", "ln_bbox_px"]"#), "features"),
             (with("coef", "[0.7, 0.2, 0.1, 0.05]"), "4 coefficients"),
             (with("coef", "[0.7, 0.2, 0.1, 0.05, 0.3, 0.0]"), "6 coefficients"),

@@ -169,7 +169,15 @@ pub struct RecorderStats {
 }
 
 enum Item {
-    Step { frame: Vec<u8>, width: usize, height: usize, t_s: f64, index: u64, attitude: Option<[f64; 2]>, telemetry: Vec<u8> },
+    Step {
+        frame: Vec<u8>,
+        width: usize,
+        height: usize,
+        t_s: f64,
+        index: u64,
+        attitude: Option<[f64; 2]>,
+        telemetry: Vec<u8>,
+    },
     Event(Vec<u8>),
     Stop,
 }
@@ -267,7 +275,11 @@ impl Recorder {
     /// Creates the flight folder, writes `flight.json` (and `config.toml`), and starts the
     /// writer thread. `Ok(None)` when recording is off or the space cap is already reached
     /// (with a warning).
-    pub fn start(params: &RecorderParams, meta: &FlightMeta, config_text: Option<&str>) -> std::io::Result<Option<Recorder>> {
+    pub fn start(
+        params: &RecorderParams,
+        meta: &FlightMeta,
+        config_text: Option<&str>,
+    ) -> std::io::Result<Option<Recorder>> {
         if !params.enabled {
             return Ok(None);
         }
@@ -285,7 +297,10 @@ impl Recorder {
         }
         let folder = new_flight_folder(&params.dir)?;
         let meta_json = serde_json::json!({ "flight": meta, "started_unix_s": unix_now(), "frames": format!("{:?}", params.frames) });
-        std::fs::write(folder.join("flight.json"), serde_json::to_string_pretty(&meta_json).unwrap_or_default() + "\n")?;
+        std::fs::write(
+            folder.join("flight.json"),
+            serde_json::to_string_pretty(&meta_json).unwrap_or_default() + "\n",
+        )?;
         if let Some(text) = config_text {
             std::fs::write(folder.join("config.toml"), text)?;
         }
@@ -360,10 +375,19 @@ impl Recorder {
             return false;
         }
         let telemetry = self.telemetry_buf.clone();
-        let item = Item::Step { frame, width, height, t_s: record.t_s, index: record.frame, attitude: record.attitude_rad, telemetry };
+        let item = Item::Step {
+            frame,
+            width,
+            height,
+            t_s: record.t_s,
+            index: record.frame,
+            attitude: record.attitude_rad,
+            telemetry,
+        };
         match self.tx.try_send(item) {
             Ok(()) => true,
-            Err(TrySendError::Full(Item::Step { frame, .. })) | Err(TrySendError::Disconnected(Item::Step { frame, .. })) => {
+            Err(TrySendError::Full(Item::Step { frame, .. }))
+            | Err(TrySendError::Disconnected(Item::Step { frame, .. })) => {
                 self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
                 if let Ok(mut p) = self.shared.pool.lock() {
                     p.push(frame);
@@ -544,7 +568,10 @@ impl WriterState {
         let mut meta = self.meta.clone();
         meta["ended_unix_s"] = serde_json::json!(unix_now());
         meta["recorder"] = serde_json::to_value(&self.stats).unwrap_or_default();
-        write_replacing(&self.folder.join("flight.json"), (serde_json::to_string_pretty(&meta).unwrap_or_default() + "\n").as_bytes());
+        write_replacing(
+            &self.folder.join("flight.json"),
+            (serde_json::to_string_pretty(&meta).unwrap_or_default() + "\n").as_bytes(),
+        );
         tracing::info!(folder = %self.folder.display(), steps = self.stats.steps_written, dropped = self.stats.steps_dropped_queue_full, "flight recorder closed");
         self.stats
     }
@@ -653,7 +680,11 @@ impl WriterState {
 
     fn sync_all(&mut self) {
         self.flush_all();
-        let r = [self.files.y4m.file.sync_data(), self.files.telemetry.file.sync_data(), self.files.events.file.sync_data()];
+        let r = [
+            self.files.y4m.file.sync_data(),
+            self.files.telemetry.file.sync_data(),
+            self.files.events.file.sync_data(),
+        ];
         if let Some(e) = r.into_iter().find_map(Result::err) {
             self.stop(format!("write error: {e}"));
         }
@@ -695,9 +726,14 @@ mod tests {
     }
 
     fn params(dir: &Path, cap_mb: f64, queue: usize) -> RecorderParams {
-        RecorderConfig { dir: dir.display().to_string(), max_total_mb: cap_mb, queue_steps: queue, ..Default::default() }
-            .validate(Path::new("/"))
-            .unwrap()
+        RecorderConfig {
+            dir: dir.display().to_string(),
+            max_total_mb: cap_mb,
+            queue_steps: queue,
+            ..Default::default()
+        }
+        .validate(Path::new("/"))
+        .unwrap()
     }
 
     fn record(k: u64) -> StepRecord {
@@ -762,7 +798,8 @@ mod tests {
             let v: serde_json::Value = serde_json::from_str(l).unwrap();
             assert_eq!(v["event"], "test");
         }
-        let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
         assert_eq!(meta["recorder"]["steps_written"], 50);
         assert_eq!(std::fs::read_to_string(folder.join("config.toml")).unwrap(), "# config\n");
     }
@@ -818,8 +855,16 @@ mod tests {
         };
         let h = std::thread::spawn(move || w.run());
         for k in 0..5 {
-            tx.send(Item::Step { frame: vec![0; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, attitude: None, telemetry: b"{}\n".to_vec() })
-                .unwrap();
+            tx.send(Item::Step {
+                frame: vec![0; 96 * 72],
+                width: 96,
+                height: 72,
+                t_s: k as f64,
+                index: k,
+                attitude: None,
+                telemetry: b"{}\n".to_vec(),
+            })
+            .unwrap();
             std::thread::sleep(Duration::from_millis(20));
         }
         tx.send(Item::Stop).unwrap();
@@ -853,7 +898,15 @@ mod tests {
     }
 
     fn step_item(k: u64) -> Item {
-        Item::Step { frame: vec![k as u8; 96 * 72], width: 96, height: 72, t_s: k as f64, index: k, attitude: None, telemetry: b"{}\n".to_vec() }
+        Item::Step {
+            frame: vec![k as u8; 96 * 72],
+            width: 96,
+            height: 72,
+            t_s: k as f64,
+            index: k,
+            attitude: None,
+            telemetry: b"{}\n".to_vec(),
+        }
     }
 
     /// Issue 7 (fault injection, disk full): frames.y4m failed to write while telemetry.jsonl
@@ -870,7 +923,11 @@ mod tests {
             w.flush_all();
             assert!(w.stats.stopped.as_deref().unwrap_or("").contains("write error"), "{:?}", w.stats);
             let real = if full_y4m { "telemetry.jsonl" } else { "frames.y4m" };
-            assert_eq!(std::fs::metadata(dir.path().join(real)).unwrap().len(), 0, "{real} holds steps the other file lacks");
+            assert_eq!(
+                std::fs::metadata(dir.path().join(real)).unwrap().len(),
+                0,
+                "{real} holds steps the other file lacks"
+            );
             assert!(w.files.y4m.buf.is_empty() && w.files.telemetry.buf.is_empty());
         }
     }

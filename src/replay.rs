@@ -164,7 +164,8 @@ pub fn run_cli(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
     if let Some(m) = &args.model {
         cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
     }
-    let mut src = source::open_recording(&args.video, args.fps).with_context(|| format!("cannot read {}", args.video.display()))?;
+    let mut src = source::open_recording(&args.video, args.fps)
+        .with_context(|| format!("cannot read {}", args.video.display()))?;
     let mut pipeline = Pipeline::from_config(&cfg)?;
     tracing::info!(source = %src.describe(), model = %cfg.inference.model.display(), "replaying");
 

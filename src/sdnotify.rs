@@ -59,7 +59,12 @@ impl Notifier {
 
     /// From the values of `$NOTIFY_SOCKET`, `$WATCHDOG_USEC` and `$WATCHDOG_PID` (`None` =
     /// unset), for process `pid`. `None` when there is no usable socket.
-    pub fn from_vars(notify_socket: Option<&str>, watchdog_usec: Option<&str>, watchdog_pid: Option<&str>, pid: u32) -> Option<Notifier> {
+    pub fn from_vars(
+        notify_socket: Option<&str>,
+        watchdog_usec: Option<&str>,
+        watchdog_pid: Option<&str>,
+        pid: u32,
+    ) -> Option<Notifier> {
         let addr = NotifyAddr::parse(notify_socket?.trim())?;
         let watchdog = watchdog_timeout_from(watchdog_usec, watchdog_pid, pid);
         match Notifier::new(addr, watchdog) {
@@ -74,7 +79,12 @@ impl Notifier {
     /// From this process's environment.
     pub fn from_env() -> Option<Notifier> {
         let var = |k: &str| std::env::var(k).ok();
-        Notifier::from_vars(var("NOTIFY_SOCKET").as_deref(), var("WATCHDOG_USEC").as_deref(), var("WATCHDOG_PID").as_deref(), std::process::id())
+        Notifier::from_vars(
+            var("NOTIFY_SOCKET").as_deref(),
+            var("WATCHDOG_USEC").as_deref(),
+            var("WATCHDOG_PID").as_deref(),
+            std::process::id(),
+        )
     }
 
     /// Sends one notification (`KEY=VALUE` lines).
@@ -219,7 +229,10 @@ mod tests {
     #[test]
     fn parses_paths_and_abstract_names() {
         assert_eq!(NotifyAddr::parse("/run/systemd/notify"), Some(NotifyAddr::Path("/run/systemd/notify".into())));
-        assert_eq!(NotifyAddr::parse("@/org/freedesktop/systemd1/notify/123"), Some(NotifyAddr::Abstract(b"/org/freedesktop/systemd1/notify/123".to_vec())));
+        assert_eq!(
+            NotifyAddr::parse("@/org/freedesktop/systemd1/notify/123"),
+            Some(NotifyAddr::Abstract(b"/org/freedesktop/systemd1/notify/123".to_vec()))
+        );
         assert_eq!(NotifyAddr::parse(""), None);
         assert_eq!(NotifyAddr::parse("@"), None);
         assert_eq!(NotifyAddr::parse("relative/sock"), None);
@@ -277,7 +290,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("notify");
         let listener = UnixDatagram::bind(&path).unwrap();
-        let n: &'static Notifier = Box::leak(Box::new(Notifier::from_vars(Some(path.to_str().unwrap()), None, None, 1).unwrap()));
+        let n: &'static Notifier =
+            Box::leak(Box::new(Notifier::from_vars(Some(path.to_str().unwrap()), None, None, 1).unwrap()));
         let mut w = Watchdog::with(Some(n), Some(Duration::from_millis(200)));
         assert!(w.enabled());
         assert!(w.tick(), "the first tick pings");

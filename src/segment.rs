@@ -132,7 +132,8 @@ pub enum SegmentError {
 }
 
 /// The install hint printed when no library is found.
-pub const INSTALL_HINT: &str = "install one: run the README's setup command (it creates .venv with the PyPI onnxruntime \
+pub const INSTALL_HINT: &str =
+    "install one: run the README's setup command (it creates .venv with the PyPI onnxruntime \
 wheel), or `python3 -m venv .venv && .venv/bin/pip install onnxruntime` in the repository, or \
 `apt install libonnxruntime1.21` (Debian trixie / Ubuntu 25.04 or newer); or point `inference.onnxruntime_library` \
 or ORT_DYLIB_PATH at a libonnxruntime.so.1.* (ONNX Runtime 1.21 or newer)";
@@ -234,7 +235,8 @@ fn versioned_library(dir: &Path) -> Option<PathBuf> {
         .flatten()
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
-            let v: Vec<u32> = name.strip_prefix("libonnxruntime.so.1.")?.split('.').map(|p| p.parse().ok()).collect::<Option<_>>()?;
+            let v: Vec<u32> =
+                name.strip_prefix("libonnxruntime.so.1.")?.split('.').map(|p| p.parse().ok()).collect::<Option<_>>()?;
             e.path().is_file().then(|| (v, e.path()))
         })
         .collect();
@@ -255,9 +257,12 @@ fn system_library() -> Option<PathBuf> {
         "/lib/aarch64-linux-gnu",
         "/lib/arm-linux-gnueabihf",
     ];
-    let mut extra: Vec<PathBuf> = std::env::var_os("LD_LIBRARY_PATH").map(|v| std::env::split_paths(&v).collect()).unwrap_or_default();
+    let mut extra: Vec<PathBuf> =
+        std::env::var_os("LD_LIBRARY_PATH").map(|v| std::env::split_paths(&v).collect()).unwrap_or_default();
     extra.extend(dirs.iter().map(PathBuf::from));
-    extra.into_iter().find_map(|d| Some(d.join("libonnxruntime.so.1")).filter(|p| p.is_file()).or_else(|| versioned_library(&d)))
+    extra
+        .into_iter()
+        .find_map(|d| Some(d.join("libonnxruntime.so.1")).filter(|p| p.is_file()).or_else(|| versioned_library(&d)))
 }
 
 struct Runtime {
@@ -275,7 +280,10 @@ pub fn runtime(configured: Option<&Path>, repo_root: &Path) -> Result<&'static E
         let (path, source) = &wanted;
         tracing::info!(library = %path.display(), ?source, "loading ONNX Runtime");
         let builder = ort::init_from(path).map_err(|e| {
-            format!("cannot load ONNX Runtime from {}: {e}; the library must be ONNX Runtime 1.21 or newer; {INSTALL_HINT}", path.display())
+            format!(
+                "cannot load ONNX Runtime from {}: {e}; the library must be ONNX Runtime 1.21 or newer; {INSTALL_HINT}",
+                path.display()
+            )
         })?;
         let env = builder.with_name("follower").build().map_err(|e| format!("cannot start ONNX Runtime: {e}"))?;
         Ok(Runtime { env, library: path.clone() })
@@ -382,7 +390,11 @@ impl OrtSegmenter {
                 let (lo, hi) = crate::config::BLOB_AREA_GAIN_RANGE;
                 match text.trim().parse::<f64>() {
                     Ok(g) if (lo..=hi).contains(&g) => Some(g),
-                    _ => return Err(invalid(format!("its metadata `{BLOB_AREA_GAIN_KEY}` is \"{text}\", expected a number in [{lo}, {hi}]"))),
+                    _ => {
+                        return Err(invalid(format!(
+                            "its metadata `{BLOB_AREA_GAIN_KEY}` is \"{text}\", expected a number in [{lo}, {hi}]"
+                        )))
+                    }
                 }
             }
         };
@@ -401,11 +413,20 @@ impl OrtSegmenter {
         let alloc = Allocator::default();
         let input = Tensor::<f32>::new(&alloc, shape).map_err(|e| SegmentError::Run(e.to_string()))?;
         let output = Tensor::<f32>::new(&alloc, shape).map_err(|e| SegmentError::Run(e.to_string()))?;
-        let run_options = RunOptions::new()
-            .map_err(|e| SegmentError::Run(e.to_string()))?
-            .with_outputs(OutputSelector::no_default().with(cfg.output_name.clone()).preallocate(cfg.output_name.clone(), output));
-        let mut seg =
-            Self { session, input, run_options, output_name: cfg.output_name.clone(), width: w, height: h, blob_area_gain, range_model, range_model_greenscreen };
+        let run_options = RunOptions::new().map_err(|e| SegmentError::Run(e.to_string()))?.with_outputs(
+            OutputSelector::no_default().with(cfg.output_name.clone()).preallocate(cfg.output_name.clone(), output),
+        );
+        let mut seg = Self {
+            session,
+            input,
+            run_options,
+            output_name: cfg.output_name.clone(),
+            width: w,
+            height: h,
+            blob_area_gain,
+            range_model,
+            range_model_greenscreen,
+        };
         // One warm-up run: ONNX Runtime plans its memory on the first run, and the shape of what
         // the model really produces is checked here, not on the first flight frame.
         let zeros = vec![0.0f32; w * h];
@@ -435,12 +456,20 @@ impl Segmenter for OrtSegmenter {
     fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {
         let n = self.width * self.height;
         if input.len() != n || heatmap.len() != n {
-            return Err(SegmentError::Run(format!("buffers of {} and {} values, the model needs {n}", input.len(), heatmap.len())));
+            return Err(SegmentError::Run(format!(
+                "buffers of {} and {} values, the model needs {n}",
+                input.len(),
+                heatmap.len()
+            )));
         }
         self.input.extract_tensor_mut().1.copy_from_slice(input);
-        let outputs =
-            self.session.run_with_options(ort::inputs![&self.input], &self.run_options).map_err(|e| SegmentError::Run(e.to_string()))?;
-        let value = outputs.get(&self.output_name).ok_or_else(|| SegmentError::Run(format!("no output `{}`", self.output_name)))?;
+        let outputs = self
+            .session
+            .run_with_options(ort::inputs![&self.input], &self.run_options)
+            .map_err(|e| SegmentError::Run(e.to_string()))?;
+        let value = outputs
+            .get(&self.output_name)
+            .ok_or_else(|| SegmentError::Run(format!("no output `{}`", self.output_name)))?;
         let (_, data) = value.try_extract_tensor::<f32>().map_err(|e| SegmentError::Run(e.to_string()))?;
         if data.len() != n {
             return Err(SegmentError::Run(format!("the model produced {} values, expected {n}", data.len())));
@@ -490,7 +519,10 @@ mod tests {
         let env = d.path().join("env/libonnxruntime.so.1");
         touch(&env);
         let roots = vec![root.clone()];
-        assert_eq!(find_onnxruntime_with(Some(&cfg), Some(env.clone()), &roots).unwrap(), (cfg.clone(), LibrarySource::Config));
+        assert_eq!(
+            find_onnxruntime_with(Some(&cfg), Some(env.clone()), &roots).unwrap(),
+            (cfg.clone(), LibrarySource::Config)
+        );
         assert_eq!(find_onnxruntime_with(None, Some(env.clone()), &roots).unwrap(), (env.clone(), LibrarySource::Env));
         assert_eq!(find_onnxruntime_with(None, None, &roots).unwrap(), (newer, LibrarySource::Venv));
         assert_eq!(find_onnxruntime_with(None, Some(PathBuf::new()), &roots).unwrap().1, LibrarySource::Venv);
@@ -500,7 +532,13 @@ mod tests {
     fn debian_versioned_names_are_found_newest_first() {
         let d = tempfile::tempdir().unwrap();
         assert_eq!(versioned_library(d.path()), None);
-        for n in ["libonnxruntime.so.1.9.0", "libonnxruntime.so.1.21", "libonnxruntime.so.1.21.0", "libonnxruntime.so.1.21.0.dbg-x", "libonnxruntime_providers_shared.so"] {
+        for n in [
+            "libonnxruntime.so.1.9.0",
+            "libonnxruntime.so.1.21",
+            "libonnxruntime.so.1.21.0",
+            "libonnxruntime.so.1.21.0.dbg-x",
+            "libonnxruntime_providers_shared.so",
+        ] {
             touch(&d.path().join(n));
         }
         assert_eq!(versioned_library(d.path()), Some(d.path().join("libonnxruntime.so.1.21.0")));

@@ -100,7 +100,11 @@ pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
         Some(f) => {
             write!(w, "{{\"area_px\":{},\"soft_mass\":", f.area_px)?;
             num(w, f.soft_mass)?;
-            write!(w, ",\"hysteresis_px\":{},\"bbox_w_px\":{},\"bbox_h_px\":{},\"major_std_px\":", f.hysteresis_px, f.bbox_w_px, f.bbox_h_px)?;
+            write!(
+                w,
+                ",\"hysteresis_px\":{},\"bbox_w_px\":{},\"bbox_h_px\":{},\"major_std_px\":",
+                f.hysteresis_px, f.bbox_w_px, f.bbox_h_px
+            )?;
             num(w, f.major_std_px)?;
             w.write_all(b",\"minor_std_px\":")?;
             num(w, f.minor_std_px)?;
@@ -173,7 +177,8 @@ mod tests {
 
     #[test]
     fn a_record_is_one_json_line_with_every_key() {
-        let mut r = StepRecord { t_s: 0.5, frame: 12, detected: true, track: TrackState::Tracking, ..Default::default() };
+        let mut r =
+            StepRecord { t_s: 0.5, frame: 12, detected: true, track: TrackState::Tracking, ..Default::default() };
         r.blob.centroid_px = Some([48.25, 30.0]);
         r.blob.area_frac = 0.01;
         r.blob.pixels = 69;
@@ -234,7 +239,10 @@ mod tests {
         let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();
         let o = &v["blob_features"];
         assert_eq!(o.as_object().unwrap().len(), 9, "{o}");
-        assert_eq!((o["area_px"].as_u64(), o["hysteresis_px"].as_u64(), o["border_px"].as_u64()), (Some(69), Some(75), Some(0)));
+        assert_eq!(
+            (o["area_px"].as_u64(), o["hysteresis_px"].as_u64(), o["border_px"].as_u64()),
+            (Some(69), Some(75), Some(0))
+        );
         assert_eq!((o["bbox_w_px"].as_u64(), o["bbox_h_px"].as_u64()), (Some(11), Some(8)));
         assert_eq!((o["soft_mass"].as_f64(), o["major_std_px"].as_f64()), (Some(80.25), Some(3.5)));
         assert_eq!((o["minor_std_px"].as_f64(), o["major_angle_rad"].as_f64()), (Some(2.25), Some(-0.125)));

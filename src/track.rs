@@ -187,7 +187,16 @@ fn mahalanobis_sq(y: &Vector3<f64>, s: &Matrix3<f64>) -> Option<(f64, Matrix3<f6
 
 impl Tracker {
     pub fn new(cfg: TrackConfig) -> Self {
-        Self { cfg, state: TrackState::Searching, x: Vector6::zeros(), p: Matrix6::identity(), t: 0.0, t_fix: 0.0, gated_since: None, confirmations: 0 }
+        Self {
+            cfg,
+            state: TrackState::Searching,
+            x: Vector6::zeros(),
+            p: Matrix6::identity(),
+            t: 0.0,
+            t_fix: 0.0,
+            gated_since: None,
+            confirmations: 0,
+        }
     }
 
     pub fn state(&self) -> TrackState {
@@ -412,7 +421,10 @@ mod tests {
         assert_eq!(predicted.gated_distance_sq(&Vector3::new(2.0, 5.0, 0.0), &r(0.1)), None, "5 m away is gated");
         // The same d2 as the update would compute, and the filter is untouched.
         let mut probe = t.clone();
-        let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, obs((Vector3::new(2.0, 0.2, 0.0), r(0.1)))) else { panic!() };
+        let FixOutcome::Accepted { mahalanobis_sq } = probe.step(0.2, obs((Vector3::new(2.0, 0.2, 0.0), r(0.1))))
+        else {
+            panic!()
+        };
         assert!((mahalanobis_sq - near).abs() < 1e-9, "{mahalanobis_sq} vs {near}");
         assert_eq!((t.x, t.p, t.state), (before.x, before.p, before.state));
     }
@@ -509,7 +521,8 @@ mod tests {
             let time = k as f64 / 24.0;
             let p = Vector3::new(2.0, 0.0, 0.0) + v * time;
             // Deterministic "noise" of +-2 cm.
-            let n = Vector3::new(((k * 7) % 5) as f64 - 2.0, ((k * 3) % 5) as f64 - 2.0, ((k * 11) % 5) as f64 - 2.0) * 0.01;
+            let n = Vector3::new(((k * 7) % 5) as f64 - 2.0, ((k * 3) % 5) as f64 - 2.0, ((k * 11) % 5) as f64 - 2.0)
+                * 0.01;
             t.step(time, obs((p + n, r(0.03))));
         }
         let time = 119.0 / 24.0;

@@ -196,7 +196,9 @@ fn blob_selection_allocates_nothing_in_either_mode() {
                 "intercept": 0.1, "coef": [0.7, 0.2, 0.1, 0.05, 0.3], "spread": {"base": 0.08, "per_sqrt_px": 0.5, "border": 0.3}}"#,
         ),
     );
-    for (mode, model) in [(BlobMode::Largest, &model), (BlobMode::Track, &model), (BlobMode::All, &model), (BlobMode::Track, &fitted)] {
+    for (mode, model) in
+        [(BlobMode::Largest, &model), (BlobMode::Track, &model), (BlobMode::All, &model), (BlobMode::Track, &fitted)]
+    {
         let mut cfg = common::config_with_model(model);
         cfg.measure.blob = mode;
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
@@ -219,8 +221,18 @@ fn blob_selection_allocates_nothing_in_either_mode() {
                 }
             }
         });
-        assert_eq!(n, 0, "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?} ({})", model.display());
-        assert_eq!(fitted_fixes > 0, model == &fitted, "{mode:?} {}: {fitted_fixes} fixes ranged by the fit", model.display());
+        assert_eq!(
+            n,
+            0,
+            "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?} ({})",
+            model.display()
+        );
+        assert_eq!(
+            fitted_fixes > 0,
+            model == &fitted,
+            "{mode:?} {}: {fitted_fixes} fixes ranged by the fit",
+            model.display()
+        );
         // Every frame but the dark one has a blob, hence features (the image-filling ones too).
         assert_eq!(with_features, 4 * (frames.len() - 1), "{mode:?}");
 
@@ -234,7 +246,11 @@ fn blob_selection_allocates_nothing_in_either_mode() {
                 // The leader disc is about 61 px; the clutter adds at least 20 px to the image.
                 match mode {
                     BlobMode::Largest | BlobMode::Track => {
-                        assert!(pixels < bright(k) && (50..=70).contains(&pixels), "frame {k}: {pixels} of {}", bright(k))
+                        assert!(
+                            pixels < bright(k) && (50..=70).contains(&pixels),
+                            "frame {k}: {pixels} of {}",
+                            bright(k)
+                        )
                     }
                     BlobMode::All => assert_eq!(pixels, bright(k), "frame {k}"),
                 }

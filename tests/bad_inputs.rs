@@ -67,9 +67,15 @@ fn corrupt_frame_marker_is_reported() {
 fn not_a_video_is_refused() {
     let f = fixture();
     let p = common::write(f.dir.path(), "clip.y4m", b"not a y4m file\n");
-    assert_clean_failure(&common::follower(&["replay", &s(&p), "--model", &s(&f.model)]), &["not a readable Y4M stream"]);
+    assert_clean_failure(
+        &common::follower(&["replay", &s(&p), "--model", &s(&f.model)]),
+        &["not a readable Y4M stream"],
+    );
     let p = common::write(f.dir.path(), "clip.avi", b"RIFF");
-    assert_clean_failure(&common::follower(&["replay", &s(&p), "--model", &s(&f.model)]), &["not a Y4M file", "ffmpeg"]);
+    assert_clean_failure(
+        &common::follower(&["replay", &s(&p), "--model", &s(&f.model)]),
+        &["not a Y4M file", "ffmpeg"],
+    );
     let p = f.dir.path().join("absent.y4m");
     assert_clean_failure(&common::follower(&["replay", &s(&p), "--model", &s(&f.model)]), &["absent.y4m"]);
     assert_clean_failure(&common::follower(&["replay", &s(f.dir.path()), "--model", &s(&f.model)]), &["--fps"]);
@@ -80,11 +86,20 @@ fn missing_non_onnx_and_wrong_shape_models_are_refused() {
     let f = fixture();
     let clip = common::write(f.dir.path(), "clip.y4m", &f.clip);
     let missing = f.dir.path().join("missing.onnx");
-    assert_clean_failure(&common::follower(&["replay", &s(&clip), "--model", &s(&missing)]), &["missing.onnx", "not found"]);
+    assert_clean_failure(
+        &common::follower(&["replay", &s(&clip), "--model", &s(&missing)]),
+        &["missing.onnx", "not found"],
+    );
     let junk = common::write(f.dir.path(), "junk.onnx", b"\x00\x01 definitely not protobuf \xff\xfe");
-    assert_clean_failure(&common::follower(&["replay", &s(&clip), "--model", &s(&junk)]), &["could not be loaded as an ONNX model"]);
+    assert_clean_failure(
+        &common::follower(&["replay", &s(&clip), "--model", &s(&junk)]),
+        &["could not be loaded as an ONNX model"],
+    );
     let wrong = common::write(f.dir.path(), "wrong.onnx", &common::onnx::elementwise("Identity", 64, 48));
-    assert_clean_failure(&common::follower(&["replay", &s(&clip), "--model", &s(&wrong)]), &["[1, 1, 48, 64]", "[1, 1, 72, 96]"]);
+    assert_clean_failure(
+        &common::follower(&["replay", &s(&clip), "--model", &s(&wrong)]),
+        &["[1, 1, 48, 64]", "[1, 1, 72, 96]"],
+    );
 }
 
 #[test]
@@ -112,7 +127,11 @@ fn a_configured_library_that_does_not_exist_is_an_error_that_says_how_to_install
     let f = fixture();
     let clip = common::write(f.dir.path(), "clip.y4m", &f.clip);
     std::fs::create_dir_all(f.dir.path().join("config")).unwrap();
-    let cfg = common::write(&f.dir.path().join("config"), "lib.toml", b"[inference]\nonnxruntime_library = \"lib/nowhere.so\"\n");
+    let cfg = common::write(
+        &f.dir.path().join("config"),
+        "lib.toml",
+        b"[inference]\nonnxruntime_library = \"lib/nowhere.so\"\n",
+    );
     let out = common::follower(&["replay", &s(&clip), "--config", &s(&cfg), "--model", &s(&f.model)]);
     assert_clean_failure(
         &out,

@@ -86,7 +86,12 @@ fn without_hardware_it_says_what_is_missing_fails_and_does_not_hang() {
     assert!(took < Duration::from_secs(10), "took {took:?}");
     assert_line(&o, "config", "PASS", &["valid", "v4l:/dev/nonexistent-video7"]);
     assert_line(&o, "onnxruntime", "PASS", &["version 1."]);
-    assert_line(&o, "model", "PASS", &["identity.onnx", "(96x72)", "output finite", "blob area gain 1 (the model declares none)"]);
+    assert_line(
+        &o,
+        "model",
+        "PASS",
+        &["identity.onnx", "(96x72)", "output finite", "blob area gain 1 (the model declares none)"],
+    );
     assert_line(&o, "camera", "FAIL", &["missing", "/dev/nonexistent-video7 does not exist"]);
     assert_line(&o, "serial", "FAIL", &["missing", "/dev/nonexistent-ttyACM7 does not exist"]);
     assert_line(&o, "heartbeat", "SKIP", &["serial port"]);
@@ -113,7 +118,12 @@ fn a_silent_udp_link_fails_at_the_deadline() {
     let (o, took) = check(&s.config, &["--timeout-s", "1"]);
     assert_eq!(o.status.code(), Some(1), "{}", common::text(&o));
     assert_line(&o, "serial", "SKIP", &["not a serial port"]);
-    assert_line(&o, "heartbeat", "FAIL", &["missing", "no HEARTBEAT", &format!("udpin:127.0.0.1:{port}"), "within 1.0 s", "nothing received"]);
+    assert_line(
+        &o,
+        "heartbeat",
+        "FAIL",
+        &["missing", "no HEARTBEAT", &format!("udpin:127.0.0.1:{port}"), "within 1.0 s", "nothing received"],
+    );
     assert!(took >= Duration::from_secs(1) && took < Duration::from_secs(6), "took {took:?}");
 }
 

@@ -77,7 +77,9 @@ fn corrupt_jpegs_are_refused_so_the_frame_is_dropped() {
         assert!(matches!(e, ConvertError::Corrupt(_)), "{name}: {e}");
     }
     // A JPEG of another size than negotiated is refused too.
-    let e = LumaConverter::new().convert(PixelFormat::Mjpeg, &fixture("mjpeg_64x48.jpg"), 640, 480, 0, &mut out).unwrap_err();
+    let e = LumaConverter::new()
+        .convert(PixelFormat::Mjpeg, &fixture("mjpeg_64x48.jpg"), 640, 480, 0, &mut out)
+        .unwrap_err();
     assert!(matches!(e, ConvertError::Corrupt(_)), "{e}");
     // Random bytes, many seeds: never a panic.
     let good = fixture("mjpeg_64x48.jpg");

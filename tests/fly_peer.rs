@@ -17,12 +17,17 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn venv_python() -> Result<PathBuf, String> {
-    let venv = std::env::var_os("FOLLOWER_VENV").map(PathBuf::from).unwrap_or_else(|| common::repo_root().join(".venv"));
+    let venv =
+        std::env::var_os("FOLLOWER_VENV").map(PathBuf::from).unwrap_or_else(|| common::repo_root().join(".venv"));
     let py = venv.join("bin").join("python");
     if !py.is_file() {
         return Err(format!("no Python venv at {} (run scripts/setup.sh)", venv.display()));
     }
-    let ok = Command::new(&py).args(["-c", "import pymavlink, serial"]).output().map(|o| o.status.success()).unwrap_or(false);
+    let ok = Command::new(&py)
+        .args(["-c", "import pymavlink, serial"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
     if !ok {
         return Err(format!("{} lacks pymavlink or pyserial", py.display()));
     }
@@ -123,7 +128,8 @@ fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
 
 /// The one flight folder under `run`'s recorder dir.
 fn flight_folder(run: &Run) -> PathBuf {
-    let dirs: Vec<PathBuf> = std::fs::read_dir(run.dir.path().join("flights")).unwrap().flatten().map(|e| e.path()).collect();
+    let dirs: Vec<PathBuf> =
+        std::fs::read_dir(run.dir.path().join("flights")).unwrap().flatten().map(|e| e.path()).collect();
     assert_eq!(dirs.len(), 1, "{dirs:?}");
     dirs[0].clone()
 }
@@ -180,7 +186,8 @@ fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
     for (line, t) in tel.iter().zip(&stamps) {
         assert!((line["t"].as_f64().unwrap() - t).abs() < 1e-9);
     }
-    let written: usize = std::fs::read_to_string(run.dir.path().join("frames_written")).unwrap().trim().parse().unwrap();
+    let written: usize =
+        std::fs::read_to_string(run.dir.path().join("frames_written")).unwrap().trim().parse().unwrap();
     assert!(tel.len() + 2 >= written && tel.len() <= written, "recorded {} of {written} frames", tel.len());
     let events = std::fs::read_to_string(folder.join("events.jsonl")).unwrap();
     let kinds: Vec<String> = events
@@ -190,7 +197,8 @@ fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
     for k in ["autopilot_found", "mode", "reason", "leader", "statustext", "shutdown"] {
         assert!(kinds.iter().any(|x| x == k), "event {k} in {kinds:?}");
     }
-    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(folder.join("flight.json")).unwrap()).unwrap();
     assert_eq!(meta["recorder"]["steps_dropped_queue_full"], 0);
     assert!(folder.join("config.toml").is_file());
 
@@ -213,7 +221,13 @@ fn engage_requests_guided_once_on_ardupilot_copter() {
 #[test]
 fn engage_gives_up_after_the_configured_attempts() {
     let run = setup("[link]\nengage_max_attempts = 3\nengage_retry_s = 0.5\n");
-    peer("engage_refused", "engage.py", &run, &["--refuse", "--attempts", "3", "--retry", "0.5"], Duration::from_secs(60));
+    peer(
+        "engage_refused",
+        "engage.py",
+        &run,
+        &["--refuse", "--attempts", "3", "--retry", "0.5"],
+        Duration::from_secs(60),
+    );
 }
 
 fn signed_setup() -> (Run, PathBuf) {
@@ -228,15 +242,33 @@ fn signed_setup() -> (Run, PathBuf) {
 #[test]
 fn signing_accepts_the_right_key() {
     let (run, key) = signed_setup();
-    peer("signing_right", "signing.py", &run, &["--peer-key", "right", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+    peer(
+        "signing_right",
+        "signing.py",
+        &run,
+        &["--peer-key", "right", "--key", key.to_str().unwrap()],
+        Duration::from_secs(60),
+    );
 }
 
 #[test]
 fn signing_refuses_a_wrong_key_and_unsigned_input() {
     let (run, key) = signed_setup();
-    peer("signing_wrong", "signing.py", &run, &["--peer-key", "wrong", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+    peer(
+        "signing_wrong",
+        "signing.py",
+        &run,
+        &["--peer-key", "wrong", "--key", key.to_str().unwrap()],
+        Duration::from_secs(60),
+    );
     let (run, key) = signed_setup();
-    peer("signing_none", "signing.py", &run, &["--peer-key", "none", "--key", key.to_str().unwrap()], Duration::from_secs(60));
+    peer(
+        "signing_none",
+        "signing.py",
+        &run,
+        &["--peer-key", "none", "--key", key.to_str().unwrap()],
+        Duration::from_secs(60),
+    );
 }
 
 /// Issue 14.8.2 (and 14.8.3 over TCP): at the end of the input, or on SIGTERM, zero velocity
@@ -247,7 +279,9 @@ fn at_the_end_zero_streams_for_300_ms_before_the_link_closes_over_udp_and_tcp() 
     for (transport, end) in [("udp", "eof"), ("tcp", "eof"), ("tcp", "sigterm")] {
         let run = setup("");
         let name = format!("shutdown_{transport}_{end}");
-        if peer(&name, "shutdown.py", &run, &["--transport", transport, "--end", end], Duration::from_secs(60)).is_none() {
+        if peer(&name, "shutdown.py", &run, &["--transport", transport, "--end", end], Duration::from_secs(60))
+            .is_none()
+        {
             return;
         }
     }
@@ -301,7 +335,10 @@ fn attitude_derotation_uses_only_fresh_attitude_and_the_flight_replays_exactly()
     assert!(tilted >= 20 && level >= 20, "{tilted} frames with the attitude, {level} without, of {}", headers.len());
     let first_tilted = headers.iter().position(|h| h.contains(" Xr=")).unwrap();
     let last_tilted = headers.iter().rposition(|h| h.contains(" Xr=")).unwrap();
-    assert!(headers[last_tilted + 1..].iter().all(|h| !h.contains(" Xr=")), "the attitude came back after it went stale");
+    assert!(
+        headers[last_tilted + 1..].iter().all(|h| !h.contains(" Xr=")),
+        "the attitude came back after it went stale"
+    );
     assert!(headers[first_tilted..=last_tilted].iter().all(|h| h.contains(" Xr=")), "gaps while ATTITUDE streamed");
 
     // `follower replay` of the recorded frames de-rotates the same frames the same way.
@@ -326,7 +363,8 @@ impl Drop for KeepOnPanic {
 /// The shipped model if there is one, else the identity network (on the replay clip it
 /// detects the bright leader and some clutter: plenty of non-zero commands to compare).
 fn clip_model(dir: &Path) -> PathBuf {
-    common::shipped_model().unwrap_or_else(|| common::write(dir, "identity.onnx", &common::onnx::elementwise("Identity", 96, 72)))
+    common::shipped_model()
+        .unwrap_or_else(|| common::write(dir, "identity.onnx", &common::onnx::elementwise("Identity", 96, 72)))
 }
 
 #[test]
@@ -337,7 +375,11 @@ fn fly_sends_exactly_what_the_core_computes_on_the_replay_clip_and_records_it_fo
         return;
     }
     let run = setup_with("", clip_model);
-    let Some(_) = peer("fly_replay_clip", "clip.py", &run, &["--clip", clip.to_str().unwrap()], Duration::from_secs(60)) else { return };
+    let Some(_) =
+        peer("fly_replay_clip", "clip.py", &run, &["--clip", clip.to_str().unwrap()], Duration::from_secs(60))
+    else {
+        return;
+    };
     let log = std::fs::read_to_string(run.dir.path().join("fly.stderr")).unwrap_or_default();
     let _keep = KeepOnPanic(run.dir.path().to_path_buf(), log);
 
@@ -355,7 +397,10 @@ fn fly_sends_exactly_what_the_core_computes_on_the_replay_clip_and_records_it_fo
         "--no-progress",
     ]);
     assert!(o.status.success(), "{}", common::text(&o));
-    assert_eq!(common::without_stage_times(&flown), common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap()));
+    assert_eq!(
+        common::without_stage_times(&flown),
+        common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap())
+    );
 
     // Every frame got one setpoint stamped with its time, carrying the core's command (in
     // OFFBOARD with the leader tracked) or zero (otherwise): the failsafe only ever zeroes.

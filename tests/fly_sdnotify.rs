@@ -101,5 +101,8 @@ fn fly_notifies_ready_pings_the_watchdog_while_the_loop_turns_and_says_stopping(
     // interval), so that systemd would restart a loop that stays stuck.
     let late: Vec<Duration> =
         pings.iter().copied().filter(|t| *t > stalled + Duration::from_millis(900) && *t < resumed).collect();
-    assert!(late.is_empty(), "pings while the loop was stuck: {late:?} (stalled at {stalled:?}, resumed at {resumed:?})");
+    assert!(
+        late.is_empty(),
+        "pings while the loop was stuck: {late:?} (stalled at {stalled:?}, resumed at {resumed:?})"
+    );
 }

@@ -46,7 +46,8 @@ fn mat3(v: &Value) -> Matrix3<f64> {
 /// A camera model the way the binary builds one, from the TOML a user would write.
 fn camera(w: usize, h: usize, camera_toml: &str, leader_toml: &str, gain: f64) -> CameraModel {
     let text = format!("[camera]\n{camera_toml}\n[leader]\n{leader_toml}\n");
-    let cfg = Config::from_toml_str(&text, Path::new("/golden/config/follower.toml")).unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let cfg = Config::from_toml_str(&text, Path::new("/golden/config/follower.toml"))
+        .unwrap_or_else(|e| panic!("{e}\n{text}"));
     CameraModel::new(w, h, &cfg.camera, &cfg.leader).with_blob_area_gain(gain)
 }
 
@@ -64,7 +65,9 @@ fn case_camera(inp: &Value) -> CameraModel {
         o.z
     );
     let l = &inp["leader"];
-    let leader = ["width_m", "height_m", "silhouette_fill", "side_area_m2", "top_area_m2"].map(|k| format!("{k} = {:?}", num(&l[k]))).join("\n");
+    let leader = ["width_m", "height_m", "silhouette_fill", "side_area_m2", "top_area_m2"]
+        .map(|k| format!("{k} = {:?}", num(&l[k])))
+        .join("\n");
     let w = inp["width"].as_u64().unwrap() as usize;
     let h = inp["height"].as_u64().unwrap() as usize;
     camera(w, h, &cam, &leader, num(&inp["blob_area_gain"]))
@@ -147,7 +150,13 @@ fn rust_matches_the_golden_cases() {
             (!bad.is_empty()).then(|| format!("{}: {}", c["name"], bad.join("; ")))
         })
         .collect();
-    assert!(failures.is_empty(), "{} of {} cases differ from the golden file:\n{}", failures.len(), cases.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} of {} cases differ from the golden file:\n{}",
+        failures.len(),
+        cases.len(),
+        failures.join("\n")
+    );
 }
 
 /// The golden file spans what it claims: both image sizes, image corners, attitude known and
@@ -165,13 +174,17 @@ fn golden_cases_span_the_inputs() {
     assert!(inputs().any(|i| i["attitude_rad"].is_null()) && inputs().any(|i| !i["attitude_rad"].is_null()));
     assert!(inputs().any(|i| num(&i["mount_pitch_deg"]) != 0.0));
     assert!(inputs().any(|i| num(&i["blob_area_gain"]) != 1.0));
-    assert!(inputs().any(|i| num(&i["leader"]["top_area_m2"]) == 0.0) && inputs().any(|i| num(&i["leader"]["top_area_m2"]) > 0.0));
+    assert!(
+        inputs().any(|i| num(&i["leader"]["top_area_m2"]) == 0.0)
+            && inputs().any(|i| num(&i["leader"]["top_area_m2"]) > 0.0)
+    );
     assert!(inputs().any(|i| num(&i["area_frac"]) <= 0.0));
 }
 
 // -- hand-derived cases (the same four in scripts/tests/test_forward_model.py) ----------------
 
-const DEFAULT_LEADER: &str = "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 0.344\nside_area_m2 = 0.0088\ntop_area_m2 = 0.104";
+const DEFAULT_LEADER: &str =
+    "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 0.344\nside_area_m2 = 0.0088\ntop_area_m2 = 0.104";
 
 fn near(got: f64, want: f64) {
     assert!((got - want).abs() <= 1e-12 * want.abs().max(1.0), "{got} vs {want}");
@@ -203,7 +216,13 @@ fn hand_centre_pixel_zero_attitude() {
 /// there, times the gain 1.3: Z = sqrt(1.3 * 0.1 * fx fy / (A W H)) with fx = 48.
 #[test]
 fn hand_right_edge_shows_the_side() {
-    let m = camera(96, 72, "hfov_deg = 90.0\nvfov_deg = 70.0", "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 1.0\nside_area_m2 = 0.025\ntop_area_m2 = 0.3", 1.3);
+    let m = camera(
+        96,
+        72,
+        "hfov_deg = 90.0\nvfov_deg = 70.0",
+        "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 1.0\nside_area_m2 = 0.025\ntop_area_m2 = 0.3",
+        1.3,
+    );
     let fy = 36.0 / 35.0f64.to_radians().tan();
     near(m.fx, 48.0);
     let z = (1.3 * 0.1 * 48.0 * fy / (0.02 * 96.0 * 72.0)).sqrt();

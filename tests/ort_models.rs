@@ -118,7 +118,11 @@ fn the_model_declares_its_blob_area_gain_and_the_config_can_override_it() {
     // The range of a blob scales as sqrt(gain): the pipeline takes the model's gain unless the
     // config names one.
     let d = tempfile::tempdir().unwrap();
-    let p = common::write(d.path(), "g.onnx", &onnx::with_metadata(onnx::elementwise("Identity", 96, 72), BLOB_AREA_GAIN_KEY, "0.25"));
+    let p = common::write(
+        d.path(),
+        "g.onnx",
+        &onnx::with_metadata(onnx::elementwise("Identity", 96, 72), BLOB_AREA_GAIN_KEY, "0.25"),
+    );
     let mut frame = vec![0u8; 96 * 72];
     for j in 30..40 {
         for i in 40..60 {
@@ -150,7 +154,8 @@ fn the_model_declares_its_fitted_range_model_and_a_bad_one_is_a_load_error() {
     let identity = || onnx::elementwise("Identity", 96, 72);
     let (_d, s) = segmenter(&identity());
     assert_eq!(s.unwrap().range_model(), None, "no metadata: no range model");
-    let (_d, s) = segmenter(&onnx::with_metadata(identity(), RANGE_MODEL_KEY, &fit(0.25, r#", "airframe": "procedural""#)));
+    let (_d, s) =
+        segmenter(&onnx::with_metadata(identity(), RANGE_MODEL_KEY, &fit(0.25, r#", "airframe": "procedural""#)));
     let m = s.unwrap().range_model().expect("a range model");
     assert_eq!((m.intercept, m.coef, m.spread_base), (0.25, [1.0, 0.0, 0.0, 0.0, 0.0], 0.1));
     for (bad, why) in [

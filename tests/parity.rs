@@ -43,7 +43,10 @@ fn rust_heatmaps_match_python_onnxruntime() {
         .unwrap_or_else(|| common::repo_root().join("tests/fixtures/golden"));
     let index = dir.join("index.json");
     if !index.is_file() {
-        return common::skip("parity", &format!("{} does not exist yet (python -m followerml golden writes it)", index.display()));
+        return common::skip(
+            "parity",
+            &format!("{} does not exist yet (python -m followerml golden writes it)", index.display()),
+        );
     }
     let idx: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index).unwrap()).unwrap();
     let model = common::repo_root().join(idx["model"].as_str().unwrap());

@@ -16,7 +16,11 @@ fn a_recorded_flight_with_irregular_timestamps_gaps_and_attitude_replays_exactly
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "identity.onnx", &common::onnx::elementwise("Identity", 96, 72));
     let cfg = common::config_with_model(&model);
-    let config = common::write(d.path(), "follower.toml", format!("[inference]\nmodel = {:?}\n", model.display().to_string()).as_bytes());
+    let config = common::write(
+        d.path(),
+        "follower.toml",
+        format!("[inference]\nmodel = {:?}\n", model.display().to_string()).as_bytes(),
+    );
     let (clip, _) = common::synthetic_clip(&cfg);
     let header = clip.iter().position(|&b| b == b'\n').unwrap() + 1;
     let frames: Vec<&[u8]> = clip[header..].chunks(6 + 96 * 72).map(|c| &c[6..]).collect();
@@ -24,9 +28,10 @@ fn a_recorded_flight_with_irregular_timestamps_gaps_and_attitude_replays_exactly
     // The "flight": the core on each frame, stamped like a camera that jitters around 24 fps
     // (stamps far from index / rate, and not representable in few digits), indices with gaps
     // (frames the camera dropped), and an attitude on a stretch of frames.
-    let params = RecorderConfig { dir: d.path().join("flights").display().to_string(), queue_steps: 1000, ..Default::default() }
-        .validate(d.path())
-        .unwrap();
+    let params =
+        RecorderConfig { dir: d.path().join("flights").display().to_string(), queue_steps: 1000, ..Default::default() }
+            .validate(d.path())
+            .unwrap();
     let meta = FlightMeta { fps: 24.0, ..Default::default() };
     let mut rec = Recorder::start(&params, &meta, None).unwrap().unwrap();
     let folder = rec.folder().to_path_buf();
@@ -35,7 +40,8 @@ fn a_recorded_flight_with_irregular_timestamps_gaps_and_attitude_replays_exactly
     for (k, f) in frames.iter().enumerate() {
         t += (0.6 + 0.8 * ((k as f64 * 1.7).sin() * 0.5 + 0.5)) / 24.0;
         let index = (k + k / 10) as u64;
-        let attitude = (20..100).contains(&k).then(|| [0.08 * (k as f64 * 0.2).sin(), 0.15 + 0.05 * (k as f64 * 0.3).cos()]);
+        let attitude =
+            (20..100).contains(&k).then(|| [0.08 * (k as f64 * 0.2).sin(), 0.15 + 0.05 * (k as f64 * 0.3).cos()]);
         let r = pipe.step(FrameRef::new(f, 96, 72, t, index).unwrap().with_attitude(attitude));
         tilted += (r.attitude_rad.is_some() && r.leader_meas_body_m.is_some()) as usize;
         assert!(rec.step_model_input(pipe.model_input(), 96, 72, pipe.record()), "step {k} dropped");

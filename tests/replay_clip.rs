@@ -12,7 +12,10 @@ fn replay_clip_against_truth() {
     let fx = common::repo_root().join("tests/fixtures");
     let (clip, truth) = (fx.join("replay_clip.y4m"), fx.join("replay_clip_truth.jsonl"));
     if !clip.is_file() || !truth.is_file() {
-        return common::skip("replay_clip", "tests/fixtures/replay_clip.y4m / replay_clip_truth.jsonl do not exist yet");
+        return common::skip(
+            "replay_clip",
+            "tests/fixtures/replay_clip.y4m / replay_clip_truth.jsonl do not exist yet",
+        );
     }
     // FOLLOWER_CLIP_MODEL scores another model on the same clip (a candidate before shipping).
     let model = std::env::var_os("FOLLOWER_CLIP_MODEL").map(std::path::PathBuf::from).or_else(common::shipped_model);

@@ -19,10 +19,22 @@ fn synthetic_clip_end_to_end() {
     let (tel_a, tel_b, overlay) = (d.path().join("a.jsonl"), d.path().join("b.jsonl"), d.path().join("o.y4m"));
     let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
 
-    let out = common::follower(&["replay", &s(&clip_path), "--model", &s(&model), "--telemetry", &s(&tel_a), "--overlay", &s(&overlay)]);
+    let out = common::follower(&[
+        "replay",
+        &s(&clip_path),
+        "--model",
+        &s(&model),
+        "--telemetry",
+        &s(&tel_a),
+        "--overlay",
+        &s(&overlay),
+    ]);
     let txt = common::text(&out);
     assert!(out.status.success(), "{txt}");
-    assert!(txt.contains("frames:           144") && txt.contains("detection rate:") && txt.contains("commands issued:"), "{txt}");
+    assert!(
+        txt.contains("frames:           144") && txt.contains("detection rate:") && txt.contains("commands issued:"),
+        "{txt}"
+    );
     assert!(txt.contains("segment") && txt.contains("median / p99"), "{txt}");
 
     let tel = common::read_telemetry(&tel_a);

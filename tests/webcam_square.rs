@@ -46,8 +46,10 @@ fn webcam_square_replays_and_reports_its_detection_rate() {
     let lines = common::read_telemetry(&tel);
     assert_eq!(lines.len(), n);
     let detected = lines.iter().filter(|v| v["detected"] == true).count();
-    let msg =
-        format!("webcam_square with {which}: {n} frames, detection rate {:.1} % ({detected} frames)", 100.0 * detected as f64 / n as f64);
+    let msg = format!(
+        "webcam_square with {which}: {n} frames, detection rate {:.1} % ({detected} frames)",
+        100.0 * detected as f64 / n as f64
+    );
     println!("{msg}");
     eprintln!("{msg}");
     assert!(txt.contains(&format!("frames:           {n}")), "{txt}");

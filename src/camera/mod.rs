@@ -138,7 +138,11 @@ impl SourceConfig {
     pub fn validate(&self) -> Result<SourceParams, String> {
         let spec = SourceSpec::parse(self.uri.trim()).map_err(|e| format!("source.uri: {e}"))?;
         let dim = |k: &str, v: u32| {
-            if (8..=8192).contains(&v) { Ok(v) } else { Err(format!("source.{k} must be in [8, 8192], got {v}")) }
+            if (8..=8192).contains(&v) {
+                Ok(v)
+            } else {
+                Err(format!("source.{k} must be in [8, 8192], got {v}"))
+            }
         };
         // At most an hour: `Duration::from_secs_f64` panics on a huge value (issue 7:
         // `read_timeout_s = 1e300` panicked at start), and no camera wait is that long.
@@ -261,8 +265,10 @@ fn open_device(path: &Path, req: &CaptureRequest) -> std::io::Result<Open> {
     // Ask for GREY, then YUYV, then MJPG: those the driver lists first (all three in that
     // order if it lists nothing). The driver may answer with another format than asked:
     // the first answer this binary can read is used, whatever was asked.
-    let offered: Vec<[u8; 4]> = dev.enum_formats().map(|v| v.iter().map(|d| d.fourcc.repr).collect()).unwrap_or_default();
-    let mut order: Vec<PixelFormat> = PixelFormat::PREFERENCE.into_iter().filter(|f| offered.contains(&f.fourcc())).collect();
+    let offered: Vec<[u8; 4]> =
+        dev.enum_formats().map(|v| v.iter().map(|d| d.fourcc.repr).collect()).unwrap_or_default();
+    let mut order: Vec<PixelFormat> =
+        PixelFormat::PREFERENCE.into_iter().filter(|f| offered.contains(&f.fourcc())).collect();
     if order.is_empty() {
         order = PixelFormat::PREFERENCE.to_vec();
     }
@@ -463,8 +469,11 @@ impl FrameSource for V4lCamera {
         }
         self.last_t = t;
         self.stats.frames += 1;
-        let f = FrameRef::new(&self.luma, neg.width, neg.height, t, frame_no)
-            .map_err(|e| SourceError::Corrupt { frame: frame_no, detail: e.to_string(), recoverable: true })?;
+        let f = FrameRef::new(&self.luma, neg.width, neg.height, t, frame_no).map_err(|e| SourceError::Corrupt {
+            frame: frame_no,
+            detail: e.to_string(),
+            recoverable: true,
+        })?;
         Ok(Some(f))
     }
 
@@ -506,7 +515,14 @@ mod tests {
         let p = c.validate().unwrap();
         assert_eq!(p.spec, SourceSpec::V4l("/dev/video0".into()));
         assert_eq!((p.capture.width, p.capture.height, p.capture.fps), (640, 480, 30));
-        for (k, v) in [("width", "0"), ("fps", "0"), ("buffers", "1"), ("read_timeout_s", "nan"), ("uri", "\"webcam\""), ("reopen_min_s", "10.0")] {
+        for (k, v) in [
+            ("width", "0"),
+            ("fps", "0"),
+            ("buffers", "1"),
+            ("read_timeout_s", "nan"),
+            ("uri", "\"webcam\""),
+            ("reopen_min_s", "10.0"),
+        ] {
             let c: SourceConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
             let e = c.validate().unwrap_err();
             assert!(e.contains(&format!("source.{k}")), "{k}: {e}");
@@ -519,7 +535,8 @@ mod tests {
     #[test]
     fn issue7_a_huge_timeout_is_an_error_not_a_panic() {
         for k in ["read_timeout_s", "reopen_min_s", "reopen_max_s"] {
-            let text = if k == "reopen_max_s" { format!("{k} = 1e300") } else { format!("{k} = 1e300\nreopen_max_s = 1e300") };
+            let text =
+                if k == "reopen_max_s" { format!("{k} = 1e300") } else { format!("{k} = 1e300\nreopen_max_s = 1e300") };
             let c: SourceConfig = toml::from_str(&text).unwrap();
             let e = c.validate().unwrap_err();
             assert!(e.contains("source.") && e.contains("at most 3600"), "{k}: {e}");

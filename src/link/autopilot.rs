@@ -95,9 +95,7 @@ pub fn is_autopilot_heartbeat(component_id: u8, hb: &HEARTBEAT_DATA) -> bool {
 pub fn kind_of(hb: &HEARTBEAT_DATA) -> AutopilotKind {
     match hb.autopilot {
         MavAutopilot::MAV_AUTOPILOT_PX4 => AutopilotKind::Px4,
-        MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA if is_copter_type(hb.mavtype) => {
-            AutopilotKind::ArduCopter
-        }
+        MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA if is_copter_type(hb.mavtype) => AutopilotKind::ArduCopter,
         MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => AutopilotKind::ArduPilotOther,
         _ => AutopilotKind::Other,
     }
@@ -114,9 +112,7 @@ pub fn mode_of(hb: &HEARTBEAT_DATA) -> ModeInput {
         return ModeInput::Other;
     }
     match kind_of(hb) {
-        AutopilotKind::Px4 if (hb.custom_mode >> 16) & 0xff == PX4_MAIN_MODE_OFFBOARD => {
-            ModeInput::Control
-        }
+        AutopilotKind::Px4 if (hb.custom_mode >> 16) & 0xff == PX4_MAIN_MODE_OFFBOARD => ModeInput::Control,
         AutopilotKind::ArduCopter if hb.custom_mode == ARDUCOPTER_MODE_GUIDED => ModeInput::Control,
         AutopilotKind::Px4 | AutopilotKind::ArduCopter => ModeInput::Other,
         AutopilotKind::ArduPilotOther | AutopilotKind::Other => ModeInput::Unknown,
@@ -147,7 +143,11 @@ pub fn mode_name(kind: AutopilotKind, custom_mode: u32) -> String {
                 8 => "RATTITUDE",
                 _ => "",
             };
-            if name.is_empty() { format!("PX4 mode {main}.{sub}") } else { name.to_string() }
+            if name.is_empty() {
+                format!("PX4 mode {main}.{sub}")
+            } else {
+                name.to_string()
+            }
         }
         AutopilotKind::ArduCopter => {
             let name = match custom_mode {
@@ -168,7 +168,11 @@ pub fn mode_name(kind: AutopilotKind, custom_mode: u32) -> String {
                 21 => "SMART_RTL",
                 _ => "",
             };
-            if name.is_empty() { format!("Copter mode {custom_mode}") } else { name.to_string() }
+            if name.is_empty() {
+                format!("Copter mode {custom_mode}")
+            } else {
+                name.to_string()
+            }
         }
         _ => format!("mode {custom_mode}"),
     }
@@ -187,9 +191,7 @@ pub fn engage_params(kind: AutopilotKind) -> Option<[f32; 3]> {
 /// `MAV_CMD_DO_SET_MODE` parameters that request LAND.
 pub fn land_params(kind: AutopilotKind) -> Option<[f32; 3]> {
     match kind {
-        AutopilotKind::Px4 => {
-            Some([1.0, PX4_MAIN_MODE_AUTO as f32, PX4_AUTO_SUB_MODE_LAND as f32])
-        }
+        AutopilotKind::Px4 => Some([1.0, PX4_MAIN_MODE_AUTO as f32, PX4_AUTO_SUB_MODE_LAND as f32]),
         AutopilotKind::ArduCopter => Some([1.0, ARDUCOPTER_MODE_LAND as f32, 0.0]),
         _ => None,
     }

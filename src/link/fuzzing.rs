@@ -145,8 +145,13 @@ mod tests {
 
     fn frame(sysid: u8, comp: u8, msg: &MavMessage) -> Vec<u8> {
         let mut b = Vec::new();
-        mavlink::write_versioned_msg(&mut b, MavlinkVersion::V2, MavHeader { system_id: sysid.into(), component_id: comp, sequence: 0 }, msg)
-            .unwrap();
+        mavlink::write_versioned_msg(
+            &mut b,
+            MavlinkVersion::V2,
+            MavHeader { system_id: sysid.into(), component_id: comp, sequence: 0 },
+            msg,
+        )
+        .unwrap();
         b
     }
 

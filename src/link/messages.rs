@@ -11,9 +11,8 @@
 //!   `MAV_CMD_SET_MESSAGE_INTERVAL` (to ask for ATTITUDE).
 
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType,
-    PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
-    STATUSTEXT_DATA,
+    MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType, PositionTargetTypemask,
+    COMMAND_LONG_DATA, HEARTBEAT_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
 };
 
 /// `type_mask` for velocity only: ignore position, acceleration, yaw and yaw rate.
@@ -84,12 +83,7 @@ pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
 }
 
 /// A COMMAND_LONG.
-pub fn command_long(
-    target_system: u8,
-    target_component: u8,
-    command: MavCmd,
-    params: [f32; 7],
-) -> MavMessage {
+pub fn command_long(target_system: u8, target_component: u8, command: MavCmd, params: [f32; 7]) -> MavMessage {
     MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
         param1: params[0],
         param2: params[1],

@@ -487,12 +487,13 @@ impl SendReason {
         match self {
             SendReason::Failsafe(Reason::Following) => MavSeverity::MAV_SEVERITY_INFO,
             SendReason::Failsafe(
-                Reason::NoAutopilot | Reason::Disarmed | Reason::NotInControlMode | Reason::NoFrames
+                Reason::NoAutopilot
+                | Reason::Disarmed
+                | Reason::NotInControlMode
+                | Reason::NoFrames
                 | Reason::LeaderSearching,
             ) => MavSeverity::MAV_SEVERITY_NOTICE,
-            SendReason::Failsafe(
-                Reason::LostLeaderLand | Reason::LostLeaderStopStreaming | Reason::AutopilotLost,
-            )
+            SendReason::Failsafe(Reason::LostLeaderLand | Reason::LostLeaderStopStreaming | Reason::AutopilotLost)
             | SendReason::Guard(_) => MavSeverity::MAV_SEVERITY_CRITICAL,
             SendReason::Failsafe(_) | SendReason::Shutdown => MavSeverity::MAV_SEVERITY_WARNING,
         }
@@ -579,7 +580,8 @@ impl Link {
     /// Opens the connection and starts the reader and sender threads.
     pub fn open(params: &LinkParams, opts: LinkOptions, events: Option<EventSink>) -> Result<Link, LinkError> {
         let address = params.address.clone();
-        let signing = params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
+        let signing =
+            params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
         let tr = transport::Transport::open(&address, signing).map_err(|error| LinkError::Open {
             hint: if address.starts_with("serial:") {
                 " (is the autopilot plugged in, and the port and baud rate right? \
@@ -1404,7 +1406,8 @@ mod tests {
         }
 
         fn heartbeat(&mut self) {
-            let autopilot = if self.px4 { MavAutopilot::MAV_AUTOPILOT_PX4 } else { MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA };
+            let autopilot =
+                if self.px4 { MavAutopilot::MAV_AUTOPILOT_PX4 } else { MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA };
             let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
                 custom_mode: self.mode,
                 mavtype: MavType::MAV_TYPE_QUADROTOR,
@@ -1433,7 +1436,8 @@ mod tests {
             for m in new {
                 if let MavMessage::COMMAND_LONG(c) = m {
                     if c.command == MavCmd::MAV_CMD_DO_SET_MODE && self.accept {
-                        let want = if self.px4 { (c.param2 as u32) << 16 | (c.param3 as u32) << 24 } else { c.param2 as u32 };
+                        let want =
+                            if self.px4 { (c.param2 as u32) << 16 | (c.param3 as u32) << 24 } else { c.param2 as u32 };
                         self.set_mode(want);
                     }
                 }
@@ -1537,7 +1541,12 @@ mod tests {
         let left = Instant::now();
         k = fly_for(&link, &mut ap, k, Duration::from_millis(1500));
         let away = ap.setpoints(left + Duration::from_millis(100));
-        assert!(away.len() > 30 && nonzero(&away) == 0, "{} non-zero of {} after the pilot left", nonzero(&away), away.len());
+        assert!(
+            away.len() > 30 && nonzero(&away) == 0,
+            "{} non-zero of {} after the pilot left",
+            nonzero(&away),
+            away.len()
+        );
         assert_eq!(ap.mode_requests(), 1, "a mode request after the pilot left the mode");
         assert_eq!(ap.mode, pilot, "the pilot's mode stands");
 
@@ -1546,7 +1555,12 @@ mod tests {
         let back = Instant::now();
         fly_for(&link, &mut ap, k, Duration::from_millis(800));
         let again = ap.setpoints(back + Duration::from_millis(100));
-        assert!(again.len() > 15 && nonzero(&again) == again.len(), "{} non-zero of {} after the pilot came back", nonzero(&again), again.len());
+        assert!(
+            again.len() > 15 && nonzero(&again) == again.len(),
+            "{} non-zero of {} after the pilot came back",
+            nonzero(&again),
+            again.len()
+        );
         assert_eq!(ap.mode_requests(), 1);
         let s = link.stats();
         assert_eq!(s.recv_errors, 0, "{s:?}");

@@ -218,7 +218,10 @@ fn encode(header: &MavHeader, msg: &MavMessage, seq: &AtomicU8, sign: Option<&Si
     Ok(buf)
 }
 
-fn open_port(path: &str, baud: u32) -> io::Result<(MavlinkReader<serialport::TTYPort>, serialport::TTYPort, Option<u64>)> {
+fn open_port(
+    path: &str,
+    baud: u32,
+) -> io::Result<(MavlinkReader<serialport::TTYPort>, serialport::TTYPort, Option<u64>)> {
     use serialport::{DataBits, FlowControl, Parity, StopBits};
     let read = serialport::new(path, baud)
         .data_bits(DataBits::Eight)
@@ -295,7 +298,13 @@ impl SerialTransport {
             writer: Mutex::new(Some(writer)),
             down: AtomicBool::new(false),
             write_failure: Mutex::new(None),
-            state: Mutex::new(SerialState { rdev, last_path_check: now, next_try: now, backoff: SERIAL_REOPEN_MIN, last_error: None }),
+            state: Mutex::new(SerialState {
+                rdev,
+                last_path_check: now,
+                next_try: now,
+                backoff: SERIAL_REOPEN_MIN,
+                last_error: None,
+            }),
             seq: AtomicU8::new(0),
             sign: signing_data(&signing, true),
             verify: signing_data(&signing, false),
@@ -416,7 +425,11 @@ impl SerialTransport {
             Err(MessageReadError::Io(e)) if is_idle(&e) => Ok(None),
             // EOF (a hung-up terminal reads 0 bytes), POLLHUP, EIO, ENXIO, ENODEV...: gone.
             Err(MessageReadError::Io(e)) => {
-                let why = if e.kind() == io::ErrorKind::UnexpectedEof { "end of file (hang-up)".to_string() } else { format!("read failed: {e}") };
+                let why = if e.kind() == io::ErrorKind::UnexpectedEof {
+                    "end of file (hang-up)".to_string()
+                } else {
+                    format!("read failed: {e}")
+                };
                 Ok(Some(self.lose(&mut rd, why)))
             }
             // A frame that passed its checksum but does not decode: skip it.
@@ -428,7 +441,11 @@ impl SerialTransport {
 /// Decodes one UDP datagram on its own (a MAVLink frame never spans datagrams) and hands each
 /// message to `f`; with `verify`, only MAVLink 2 frames correctly signed with its key pass.
 /// Returns whether any message did. Shared with the fuzzing harness (`link::fuzzing`).
-pub(crate) fn decode_datagram(datagram: &[u8], verify: Option<&SigningData>, f: &mut dyn FnMut(MavHeader, MavMessage)) -> bool {
+pub(crate) fn decode_datagram(
+    datagram: &[u8],
+    verify: Option<&SigningData>,
+    f: &mut dyn FnMut(MavHeader, MavMessage),
+) -> bool {
     let mut reader = MavlinkReader::new(datagram);
     let mut any = false;
     loop {
@@ -456,16 +473,17 @@ fn resolve(addr: &str) -> io::Result<SocketAddr> {
 impl Transport {
     /// Opens `address` (any `mavlink::connect` address), with optional signing.
     pub fn open(address: &str, signing: Option<Signing>) -> io::Result<Transport> {
-        let (proto, rest) = address
-            .split_once(':')
-            .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "an address is PROTOCOL:..., e.g. serial:/dev/ttyACM0:921600"))?;
+        let (proto, rest) = address.split_once(':').ok_or_else(|| {
+            io::Error::new(io::ErrorKind::InvalidInput, "an address is PROTOCOL:..., e.g. serial:/dev/ttyACM0:921600")
+        })?;
         match proto {
             "udpin" | "udpout" | "udpbcast" => {
                 let target = resolve(rest)?;
                 let (sock, dest, learn) = if proto == "udpin" {
                     (UdpSocket::bind(target)?, None, true)
                 } else {
-                    let any: SocketAddr = if target.is_ipv6() { "[::]:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() };
+                    let any: SocketAddr =
+                        if target.is_ipv6() { "[::]:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() };
                     (UdpSocket::bind(any)?, Some(target), false)
                 };
                 if proto == "udpbcast" {
@@ -481,11 +499,12 @@ impl Transport {
                 })))
             }
             "serial" => {
-                let (port, baud) = rest
-                    .rsplit_once(':')
-                    .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD"))?;
-                let baud: u32 =
-                    baud.parse().map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
+                let (port, baud) = rest.rsplit_once(':').ok_or_else(|| {
+                    io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD")
+                })?;
+                let baud: u32 = baud
+                    .parse()
+                    .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
                 Ok(Transport::Serial(Box::new(SerialTransport::open(port, baud, signing)?)))
             }
             "tcpin" | "tcpout" => Ok(Transport::Tcp(Box::new(TcpTransport::open(proto, rest, signing)?))),
@@ -605,7 +624,13 @@ mod tests {
         // A datagram that starts a maximum-length frame and stops, then a real heartbeat.
         peer.send_to(&[0xFD, 255, 0, 0, 0, 1, 1, 0, 0, 0], from).unwrap();
         let mut hb = Vec::new();
-        mavlink::write_versioned_msg(&mut hb, MavlinkVersion::V2, MavHeader { system_id: 7, component_id: 1, sequence: 0 }, &messages::heartbeat()).unwrap();
+        mavlink::write_versioned_msg(
+            &mut hb,
+            MavlinkVersion::V2,
+            MavHeader { system_id: 7, component_id: 1, sequence: 0 },
+            &messages::heartbeat(),
+        )
+        .unwrap();
         peer.send_to(&hb, from).unwrap();
         let mut got = Vec::new();
         for _ in 0..2 {
@@ -626,7 +651,13 @@ mod tests {
         assert_eq!(buf[2] & 1, 1, "IFLAG_SIGNED");
         assert_eq!(n, 21 + 13);
         let mut hb = Vec::new();
-        mavlink::write_versioned_msg(&mut hb, MavlinkVersion::V2, MavHeader { system_id: 7, component_id: 1, sequence: 0 }, &messages::heartbeat()).unwrap();
+        mavlink::write_versioned_msg(
+            &mut hb,
+            MavlinkVersion::V2,
+            MavHeader { system_id: 7, component_id: 1, sequence: 0 },
+            &messages::heartbeat(),
+        )
+        .unwrap();
         peer.send_to(&hb, from).unwrap();
         let mut got = 0;
         t.recv(&mut |_, _| got += 1).unwrap();
@@ -719,7 +750,12 @@ mod tests {
         for kind in [io::ErrorKind::WouldBlock, io::ErrorKind::TimedOut, io::ErrorKind::Interrupted] {
             assert_eq!(read_error(&MessageReadError::Io(kind.into())), None, "{kind:?}");
         }
-        for kind in [io::ErrorKind::UnexpectedEof, io::ErrorKind::ConnectionReset, io::ErrorKind::BrokenPipe, io::ErrorKind::Other] {
+        for kind in [
+            io::ErrorKind::UnexpectedEof,
+            io::ErrorKind::ConnectionReset,
+            io::ErrorKind::BrokenPipe,
+            io::ErrorKind::Other,
+        ] {
             assert!(read_error(&MessageReadError::Io(kind.into())).is_some(), "{kind:?}");
         }
         assert!(read_error(&MessageReadError::Parse(ParserError::UnknownMessage { id: 1 })).is_some());
@@ -745,7 +781,13 @@ mod tests {
         assert!(t0.elapsed() >= 2 * TCP_READ_TIMEOUT, "the reads did not wait: {:?}", t0.elapsed());
         // A message gets through.
         let mut hb = Vec::new();
-        mavlink::write_versioned_msg(&mut hb, MavlinkVersion::V2, MavHeader { system_id: 7, component_id: 1, sequence: 0 }, &messages::heartbeat()).unwrap();
+        mavlink::write_versioned_msg(
+            &mut hb,
+            MavlinkVersion::V2,
+            MavHeader { system_id: 7, component_id: 1, sequence: 0 },
+            &messages::heartbeat(),
+        )
+        .unwrap();
         peer.write_all(&hb).unwrap();
         let mut got = Vec::new();
         while got.is_empty() {

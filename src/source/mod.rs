@@ -75,8 +75,9 @@ pub fn open_recording(video: &Path, fps: Option<f64>) -> Result<Box<dyn FrameSou
         return Ok(Box::new(src));
     }
     if video.is_dir() {
-        let fps =
-            fps.ok_or_else(|| SourceError::Format(format!("{} is a folder of frames: give its frame rate with --fps", video.display())))?;
+        let fps = fps.ok_or_else(|| {
+            SourceError::Format(format!("{} is a folder of frames: give its frame rate with --fps", video.display()))
+        })?;
         return Ok(Box::new(ImageDirSource::open(video, fps)?));
     }
     let ext = video.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();

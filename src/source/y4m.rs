@@ -77,7 +77,9 @@ fn read_header<R: Read>(reader: &mut R, name: &str) -> Result<Vec<u8>, SourceErr
         let Some(v) = std::str::from_utf8(digits).ok().and_then(|d| d.parse::<u64>().ok()) else { continue };
         if v > MAX_DIMENSION {
             let what = if key == b'W' { "width" } else { "height" };
-            return Err(SourceError::Format(format!("{name}: a frame {what} of {v} pixels in the Y4M header; at most {MAX_DIMENSION} is read")));
+            return Err(SourceError::Format(format!(
+                "{name}: a frame {what} of {v} pixels in the Y4M header; at most {MAX_DIMENSION} is read"
+            )));
         }
     }
     Ok(line)
@@ -142,10 +144,12 @@ impl<R: Read> Y4mSource<R> {
     pub fn new(mut reader: R, name: String) -> Result<Self, SourceError> {
         let count = Arc::new(AtomicU64::new(0));
         let prefix = read_header(&mut reader, &name)?;
-        let decoder = y4m::Decoder::new(Counting { prefix, pos: 0, inner: reader, count: count.clone() }).map_err(|e| match e {
-            y4m::Error::EOF => SourceError::Format(format!("{name}: empty or truncated Y4M header")),
-            other => SourceError::Format(format!("{name}: not a readable Y4M stream ({other})")),
-        })?;
+        let decoder = y4m::Decoder::new(Counting { prefix, pos: 0, inner: reader, count: count.clone() }).map_err(
+            |e| match e {
+                y4m::Error::EOF => SourceError::Format(format!("{name}: empty or truncated Y4M header")),
+                other => SourceError::Format(format!("{name}: not a readable Y4M stream ({other})")),
+            },
+        )?;
         let cs = decoder.get_colorspace();
         if cs.get_bit_depth() != 8 {
             return Err(SourceError::Format(format!(
@@ -155,7 +159,10 @@ impl<R: Read> Y4mSource<R> {
         }
         let rate = decoder.get_framerate();
         if rate.num == 0 || rate.den == 0 {
-            return Err(SourceError::Format(format!("{name}: frame rate {}:{} in the header is not usable", rate.num, rate.den)));
+            return Err(SourceError::Format(format!(
+                "{name}: frame rate {}:{} in the header is not usable",
+                rate.num, rate.den
+            )));
         }
         let (width, height) = (decoder.get_width(), decoder.get_height());
         let fps = rate.num as f64 / rate.den as f64;
@@ -205,9 +212,11 @@ impl<R: Read> FrameSource for Y4mSource<R> {
                     y4m::Error::EOF if got == 0 => Ok(None),
                     y4m::Error::EOF => Err(SourceError::Truncated { frame: self.index, got, need: self.frame_bytes }),
                     y4m::Error::IoError(io) => Err(SourceError::Io { frame: self.index, source: io }),
-                    other => {
-                        Err(SourceError::Corrupt { frame: self.index, detail: format!("{other} in {}", self.name), recoverable: false })
-                    }
+                    other => Err(SourceError::Corrupt {
+                        frame: self.index,
+                        detail: format!("{other} in {}", self.name),
+                        recoverable: false,
+                    }),
                 };
             }
         };
@@ -220,7 +229,10 @@ impl<R: Read> FrameSource for Y4mSource<R> {
         let t = p.t_s.unwrap_or(index as f64 / self.fps);
         if t < self.last_t {
             self.done = true;
-            return Err(corrupt(self.index, format!("its timestamp {t} s is before the previous frame's {} s in {}", self.last_t, self.name)));
+            return Err(corrupt(
+                self.index,
+                format!("its timestamp {t} s is before the previous frame's {} s in {}", self.last_t, self.name),
+            ));
         }
         self.last_t = t;
         let f = FrameRef::new(&self.luma, self.width, self.height, t, index)
@@ -360,10 +372,17 @@ mod tests {
         }
         for h in ["H16385", "H99999999999999999999999"] {
             let text = format!("YUV4MPEG2 W8 {h} F24:1 Cmono\n");
-            assert!(matches!(Y4mSource::new(std::io::Cursor::new(text.into_bytes()), "x".into()), Err(SourceError::Format(_))), "{h}");
+            assert!(
+                matches!(
+                    Y4mSource::new(std::io::Cursor::new(text.into_bytes()), "x".into()),
+                    Err(SourceError::Format(_))
+                ),
+                "{h}"
+            );
         }
         // At the limit the header is taken (and the frame read as usual).
-        let s = Y4mSource::new(std::io::Cursor::new(b"YUV4MPEG2 W16384 H1 F24:1 Cmono\n".to_vec()), "x".into()).unwrap();
+        let s =
+            Y4mSource::new(std::io::Cursor::new(b"YUV4MPEG2 W16384 H1 F24:1 Cmono\n".to_vec()), "x".into()).unwrap();
         assert_eq!(s.size(), (16384, 1));
         // The header read ahead is read again by the decoder: frames and byte counts unchanged.
         let (frames, err) = read_all(clip("mono", 6, 4, 2));
@@ -373,7 +392,10 @@ mod tests {
 
     #[test]
     fn garbage_is_a_format_error() {
-        assert!(matches!(Y4mSource::new(std::io::Cursor::new(b"hello world\n".to_vec()), "x".into()), Err(SourceError::Format(_))));
+        assert!(matches!(
+            Y4mSource::new(std::io::Cursor::new(b"hello world\n".to_vec()), "x".into()),
+            Err(SourceError::Format(_))
+        ));
         assert!(matches!(Y4mSource::new(std::io::Cursor::new(Vec::new()), "x".into()), Err(SourceError::Format(_))));
         let mut bytes = clip("mono", 6, 4, 1);
         bytes.extend_from_slice(b"FRAMX\n");

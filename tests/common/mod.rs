@@ -93,7 +93,9 @@ pub fn synthetic_clip(cfg: &Config) -> (Vec<u8>, Vec<Truth>) {
         let mut img: Vec<u8> = (0..w * h)
             .map(|i| {
                 let (px, py) = ((i % w) as f64, (i / w) as f64);
-                (90.0 + 50.0 * ((px * 0.31 + t * 2.0).sin() * (py * 0.23 - t).cos()) + 20.0 * ((px + py * 3.0) * 0.9).sin()) as u8
+                (90.0
+                    + 50.0 * ((px * 0.31 + t * 2.0).sin() * (py * 0.23 - t).cos())
+                    + 20.0 * ((px + py * 3.0) * 0.9).sin()) as u8
             })
             .collect();
         // Stray specks while the leader is absent: two of 2 pixels, together below the 6-pixel

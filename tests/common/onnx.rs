@@ -178,10 +178,20 @@ pub fn table1(w: i64, h: i64, seed: u64) -> Vec<u8> {
         initializer("b4", &[1], &[0.3]),
     ];
     let nodes = vec![
-        node("Conv", &["frame", "w1", "b1"], &["c1"], &[Attr::Ints("kernel_shape", vec![5, 5]), Attr::Ints("pads", vec![2, 2, 2, 2])]),
+        node(
+            "Conv",
+            &["frame", "w1", "b1"],
+            &["c1"],
+            &[Attr::Ints("kernel_shape", vec![5, 5]), Attr::Ints("pads", vec![2, 2, 2, 2])],
+        ),
         node("Relu", &["c1"], &["r1"], &[]),
         node("MaxPool", &["r1"], &["p1"], &[Attr::Ints("kernel_shape", vec![4, 4]), Attr::Ints("strides", vec![4, 4])]),
-        node("Conv", &["p1", "w2", "b2"], &["c2"], &[Attr::Ints("kernel_shape", vec![5, 5]), Attr::Ints("pads", vec![2, 2, 2, 2])]),
+        node(
+            "Conv",
+            &["p1", "w2", "b2"],
+            &["c2"],
+            &[Attr::Ints("kernel_shape", vec![5, 5]), Attr::Ints("pads", vec![2, 2, 2, 2])],
+        ),
         node("Relu", &["c2"], &["r2"], &[]),
         node("MaxPool", &["r2"], &["p2"], &[Attr::Ints("kernel_shape", vec![2, 2]), Attr::Ints("strides", vec![2, 2])]),
         node(
