@@ -14,8 +14,18 @@ What is measured (each on ``tests/fixtures/replay_clip.y4m``, one thread unless 
   numpy threshold / centroid / area, range from area, a small numpy constant-velocity Kalman
   filter with a Mahalanobis gate, the saturated velocity law, and the setpoint encoded with
   pymavlink and written to a UDP socket: the same work as (b), frame for frame;
-- the Rust pair (a, b) and the Python stack run alternately, three times each, and the figures
-  are the medians of the three runs: a machine whose load changes slows both alike;
+- (d) ``camera_step`` (issue 15), the whole per-frame path on a camera: 640x480 buffers made once
+  from the clip (upscaled, nearest neighbour; YUYV with neutral chroma, and MJPEG from the
+  ``image`` crate's JPEG encoder at quality 80), each through the camera's ``LumaConverter``,
+  ``Pipeline::step`` (its AreaResizer to the model input first), ``Link::propose`` (encode +
+  UDP write) and ``Recorder::step_model_input`` (a real recorder, configured as ``follower fly``
+  does, writing into a temporary folder). Also ``examples/bench_step.rs``, interleaved with (a)
+  batch by batch; its docstring says what is in it and what is not (the V4L2 ioctls);
+- (a') bare OpenCV DNN inference: ``net.forward()`` alone on the clip's model inputs (blobs
+  made before the timing), the same network, ``cv2.setNumThreads(1)``, in the Python process
+  right after (c): what the runtime alone contributes to c / b;
+- the Rust pair (a, b, d) and the Python stack (c, a') run alternately, three times each, and the
+  figures are the medians of the three runs: a machine whose load changes slows both alike;
 - 1 and 2 ONNX Runtime intra-op threads (a and b);
 - multiply-adds: counted from the ONNX graph (Conv: output elements x C_in/group x k x k;
   ConvTranspose: input elements x C_out/group x k x k), divided by the median inference time,
@@ -25,11 +35,24 @@ What is measured (each on ``tests/fixtures/replay_clip.y4m``, one thread unless 
 - peak RSS of ``follower fly`` on the clip (looped five times on its stdin, recorder on, the
   link ``udpout`` to a loopback port nobody listens on), from ``wait4``'s ``ru_maxrss``.
 
-The last line is ``pipeline/inference=R1 opencv_python/pipeline=R2 p99_us=N rss_mb=M``, with
-R1 = b / a (goal <= 1.15) and R2 = c / b (goal >= 2.5), both on CPU time per frame (on an idle
-machine wall time gives the same; on a loaded one only CPU time compares two processes fairly,
-and the wall-clock ratios are printed beside them), N the wall-clock p99 latency of (b) in
+The last line is
+``pipeline/inference=R1 opencv_python/pipeline=R2 p99_us=N rss_mb=M camera_step/inference=R3``,
+with R1 = b / a (goal <= 1.15), R2 = c / b (goal >= 2.5) and R3 = d / a (goal <= 1.25; the worse
+of YUYV and MJPEG, both printed above it), all on CPU time per frame (on an idle machine wall
+time gives the same; on a loaded one only CPU time compares two processes fairly, and the
+wall-clock ratios are printed beside them), N the wall-clock p99 latency of (b) in
 microseconds, M the peak RSS in MB.
+
+Every figure printed, and the provenance (command line, git commit with ``-dirty``, CPU model,
+cores, load average at the start and the end, UTC date, the bench_step example's and the
+follower binary's paths and SHA-256, the models' paths and SHA-256), go to
+``benches/bench/bench.json`` (``--json PATH`` elsewhere, ``--no-json`` nowhere), along with the
+printed lines themselves.
+
+The examples come from ``$FOLLOWER_EXAMPLE_DIR``, else ``$CARGO_TARGET_DIR/release/examples``,
+else ``target/release/examples``; the follower binary (peak RSS) from ``$FOLLOWER_BIN``, else
+``$CARGO_TARGET_DIR/release/follower`` when ``CARGO_TARGET_DIR`` is set, else
+``followerml.flightbin``'s choice.
 """
 
 from __future__ import annotations
@@ -39,6 +62,7 @@ import json
 import math
 import os
 import re
+import shlex
 import socket
 import subprocess
 import sys
@@ -205,6 +229,34 @@ def python_stack(model: Path, clip: Path, frames_to_run: int, port: int) -> dict
             "nonzero_commands": commands}
 
 
+def cv2dnn_bare(model: Path, clip: Path, frames_to_run: int) -> dict:
+    """(a'): ``net.forward()`` alone, one OpenCV thread, on the clip's model inputs (resized and
+    made into blobs before the timing), one call per frame, as (a) times ``segment`` alone."""
+    import cv2
+    import numpy as np
+
+    cv2.setNumThreads(1)
+    cfg = tomllib.loads((REPO / "config" / "follower.toml").read_text())
+    W, H = cfg["inference"]["input_width"], cfg["inference"]["input_height"]
+    net = cv2.dnn.readNetFromONNX(str(model))
+    _, _, w, h, frames = common.read_y4m(clip)
+    blobs = [cv2.dnn.blobFromImage(cv2.resize(np.frombuffer(f, np.uint8).reshape(h, w), (W, H),
+                                               interpolation=cv2.INTER_AREA), scalefactor=1.0 / 255.0)
+             for f in frames]
+    wall, cpu = [], []
+    for k in range(frames_to_run + 20):
+        net.setInput(blobs[k % len(blobs)])
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = net.forward()
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        assert out.shape[-2:] == (H, W)
+        if k >= 20:  # warm-up
+            wall.append(dt)
+            cpu.append(dc)
+    return {"frames": len(wall), "median_us": pct(wall, 0.5) * 1e6, "p99_us": pct(wall, 0.99) * 1e6,
+            "cpu_median_us": pct(cpu, 0.5) * 1e6, "cpu_p99_us": pct(cpu, 0.99) * 1e6}
+
+
 # -- multiply-adds and the core's peak ---------------------------------------------------------
 
 def graph_macs(model: Path) -> tuple[float, list[str]]:
@@ -274,7 +326,7 @@ def fly_peak_rss(model: Path, clip: Path, scratch: Path, loops: int = 5) -> dict
     ``ru_maxrss``: that survives exec and so counts the forked Python parent too.)"""
     import threading
 
-    exe = common.find_binary()
+    exe = follower_binary()
     rec = scratch / "rss_flights"
     cfg = common.write_config(scratch / "rss.toml", model, rec)
     header, fps, w, h, frames = common.read_y4m(clip)
@@ -312,11 +364,43 @@ def fly_peak_rss(model: Path, clip: Path, scratch: Path, loops: int = 5) -> dict
 
 # -- the run -----------------------------------------------------------------------------------
 
-def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path, cpu: int | None,
-               size: tuple[int, int] | None = None) -> dict:
-    exe = REPO / "target" / "release" / "examples" / "bench_step"
+def _target_dir() -> Path | None:
+    t = os.environ.get("CARGO_TARGET_DIR")
+    if not t:
+        return None
+    p = Path(t)
+    return p if p.is_absolute() else REPO / p
+
+
+def example_dir() -> Path:
+    """Where the examples are: ``$FOLLOWER_EXAMPLE_DIR``, else ``$CARGO_TARGET_DIR/release/examples``,
+    else ``target/release/examples``."""
+    env = os.environ.get("FOLLOWER_EXAMPLE_DIR")
+    if env:
+        return Path(env).resolve()
+    t = _target_dir()
+    return (t if t is not None else REPO / "target") / "release" / "examples"
+
+
+def bench_step_exe() -> Path:
+    exe = example_dir() / "bench_step"
     if not exe.is_file():
         raise SystemExit(f"{exe} is missing: cargo build --release --example bench_step")
+    return exe
+
+
+def follower_binary() -> Path:
+    """``$FOLLOWER_BIN``; else ``$CARGO_TARGET_DIR/release/follower`` when that variable is set
+    (what scripts/bench just built); else followerml.flightbin's choice."""
+    t = _target_dir()
+    if not os.environ.get("FOLLOWER_BIN") and t is not None and (t / "release" / "follower").is_file():
+        return t / "release" / "follower"
+    return common.find_binary()
+
+
+def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path, cpu: int | None,
+               size: tuple[int, int] | None = None, camera: bool = False) -> dict:
+    exe = bench_step_exe()
     out = scratch / f"bench_step_{threads}_{time.monotonic_ns()}.json"
     cmd = [str(exe), "--clip", str(clip), "--model", str(model), "--threads", str(threads), "--rounds", str(rounds),
            "--json", str(out)]
@@ -324,6 +408,7 @@ def rust_bench(model: Path, clip: Path, threads: int, rounds: int, scratch: Path
         cmd += ["--cpu", str(cpu)]
     if size is not None:
         cmd += ["--size", f"{size[0]}x{size[1]}"]
+    cmd += ["--camera", "640x480", "--jpeg-quality", "80"] if camera else ["--no-camera"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=dict(os.environ, RUST_LOG="warn"))
     if r.returncode != 0:
         raise SystemExit(f"bench_step failed:\n{r.stdout}\n{r.stderr}")
@@ -352,10 +437,10 @@ def fine_model(args: argparse.Namespace, model: Path, scratch: Path, a_cpu: floa
     b2_p99 = med([r["step_p99_us"] for r in fine_runs])
     macs2, _ = graph_macs(args.fine)
     w, h = size
-    print(f"finer model {args.fine.name} ({w}x{h}), one thread, alternated with the main model:")
-    print(f"    bare inference {a2:.1f} us CPU (main model in the same runs {a1:.1f} us): ratio {a2 / a1:.2f}; "
+    say(f"finer model {args.fine.name} ({w}x{h}), one thread, alternated with the main model:")
+    say(f"    bare inference {a2:.1f} us CPU (main model in the same runs {a1:.1f} us): ratio {a2 / a1:.2f}; "
           f"{macs2 / 1e6:.1f} M multiply-adds ({macs2 / macs:.2f}x), {macs2 / (a2 * 1e-6) / 1e9:.1f} GMAC/s")
-    print(f"    whole step {b2:.1f} us CPU, p99 {b2_p99:.0f} us wall: {1e6 / b2:.0f} frames/s of CPU on one core "
+    say(f"    whole step {b2:.1f} us CPU, p99 {b2_p99:.0f} us wall: {1e6 / b2:.0f} frames/s of CPU on one core "
           f"(the paper's XU4 ran 24 Hz at 96x72)")
     return {"model": str(args.fine), "size": [w, h], "a_cpu_us": a2, "a_main_cpu_us": a1, "ratio": a2 / a1,
             "b_cpu_us": b2, "b_p99_us": b2_p99, "macs_per_frame": macs2}
@@ -365,25 +450,64 @@ def med(xs: list[float]) -> float:
     return pct(xs, 0.5)
 
 
+DEFAULT_JSON = REPO / "benches" / "bench" / "bench.json"
+_PRINTED: list[str] = []
+
+
+def say(*parts: object) -> None:
+    """print(), and the line kept for the JSON (``printed``)."""
+    line = " ".join(str(p) for p in parts)
+    _PRINTED.append(line)
+    print(line, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, help="ONNX model (default: the shipped one, else a Table I stand-in)")
     ap.add_argument("--clip", type=Path, default=common.CLIP)
     ap.add_argument("--rounds", type=int, default=30, help="Rust batches of 50 frames per run (default 30)")
     ap.add_argument("--repeats", type=int, default=3, help="alternations of the Rust and Python runs (default 3)")
     ap.add_argument("--cpu", type=int, help="pin the Rust bench thread to this CPU")
-    ap.add_argument("--json", type=Path, help="also write every figure here")
+    ap.add_argument("--json", type=Path, help=f"where every figure goes (default {DEFAULT_JSON.relative_to(REPO)})")
+    ap.add_argument("--no-json", action="store_true", help="write no JSON")
     ap.add_argument("--fine", type=Path, default=REPO / "models" / "follower_siamese_192x144.onnx",
                     help="a finer model to time against the main one on one core (default: the "
                          "shipped 192x144 one, when present; its input size is read from the file)")
     args = ap.parse_args(argv)
+    json_path = None if args.no_json else (args.json or DEFAULT_JSON)
+    if json_path is not None and not json_path.is_absolute():
+        json_path = Path.cwd() / json_path
+    _PRINTED.clear()
 
     scratch = Path(tempfile.mkdtemp(prefix="follower-bench-"))
     model, model_name = (args.model.resolve(), str(args.model)) if args.model else common.default_model(REPO / "target" / "bench")
-    print(f"model: {model_name}")
-    print(f"clip:  {args.clip}")
-    print(f"host:  {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (other work on the machine slows "
-          f"every figure; the ratios are measured side by side)")
+    # Provenance, before anything runs: the files that ran, even if rebuilt meanwhile.
+    step_exe = bench_step_exe()
+    fly_exe = follower_binary()
+    prov = {
+        "command": "scripts/bench" + ("" if not argv else " " + shlex.join(argv)),
+        "commit": common.git_commit(),
+        "date_utc": common.utc_iso(time.time()),
+        "cpu_model": common.cpu_model(),
+        "cores": os.cpu_count(),
+        "cores_allowed": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "loadavg_start": list(os.getloadavg()),
+        "bench_nice": os.nice(0),
+        "bench_step": common.file_provenance(step_exe),
+        "follower_binary": common.file_provenance(fly_exe),
+        "follower_bin_env": os.environ.get("FOLLOWER_BIN"),
+        "model": {**common.file_provenance(model), "name": model_name},
+        "fine_model": common.file_provenance(args.fine) if args.fine and args.fine.is_file() else None,
+        "clip": common.file_provenance(args.clip.resolve()),
+        "threads_env": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                                                       "OPENCV_FOR_THREADS_NUM")},
+    }
+    say(f"model: {model_name}")
+    say(f"clip:  {args.clip}")
+    say(f"host:  {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (other work on the machine slows "
+        f"every figure; the ratios are measured side by side)")
+    say(f"bench_step: {step_exe}")
 
     # A sink for the Python stack's setpoints (nobody reads it: the datagrams are dropped).
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -391,12 +515,16 @@ def main(argv: list[str] | None = None) -> int:
     sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
     port = sink.getsockname()[1]
 
-    runs_r, runs_py = [], []
+    runs_r, runs_py, runs_dnn = [], [], []
     for k in range(args.repeats):
-        runs_r.append(rust_bench(model, args.clip, 1, args.rounds, scratch, args.cpu))
+        runs_r.append(rust_bench(model, args.clip, 1, args.rounds, scratch, args.cpu, camera=True))
         runs_py.append(python_stack(model, args.clip, args.rounds * 50 // 2, port))
-        print(f"  run {k + 1}/{args.repeats}: a {runs_r[-1]['inference_median_us']:.0f} us, "
-              f"b {runs_r[-1]['step_median_us']:.0f} us, c {runs_py[-1]['median_us']:.0f} us", flush=True)
+        runs_dnn.append(cv2dnn_bare(model, args.clip, args.rounds * 50 // 2))
+        cams = {d["format"]: d for d in runs_r[-1]["camera"]["cases"]}
+        say(f"  run {k + 1}/{args.repeats}: a {runs_r[-1]['inference_median_us']:.0f} us, "
+            f"b {runs_r[-1]['step_median_us']:.0f} us, d YUYV {cams['yuyv']['median_us']:.0f} us, "
+            f"d MJPEG {cams['mjpeg']['median_us']:.0f} us, c {runs_py[-1]['median_us']:.0f} us, "
+            f"a' {runs_dnn[-1]['median_us']:.0f} us")
     two = rust_bench(model, args.clip, 2, max(5, args.rounds // 2), scratch, None)
     sink.close()
 
@@ -405,10 +533,12 @@ def main(argv: list[str] | None = None) -> int:
     # they agree; on a loaded or `nice`d one only the CPU times compare fairly, so the ratios are
     # taken on CPU time, and the wall-clock ratios are printed beside them.
     a = med([r["inference_median_us"] for r in runs_r])
+    a_p99 = med([r["inference_p99_us"] for r in runs_r])
     b = med([r["step_median_us"] for r in runs_r])
     b_enc = med([r["step_encode_only_median_us"] for r in runs_r])
     b_p99 = med([r["step_p99_us"] for r in runs_r])
     a_cpu = med([r["inference_cpu_median_us"] for r in runs_r])
+    a_cpu_p99 = med([r["inference_cpu_p99_us"] for r in runs_r])
     b_cpu = med([r["step_cpu_median_us"] for r in runs_r])
     b_cpu_p99 = med([r["step_cpu_p99_us"] for r in runs_r])
     c = med([r["median_us"] for r in runs_py])
@@ -417,50 +547,102 @@ def main(argv: list[str] | None = None) -> int:
     c_cpu_p99 = med([r["cpu_p99_us"] for r in runs_py])
     c_dnn = med([r["dnn_median_us"] for r in runs_py])
     c_dnn_cpu = med([r["dnn_cpu_median_us"] for r in runs_py])
+    dnn = {key: med([r[key] for r in runs_dnn]) for key in ("median_us", "p99_us", "cpu_median_us", "cpu_p99_us")}
     r1, r2 = b_cpu / a_cpu, c_cpu / b_cpu
     r1_wall, r2_wall = b / a, c / b
+    r_dnn, r_dnn_wall = dnn["cpu_median_us"] / a_cpu, dnn["median_us"] / a
+    # (d), per format: the medians of the runs' medians.
+    cam: dict[str, dict] = {}
+    for fmt in ("yuyv", "mjpeg"):
+        cases = [next(d for d in r["camera"]["cases"] if d["format"] == fmt) for r in runs_r]
+        keys = [k for k, v in cases[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        cam[fmt] = {k: med([float(d[k]) for d in cases if d[k] is not None]) for k in keys
+                    if any(d[k] is not None for d in cases)}
+        cam[fmt]["ratio_cpu"] = cam[fmt]["cpu_median_us"] / a_cpu
+        cam[fmt]["ratio_wall"] = cam[fmt]["median_us"] / a
+        cam[fmt]["recorder_steps_written"] = sum(d["recorder"]["steps_written"] for d in cases)
+        cam[fmt]["recorder_steps_dropped"] = sum(d["recorder"]["steps_dropped_queue_full"] for d in cases)
+    r3_yuyv, r3_mjpeg = cam["yuyv"]["ratio_cpu"], cam["mjpeg"]["ratio_cpu"]
+    r3 = max(r3_yuyv, r3_mjpeg)
+    r3_worse = "yuyv" if r3_yuyv >= r3_mjpeg else "mjpeg"
 
     macs, mac_lines = graph_macs(model)
     peak = core_peak()
     sgemm = sgemm_reference()
     rss = fly_peak_rss(model, args.clip, scratch)
 
-    print()
-    print("us per frame                                wall: median      p99    CPU time: median      p99")
-    print(f"(a) bare ONNX Runtime inference (Rust)          {a:9.1f} {pct([r['inference_p99_us'] for r in runs_r], 0.5):8.1f}"
-          f"              {a_cpu:9.1f} {med([r['inference_cpu_p99_us'] for r in runs_r]):8.1f}")
-    print(f"(b) follower: frame -> setpoint bytes written   {b:9.1f} {b_p99:8.1f}              {b_cpu:9.1f} {b_cpu_p99:8.1f}")
-    print(f"    (b without the link: step + encode only)    {b_enc:9.1f}")
-    print(f"(c) Python: cv2.dnn + numpy + Kalman + pymavlink {c:8.1f} {c_p99:8.1f}              {c_cpu:9.1f} {c_cpu_p99:8.1f}")
-    print(f"    (cv2.dnn forward alone)                     {c_dnn:9.1f}                       {c_dnn_cpu:9.1f}")
-    print(f"latency frame arrival -> setpoint bytes (b): p50 {b:.0f} us, p99 {b_p99:.0f} us wall "
-          f"(CPU time p50 {b_cpu:.0f} us, p99 {b_cpu_p99:.0f} us)")
-    print(f"ratio b/a = {r1:.3f} on CPU time, {r1_wall:.3f} wall (goal <= 1.15: {'met' if r1 <= 1.15 else 'NOT met'}); "
-          f"c/b = {r2:.2f} on CPU time, {r2_wall:.2f} wall (goal >= 2.5: {'met' if r2 >= 2.5 else 'NOT met'})")
-    print(f"intra-op threads: 1 -> a {a:.1f} us, b {b:.1f} us; 2 -> a {two['inference_median_us']:.1f} us, "
-          f"b {two['step_median_us']:.1f} us, wall (a2/a1 = {two['inference_median_us'] / a:.2f}; with 2 threads the "
-          f"thread CPU time misses the second thread, so only wall time compares)")
-    print(f"multiply-adds per frame (from the graph): {macs / 1e6:.2f} M")
+    say()
+    say("us per frame                                wall: median      p99    CPU time: median      p99")
+    say(f"(a) bare ONNX Runtime inference (Rust)          {a:9.1f} {a_p99:8.1f}              {a_cpu:9.1f} {a_cpu_p99:8.1f}")
+    say(f"(a') bare cv2.dnn inference (forward() alone)   {dnn['median_us']:9.1f} {dnn['p99_us']:8.1f}              "
+        f"{dnn['cpu_median_us']:9.1f} {dnn['cpu_p99_us']:8.1f}")
+    say(f"(b) follower: frame -> setpoint bytes written   {b:9.1f} {b_p99:8.1f}              {b_cpu:9.1f} {b_cpu_p99:8.1f}")
+    say(f"    (b without the link: step + encode only)    {b_enc:9.1f}")
+    for fmt, label in (("yuyv", "YUYV "), ("mjpeg", "MJPEG")):
+        d = cam[fmt]
+        say(f"(d) camera_step {label} 640x480 -> recorder     {d['median_us']:9.1f} {d['p99_us']:8.1f}              "
+            f"{d['cpu_median_us']:9.1f} {d['cpu_p99_us']:8.1f}")
+    say(f"(c) Python: cv2.dnn + numpy + Kalman + pymavlink {c:8.1f} {c_p99:8.1f}              {c_cpu:9.1f} {c_cpu_p99:8.1f}")
+    say(f"    (cv2.dnn forward alone, inside (c))         {c_dnn:9.1f}                       {c_dnn_cpu:9.1f}")
+    say(f"latency frame arrival -> setpoint bytes (b): p50 {b:.0f} us, p99 {b_p99:.0f} us wall "
+        f"(CPU time p50 {b_cpu:.0f} us, p99 {b_cpu_p99:.0f} us)")
+    say(f"ratio b/a = {r1:.3f} on CPU time, {r1_wall:.3f} wall (goal <= 1.15: {'met' if r1 <= 1.15 else 'NOT met'}); "
+        f"c/b = {r2:.2f} on CPU time, {r2_wall:.2f} wall (goal >= 2.5: {'met' if r2 >= 2.5 else 'NOT met'})")
+    say(f"runtime alone: cv2dnn_bare/ort_bare = a'/a = {r_dnn:.2f} on CPU time, {r_dnn_wall:.2f} wall "
+        f"(of c/b = {r2:.2f}, the rest is the Python around the network)")
+    for fmt, label in (("yuyv", "YUYV"), ("mjpeg", "MJPEG")):
+        d = cam[fmt]
+        wcpu = d.get("recorder_writer_cpu_per_frame_us", float("nan"))
+        say(f"camera_step/inference {label} = {d['ratio_cpu']:.3f} on CPU time, {d['ratio_wall']:.3f} wall "
+            f"(paired per round {d['ratio_over_inference_cpu_paired_median']:.3f}; goal <= 1.25: "
+            f"{'met' if d['ratio_cpu'] <= 1.25 else 'NOT met'})")
+        say(f"    {label} wall medians: convert {d['convert_median_us']:.1f} us, Pipeline::step "
+            f"{d['step_median_us']:.1f} us (resize {d['resize_within_step_median_us']:.1f}, segment "
+            f"{d['segment_within_step_median_us']:.1f}), propose {d['propose_median_us']:.1f} us, recorder step "
+            f"{d['record_median_us']:.1f} us; recorder writer thread {wcpu:.1f} us CPU per frame (off the flight "
+            f"thread); buffer {d['buffer_bytes_mean'] / 1024:.1f} KiB; {d['recorder_steps_written']:.0f} steps "
+            f"recorded, {d['recorder_steps_dropped']:.0f} dropped")
+    say(f"intra-op threads: 1 -> a {a:.1f} us, b {b:.1f} us; 2 -> a {two['inference_median_us']:.1f} us, "
+        f"b {two['step_median_us']:.1f} us, wall (a2/a1 = {two['inference_median_us'] / a:.2f}; with 2 threads the "
+        f"thread CPU time misses the second thread, so only wall time compares)")
+    say(f"multiply-adds per frame (from the graph): {macs / 1e6:.2f} M")
     for line in mac_lines:
-        print(f"    {line}")
+        say(f"    {line}")
     ach_a, ach_b = macs / (a_cpu * 1e-6), macs / (b_cpu * 1e-6)
-    print(f"achieved (on CPU time): {ach_a / 1e9:.1f} GMAC/s in bare inference, {ach_b / 1e9:.1f} GMAC/s over the whole step")
-    print(f"core peak: {peak['cpu']}: {peak['how']}; inference reaches {100 * ach_a / peak['peak_macs']:.0f} % of it, "
-          f"the whole step {100 * ach_b / peak['peak_macs']:.0f} %")
-    print(f"    (measured reference: numpy SGEMM 768^3, one thread, best of 7: {sgemm:.1f} GMAC/s)")
-    print(f"peak RSS of follower fly: {rss['peak_rss_mb']:.1f} MB ({rss['frames']} of {rss['frames_fed']} frames, "
-          f"exit {rss['rc']}; goal <= 64 MB: {'met' if rss['peak_rss_mb'] <= 64 else 'NOT met'})")
-    doc = {"model": model_name, "a_us": a, "a_cpu_us": a_cpu, "b_us": b, "b_p99_us": b_p99, "b_cpu_us": b_cpu,
+    say(f"achieved (on CPU time): {ach_a / 1e9:.1f} GMAC/s in bare inference, {ach_b / 1e9:.1f} GMAC/s over the whole step")
+    say(f"core peak: {peak['cpu']}: {peak['how']}; inference reaches {100 * ach_a / peak['peak_macs']:.0f} % of it, "
+        f"the whole step {100 * ach_b / peak['peak_macs']:.0f} %")
+    say(f"    (measured reference: numpy SGEMM 768^3, one thread, best of 7: {sgemm:.1f} GMAC/s)")
+    say(f"peak RSS of follower fly: {rss['peak_rss_mb']:.1f} MB ({rss['frames']} of {rss['frames_fed']} frames, "
+        f"exit {rss['rc']}; goal <= 64 MB: {'met' if rss['peak_rss_mb'] <= 64 else 'NOT met'})")
+    doc = {**prov, "model_name": model_name, "a_us": a, "a_p99_us": a_p99, "a_cpu_us": a_cpu,
+           "a_cpu_p99_us": a_cpu_p99, "b_us": b, "b_p99_us": b_p99, "b_cpu_us": b_cpu,
            "b_cpu_p99_us": b_cpu_p99, "b_encode_only_us": b_enc, "c_us": c, "c_p99_us": c_p99, "c_cpu_us": c_cpu,
-           "c_cpu_p99_us": c_cpu_p99, "c_dnn_us": c_dnn, "c_dnn_cpu_us": c_dnn_cpu, "ratio_b_a": r1, "ratio_c_b": r2,
-           "ratio_b_a_wall": r1_wall, "ratio_c_b_wall": r2_wall, "threads2": two, "macs_per_frame": macs, "achieved_macs_inference": ach_a,
+           "c_cpu_p99_us": c_cpu_p99, "c_dnn_us": c_dnn, "c_dnn_cpu_us": c_dnn_cpu,
+           "cv2dnn_bare_us": dnn["median_us"], "cv2dnn_bare_p99_us": dnn["p99_us"],
+           "cv2dnn_bare_cpu_us": dnn["cpu_median_us"], "cv2dnn_bare_cpu_p99_us": dnn["cpu_p99_us"],
+           "ratio_cv2dnn_bare_ort_bare": r_dnn, "ratio_cv2dnn_bare_ort_bare_wall": r_dnn_wall,
+           "ratio_b_a": r1, "ratio_c_b": r2, "ratio_b_a_wall": r1_wall, "ratio_c_b_wall": r2_wall,
+           "camera_step": {"size": [640, 480], "jpeg_quality": 80, "yuyv": cam["yuyv"], "mjpeg": cam["mjpeg"]},
+           "ratio_camera_step_inference": r3, "ratio_camera_step_inference_from": r3_worse,
+           "ratio_camera_step_yuyv_inference": r3_yuyv, "ratio_camera_step_mjpeg_inference": r3_mjpeg,
+           "ratio_camera_step_yuyv_inference_wall": cam["yuyv"]["ratio_wall"],
+           "ratio_camera_step_mjpeg_inference_wall": cam["mjpeg"]["ratio_wall"],
+           "threads2": two, "macs_per_frame": macs, "achieved_macs_inference": ach_a,
            "achieved_macs_step": ach_b, "peak": peak, "sgemm_gmacs": sgemm, "rss": rss, "runs_rust": runs_r,
-           "runs_python": runs_py}
+           "runs_python": runs_py, "runs_cv2dnn_bare": runs_dnn}
     if args.fine and args.fine.is_file():
         doc["fine"] = fine_model(args, model, scratch, a_cpu, macs)
-    if args.json:
-        args.json.write_text(json.dumps(doc, indent=2))
-    print(f"pipeline/inference={r1:.3f} opencv_python/pipeline={r2:.2f} p99_us={b_p99:.0f} rss_mb={rss['peak_rss_mb']:.1f}")
+    last = (f"pipeline/inference={r1:.3f} opencv_python/pipeline={r2:.2f} p99_us={b_p99:.0f} "
+            f"rss_mb={rss['peak_rss_mb']:.1f} camera_step/inference={r3:.3f}")
+    doc["last_line"] = last
+    doc["loadavg_end"] = list(os.getloadavg())
+    doc["printed"] = _PRINTED + [last]
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"wrote {json_path}")
+    print(last)
     return 0
 
 

@@ -62,8 +62,6 @@ verdict with its reasons. benches/soak/README.md says what each figure means.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import hashlib
 import json
 import math
 import os
@@ -191,46 +189,10 @@ class Autopilot:
 # Shared by both modes: provenance, the binary's summary, RSS drift, the verdict, JSON.
 
 
-def _git(*args: str) -> str:
-    try:
-        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=20).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        return ""
-
-
-def git_commit() -> str:
-    """``git rev-parse --short HEAD``, plus ``-dirty`` when ``git status --porcelain`` lists anything."""
-    head = _git("rev-parse", "--short", "HEAD").strip() or "unknown"
-    return head + ("-dirty" if _git("status", "--porcelain").strip() else "")
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-    return "unknown"
-
-
-def _utc(t: float) -> str:
-    return dt.datetime.fromtimestamp(t, dt.timezone.utc).isoformat(timespec="seconds")
-
-
-def _sha256(p: Path) -> str:
-    h = hashlib.sha256()
-    with open(p, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+git_commit = common.git_commit
+cpu_model = common.cpu_model
+_utc = common.utc_iso
+_sha256 = common.sha256_file
 
 
 def provenance(mode: str, argv: list[str], exe: Path, model: Path, model_name: str) -> dict:
