@@ -53,9 +53,11 @@ pub enum RangeModelMode {
     ModelGreenscreen,
     /// `"area"` (default): range from area with the blob area gain. The default because in
     /// the simulator's closed loop the fitted models, which are better on held-out frames of
-    /// the look they were fitted on, made every scenario's track worse (ci_short with the
-    /// shipped Siamese model: 41.1 cm against 27.4 cm; `benches/sim/bench.md`): their
-    /// correction does not carry over to another look.
+    /// the look they were fitted on, are not better enough: with the shipped Siamese model the
+    /// fitted estimator lowered the mean track error on 6 scenarios of 10 (vertical_circle
+    /// 38.8 -> 23.9 cm) but raised it on 4, twice by far (far_circle 73.4 -> 156.5 cm,
+    /// ci_short 27.4 -> 41.1 cm), and with exact segmentation it was worse on all 10
+    /// (`benches/sim/bench.md`). A default that is much worse in its worst case does not fly.
     #[default]
     Area,
 }

@@ -17,7 +17,9 @@
 Measured (track / localisation mean): exact segmentation 17.1 / 11.4 cm on two machines; shipped
 Siamese model 30.3 / 43.0 cm (bench of 2026-12-17) and 33.6 / 41.1 cm (this 2-core AMD EPYC,
 2026-12-18, same binary behaviour and Python code: the closed loop amplifies the float
-differences of another CPU), so the bounds are 25 % above the larger of each.
+differences of another CPU), and 27.4 / 43.9 cm since fixes whose range disagrees with the
+track update it by their bearing (2026-12-18, benches/sim/bench.md), so the bounds are 25 %
+above the larger of each.
 
 It also checks the lockstep itself: every frame got its setpoint stamped with the frame time,
 and the same run twice gives the same numbers.
