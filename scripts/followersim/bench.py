@@ -187,7 +187,11 @@ def main(argv: list[str] | None = None) -> int:
                                 text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
         commit = ""
-    meta = {"binary": str(exe), "models": {m: str(p) for m, p in models}, "estimators": a.estimators, "commit": commit,
+    from followerml import provenance
+
+    meta = {**provenance.record(["scripts/bench_sim", *(argv if argv is not None else sys.argv[1:])]),
+            "binary": provenance.file_provenance(exe), "models": {m: provenance.file_provenance(p) for m, p in models},
+            "estimators": a.estimators, "commit": commit,
             "host": platform.node(), "quick": a.quick, "wall_s": round(time.monotonic() - t0, 1),
             "paper": PAPER, "goal": GOAL}
     out.mkdir(parents=True, exist_ok=True)

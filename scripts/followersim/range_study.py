@@ -107,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
                     default=list(binmod.RANGE_ESTIMATORS),
                     help="range estimators to run each model with, side by side (default: both; "
                          "SIZE is range from area with the gain, SIZE:fitted the fitted range model)")
+    ap.add_argument("--json", default=str(binmod.REPO / "benches" / "range" / "bench_range.json"),
+                    help="the figures with their provenance (default benches/range/bench_range.json; '' for none)")
     ap.add_argument("--no-plots", action="store_true")
     a = ap.parse_args(argv)
     if binmod.find_binary() is None:
@@ -154,6 +156,15 @@ def main(argv: list[str] | None = None) -> int:
                   f"track {fmt(row['track_error_mean_m']):>6s} cm  false lock {fmt(row['false_lock_frac'])}%", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_range.json").write_text(json.dumps(rows, indent=2) + "\n")
+    if a.json:
+        from followerml import provenance
+
+        doc = {**provenance.record(["scripts/bench_range", *(argv if argv is not None else sys.argv[1:])]),
+               "binary": provenance.file_provenance(binmod.find_binary()),
+               "models": {s: provenance.file_provenance(p) for s, p in models.items()}, "rows": rows}
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(doc, indent=2) + "\n")
+        print(f"wrote {a.json}")
     sizes = [r[0] for r in runs]
     lines = ["| distance m | " + " | ".join(f"{s}: leader px / det % / lateral cm / range ratio (p90 abs dev) / loc cm"
                                           + (" / track cm" if a.closed_loop else "") for s in sizes) + " |",
