@@ -201,6 +201,8 @@ fn blob_selection_allocates_nothing_in_either_mode() {
     {
         let mut cfg = common::config_with_model(model);
         cfg.measure.blob = mode;
+        // Not the default ("area"): fly the model's fit when it has one.
+        cfg.inference.range_model = follower::range::RangeModelMode::Model;
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
         pipe.step(FrameRef::new(&frames[0], 96, 72, 0.0, 0).unwrap());
         let mut seen = Vec::with_capacity(4 * frames.len());

@@ -184,11 +184,15 @@ fn the_model_declares_its_fitted_range_model_and_a_bad_one_is_a_load_error() {
         (r.leader_cam_m.expect("a blob").z, r.range_source, r.range_std_frac)
     };
     let mut cfg = common::config_with_model(&p);
-    assert_eq!(cfg.inference.range_model, RangeModelMode::Model, "the shipped config's default");
+    assert_eq!(cfg.inference.range_model, RangeModelMode::Area, "the shipped config's default");
+    let (default, source, _) = fix(&cfg);
+    assert_eq!(source, Some(RangeEstimator::Area), "the default ranges from area even when the model has a fit");
+    cfg.inference.range_model = RangeModelMode::Model;
     let (fitted, source, std) = fix(&cfg);
     assert_eq!((source, std), (Some(RangeEstimator::Fitted), Some(0.05)));
     cfg.inference.range_model = RangeModelMode::Area;
     let (area, source, std) = fix(&cfg);
     assert_eq!((source, std), (Some(RangeEstimator::Area), Some(cfg.track.range_std_frac)));
     assert!((fitted / area - 0.5).abs() < 1e-9, "{fitted} vs {area}");
+    assert_eq!(default, area);
 }
