@@ -22,7 +22,7 @@ cargo clippy --all-targets --quiet -- -D warnings 2>&1 || status=1
 cargo bench --no-run --quiet 2>&1 || status=1
 CARGO_TARGET_DIR=target/fuzz-check cargo check --quiet --manifest-path fuzz/Cargo.toml 2>&1 || status=1
 echo "== cargo test"
-cargo test --quiet 2>&1 || status=1
+cargo test --quiet --no-fail-fast 2>&1 || status=1
 echo "== pytest scripts/tests"
 .venv/bin/python -m pytest -q scripts/tests 2>&1 || status=1
 if [ "${FOLLOWER_SKIP_DEPLOY:-0}" != 1 ]; then
