@@ -486,7 +486,8 @@ def card_section(report: dict[str, Any]) -> str:
         else:
             for b, v in sc["held_out_block"].items():
                 f, g = v["fitted"], v["gain"]
-                lines.append(f"  - held-out fold block {b} (fitted on the other three, {f['frames']} frames): mean |range "
+                lines.append(f"  - held-out fold block {b} (fitted on the other three, {f['frames']} frames; held out from the "
+                             "fit, not from the network, which trained on every block's cut-outs: in-training for it): mean |range "
                              f"ratio - 1| {f['range_error_frac_mean']:.3f} (gain only {g['range_error_frac_mean']:.3f}), "
                              f"p90 |ln ratio| {f['abs_ln_ratio_p90']:.3f} ({g['abs_ln_ratio_p90']:.3f})")
     return "\n".join(lines) + "\n"
