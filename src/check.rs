@@ -226,7 +226,7 @@ fn within<T: Send + 'static>(limit: Duration, name: &str, f: impl FnOnce() -> T 
 // ---------------------------------------------------------------------------------------------
 
 fn check_config(args: &CheckArgs) -> Result<(Checked, String), String> {
-    let path = args.config.clone().or_else(crate::cli::default_config_path);
+    let path = args.config.clone().or_else(crate::config::default_config_path);
     let (mut cfg, origin) = match &path {
         Some(p) => (Config::load(p).map_err(|e| e.to_string())?, p.display().to_string()),
         None => {

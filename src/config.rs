@@ -707,6 +707,34 @@ pub fn base_dir_for(config_path: &Path) -> PathBuf {
     folder.parent().map(Path::to_path_buf).unwrap_or(folder)
 }
 
+/// `config/follower.toml` in the current folder or above the executable.
+pub fn default_config_path() -> Option<PathBuf> {
+    let rel = Path::new("config").join("follower.toml");
+    let mut dirs: Vec<PathBuf> = std::env::current_dir().ok().into_iter().collect();
+    if let Ok(exe) = std::env::current_exe() {
+        dirs.extend(exe.ancestors().skip(1).take(4).map(Path::to_path_buf));
+    }
+    dirs.into_iter().map(|d| d.join(&rel)).find(|p| p.is_file())
+}
+
+/// Loads `--config`, or the default file, or the built-in defaults.
+pub fn load_or_default(path: Option<&Path>) -> anyhow::Result<Config> {
+    match path {
+        Some(p) => Ok(Config::load(p)?),
+        None => match default_config_path() {
+            Some(p) => {
+                tracing::info!(config = %p.display(), "using the repository's config");
+                Ok(Config::load(&p)?)
+            }
+            None => {
+                let cwd = std::env::current_dir().map_err(|e| anyhow::anyhow!("no current folder: {e}"))?;
+                tracing::info!("no config/follower.toml found; using the built-in defaults");
+                Ok(Config::defaults(&cwd))
+            }
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

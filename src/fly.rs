@@ -241,8 +241,8 @@ impl std::fmt::Display for FlySummary {
 /// `follower fly`.
 pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     // 1. Configuration, all of it, before anything opens.
-    let config_path = args.config.clone().or_else(crate::cli::default_config_path);
-    let mut cfg = crate::cli::load_config(config_path.as_deref())?;
+    let config_path = args.config.clone().or_else(crate::config::default_config_path);
+    let mut cfg = crate::config::load_or_default(config_path.as_deref())?;
     if let Some(m) = &args.model {
         cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
     }

@@ -7,12 +7,12 @@
 
 use std::fmt;
 use std::io::{IsTerminal, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
+use clap::Args;
 
-use crate::cli::ReplayArgs;
 use crate::overlay::OverlayWriter;
 use crate::pipeline::{Pipeline, StageTimes, StepRecord};
 use crate::source::{self, FrameSource, SourceError};
@@ -158,9 +158,33 @@ fn source_error(e: SourceError, frames: u64) -> anyhow::Error {
     anyhow::anyhow!("the video ended early after {frames} frames: {e}")
 }
 
+#[derive(Debug, Clone, Args)]
+pub struct ReplayArgs {
+    /// Y4M file (mono or 4:2:0), `-` for Y4M on stdin, or a folder of PNG/JPEG frames (with --fps).
+    pub video: PathBuf,
+    /// Config file (default: config/follower.toml of the repository).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// ONNX model, overriding `inference.model` (relative to the current folder).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Write per-frame telemetry (JSON lines) here.
+    #[arg(long)]
+    pub telemetry: Option<PathBuf>,
+    /// Write an overlay video (Y4M) here.
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
+    /// Frame rate of a folder of frames, frames per second.
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Never show a progress bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
 /// `follower replay`.
 pub fn run_cli(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
-    let mut cfg = crate::cli::load_config(args.config.as_deref())?;
+    let mut cfg = crate::config::load_or_default(args.config.as_deref())?;
     if let Some(m) = &args.model {
         cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
     }
