@@ -61,9 +61,8 @@ const RECORDER_STEP_OVERHEAD_B: f64 = 700.0;
 /// `follower check` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CheckArgs {
-    /// Config file (default: config/follower.toml of the repository).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub shared: crate::config::SharedArgs,
     /// Wait this long for the autopilot's HEARTBEAT, seconds.
     #[arg(long, default_value_t = DEFAULT_HEARTBEAT_TIMEOUT_S)]
     pub timeout_s: f64,
@@ -73,9 +72,6 @@ pub struct CheckArgs {
     /// MAVLink address to check instead of `link.address` (as `follower fly --link`).
     #[arg(long)]
     pub link: Option<String>,
-    /// ONNX model to check instead of `inference.model` (relative to the current folder).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
 }
 
 /// The outcome of one check.
@@ -226,20 +222,13 @@ fn within<T: Send + 'static>(limit: Duration, name: &str, f: impl FnOnce() -> T 
 // ---------------------------------------------------------------------------------------------
 
 fn check_config(args: &CheckArgs) -> Result<(Checked, String), String> {
-    let path = args.config.clone().or_else(crate::config::default_config_path);
-    let (mut cfg, origin) = match &path {
-        Some(p) => (Config::load(p).map_err(|e| e.to_string())?, p.display().to_string()),
-        None => {
-            let cwd = std::env::current_dir().map_err(|e| format!("no current folder: {e}"))?;
-            (
-                Config::defaults(&cwd),
-                "no config file found (looked for config/follower.toml): the built-in defaults".to_string(),
-            )
+    let (cfg, origin) = args.shared.resolve().map_err(|e| e.to_string())?;
+    let origin = match origin {
+        crate::config::ConfigOrigin::File(p) => p.display().to_string(),
+        crate::config::ConfigOrigin::Defaults => {
+            "no config file found (looked for config/follower.toml): the built-in defaults".to_string()
         }
     };
-    if let Some(m) = &args.model {
-        cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
-    }
     let root = cfg.base_dir.clone();
     let mut source = cfg.raw.source.validate()?;
     if let Some(s) = &args.source {

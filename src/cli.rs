@@ -5,7 +5,7 @@
 //! [--fps N]`. Without `--config`, `config/follower.toml` is looked for in the current folder
 //! and in the folders above the executable (the repository root for `target/*/follower`);
 //! without one, the built-in defaults apply, relative to the current folder
-//! ([`crate::config::load_or_default`]). Each subcommand's arguments live with the subcommand
+//! ([`crate::config::SharedArgs`], flattened into every subcommand's arguments). Each subcommand's arguments live with the subcommand
 //! (`replay::ReplayArgs`, `fly::FlyArgs`, `check::CheckArgs`); nothing imports this module but
 //! `main`.
 

@@ -717,22 +717,52 @@ pub fn default_config_path() -> Option<PathBuf> {
     dirs.into_iter().map(|d| d.join(&rel)).find(|p| p.is_file())
 }
 
-/// Loads `--config`, or the default file, or the built-in defaults.
-pub fn load_or_default(path: Option<&Path>) -> anyhow::Result<Config> {
-    match path {
-        Some(p) => Ok(Config::load(p)?),
-        None => match default_config_path() {
-            Some(p) => {
-                tracing::info!(config = %p.display(), "using the repository's config");
-                Ok(Config::load(&p)?)
-            }
+/// The flags every subcommand shares, resolved once, the same way for all (issue 14.5):
+/// `--config` (default: [`default_config_path`], else the built-in defaults relative to the
+/// current folder) and `--model` (overrides `inference.model`, relative to the current folder).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SharedArgs {
+    /// Config file (default: config/follower.toml of the repository).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// ONNX model, overriding `inference.model` (relative to the current folder).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+}
+
+/// Where a resolved config came from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ConfigOrigin {
+    /// This file (`--config`, or the repository's `config/follower.toml`).
+    File(PathBuf),
+    /// No file: the built-in defaults.
+    Defaults,
+}
+
+impl SharedArgs {
+    /// The validated config these flags name, with the `--model` override applied.
+    pub fn resolve(&self) -> Result<(Config, ConfigOrigin), ResolveError> {
+        let (mut cfg, origin) = match self.config.clone().or_else(default_config_path) {
+            Some(p) => (Config::load(&p)?, ConfigOrigin::File(p)),
             None => {
-                let cwd = std::env::current_dir().map_err(|e| anyhow::anyhow!("no current folder: {e}"))?;
-                tracing::info!("no config/follower.toml found; using the built-in defaults");
-                Ok(Config::defaults(&cwd))
+                let cwd = std::env::current_dir().map_err(ResolveError::NoCurrentDir)?;
+                (Config::defaults(&cwd), ConfigOrigin::Defaults)
             }
-        },
+        };
+        if let Some(m) = &self.model {
+            cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
+        }
+        Ok((cfg, origin))
     }
+}
+
+/// Why [`SharedArgs::resolve`] found no config.
+#[derive(Debug, thiserror::Error)]
+pub enum ResolveError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("no current folder: {0}")]
+    NoCurrentDir(std::io::Error),
 }
 
 #[cfg(test)]

@@ -58,9 +58,8 @@ use std::time::{Duration, Instant};
 /// `follower fly` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct FlyArgs {
-    /// Config file (default: config/follower.toml of the repository).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub shared: crate::config::SharedArgs,
     /// Frame source: `v4l:/dev/video0`, `y4m:PATH`, or `y4m:-` (Y4M on stdin). Overrides
     /// `source.uri` (default v4l:/dev/video0).
     #[arg(long)]
@@ -82,9 +81,6 @@ pub struct FlyArgs {
     /// the binary never changes the mode: the pilot does.
     #[arg(long)]
     pub engage: bool,
-    /// ONNX model, overriding `inference.model` (relative to the current folder).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
 }
 
 /// How a Y4M source is paced (`--pace`).
@@ -241,11 +237,12 @@ impl std::fmt::Display for FlySummary {
 /// `follower fly`.
 pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     // 1. Configuration, all of it, before anything opens.
-    let config_path = args.config.clone().or_else(crate::config::default_config_path);
-    let mut cfg = crate::config::load_or_default(config_path.as_deref())?;
-    if let Some(m) = &args.model {
-        cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
-    }
+    let (cfg, origin) = args.shared.resolve()?;
+    crate::replay::log_origin(&origin);
+    let config_path = match &origin {
+        crate::config::ConfigOrigin::File(p) => Some(p.clone()),
+        crate::config::ConfigOrigin::Defaults => None,
+    };
     let root = cfg.base_dir.clone();
     crate::affinity::check_allowed(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let raw = cfg.raw.clone();

@@ -162,12 +162,8 @@ fn source_error(e: SourceError, frames: u64) -> anyhow::Error {
 pub struct ReplayArgs {
     /// Y4M file (mono or 4:2:0), `-` for Y4M on stdin, or a folder of PNG/JPEG frames (with --fps).
     pub video: PathBuf,
-    /// Config file (default: config/follower.toml of the repository).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// ONNX model, overriding `inference.model` (relative to the current folder).
-    #[arg(long)]
-    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub shared: crate::config::SharedArgs,
     /// Write per-frame telemetry (JSON lines) here.
     #[arg(long)]
     pub telemetry: Option<PathBuf>,
@@ -183,11 +179,19 @@ pub struct ReplayArgs {
 }
 
 /// `follower replay`.
-pub fn run_cli(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
-    let mut cfg = crate::config::load_or_default(args.config.as_deref())?;
-    if let Some(m) = &args.model {
-        cfg.inference.model = std::env::current_dir().map(|d| d.join(m)).unwrap_or_else(|_| m.clone());
+/// Says in the log which config a subcommand runs with.
+pub fn log_origin(origin: &crate::config::ConfigOrigin) {
+    match origin {
+        crate::config::ConfigOrigin::File(p) => tracing::info!(config = %p.display(), "using this config"),
+        crate::config::ConfigOrigin::Defaults => {
+            tracing::info!("no config/follower.toml found; using the built-in defaults")
+        }
     }
+}
+
+pub fn run_cli(args: &ReplayArgs) -> anyhow::Result<ExitCode> {
+    let (cfg, origin) = args.shared.resolve()?;
+    log_origin(&origin);
     let mut src = source::open_recording(&args.video, args.fps)
         .with_context(|| format!("cannot read {}", args.video.display()))?;
     let mut pipeline = Pipeline::from_config(&cfg)?;
