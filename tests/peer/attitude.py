@@ -63,8 +63,14 @@ try:
     time.sleep(1.0)
     sps = ap.setpoints(now() - 1.0, now())
     z = vz(sps)
+    # Most, not all: on a loaded machine this script's own 50 Hz ATTITUDE thread can stall past
+    # link.attitude_max_age_s, and then the binary rightly stops de-rotating for a frame or two
+    # (seen once under a load of 6: 0.060 on a few of 24). Without de-rotation every frame
+    # reads about 0.06.
+    level = [v for v in z if abs(v) < 0.02]
     c.check("de-rotated: the level leader asks for no climb or descent",
-            len(z) >= 10 and max(abs(v) for v in z) < 0.02, f"vz {min(z, default=0):.3f}..{max(z, default=0):.3f} over {len(z)}")
+            len(z) >= 10 and len(level) >= 0.8 * len(z),
+            f"vz {min(z, default=0):.3f}..{max(z, default=0):.3f}, {len(level)} of {len(z)} level")
     c.check("and forward", all(r.msg.vx > 0.15 for r in sps if not is_zero(r.msg)))
 
     streaming[0] = False
