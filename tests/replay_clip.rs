@@ -52,10 +52,14 @@ fn replay_clip_against_truth() {
 /// tighter), so a model or chain change that makes the fixes worse fails the test command.
 /// Measured on two machines alike (2026-12-17 and 2026-12-18). At this commit, with the model's blob area gain measured
 /// on the procedural airframe and the range model that counts what the leader shows off the
-/// axis (src/localise.rs), the shipped model gives: detection on 81 of 108 visible frames;
+/// axis (src/localise.rs), the shipped model gave: detection on 81 of 108 visible frames;
 /// over every raw fix, range error median 13 % and p90 36 % (29 % over the fixes the filter
 /// took), lateral error median 0.06 m and p90 0.18 m; and no command on the 12 frames after the
-/// absent leader is lost. Before those two changes: 75 of 108, 38 % / 47 %, 0.15 / 0.31 m, and
+/// absent leader is lost. Since fixes whose range disagrees with the track update it by their
+/// bearing (2026-12-18): 84 of 108, 13 % / 36 % (27 %), 0.06 / 0.18 m, no command. (With the
+/// model's fitted range model, `inference.range_model = "model"`, not the default: median 12 %
+/// but p90 45 %, and a clutter blob during the absence ranged inside the acquisition limit
+/// started a track: commands on 6 of the 12 frames.) Before those two changes: 75 of 108, 38 % / 47 %, 0.15 / 0.31 m, and
 /// commands on 6 of the 12 frames. The same bounds hold for the core with exact segmentation:
 /// tests/replay_synthetic.rs.
 fn assert_clip_accuracy(sc: &common::Scores) {
