@@ -29,7 +29,8 @@ case "${1:-}" in
 esac
 
 apt_packages=(libclang-dev pkg-config python3-venv)
-[ "$mode" = replay ] || apt_packages+=(socat)
+# g++: the fuzz crate's libFuzzer (checked by scripts/test.sh).
+[ "$mode" = replay ] || apt_packages+=(socat g++)
 if [ "${FOLLOWER_SKIP_APT:-0}" != 1 ]; then
   missing=()
   for p in "${apt_packages[@]}"; do
@@ -42,6 +43,13 @@ if [ "${FOLLOWER_SKIP_APT:-0}" != 1 ]; then
     $sudo_cmd apt-get update -qq
     DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "${missing[@]}" >/dev/null
   fi
+fi
+
+# The test command's lint gates (cargo fmt --check, cargo clippy): rustup components.
+if [ "$mode" != replay ] && command -v rustup >/dev/null; then
+  for c in rustfmt clippy; do
+    rustup component list --installed 2>/dev/null | grep -q "^$c" || { echo "setup: rustup component add $c"; rustup component add "$c"; }
+  done
 fi
 
 # Each set is installed only when its files changed since its last successful install. The
