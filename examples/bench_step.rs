@@ -51,6 +51,7 @@ use follower::pipeline::Pipeline;
 use follower::recorder::{EventRecorder, FlightMeta, FramesKind, Recorder, RecorderStats};
 use follower::segment::{OrtSegmenter, Segmenter};
 use follower::source::{FrameSource, Y4mSource};
+use follower::timing::StageClock;
 use mavlink::dialects::common::{MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, HEARTBEAT_DATA};
 use mavlink::{MavHeader, MavlinkVersion};
 
@@ -449,7 +450,8 @@ impl CameraCase {
         let t1 = Instant::now();
         // The fly loop's turn.
         let attitude = if self.derotate { self.link.attitude().map(|a| [a.roll, a.pitch]) } else { None };
-        self.pipe.step(frame.with_attitude(attitude));
+        let mut clock = StageClock::default();
+        self.pipe.step_marked(frame.with_attitude(attitude), &mut clock);
         let t2 = Instant::now();
         let rec = self.pipe.record();
         self.link.propose(Proposal::from(rec));
@@ -473,8 +475,8 @@ impl CameraCase {
             s.cpu.push(c1 - c0);
             s.convert.push((t1 - t0).as_secs_f64());
             s.step.push((t2 - t1).as_secs_f64());
-            s.resize.push(rec.stage_us.resize * 1e-6);
-            s.segment.push(rec.stage_us.segment * 1e-6);
+            s.resize.push(clock.times().resize * 1e-6);
+            s.segment.push(clock.times().segment * 1e-6);
             s.propose.push((t3 - t2).as_secs_f64());
             s.record.push((t4 - t3).as_secs_f64());
             s.detections += rec.detected as u64;
@@ -681,13 +683,14 @@ fn main() -> std::process::ExitCode {
         let a_round_med = pct(&a_cpu[a_round..], 0.5);
         for _ in 0..batch {
             let (c0, t0) = (thread_cpu_s(), Instant::now());
+            let mut clock = StageClock::default();
             frames_b.with_next(|f| {
-                let rec = pipe_b.step(f);
+                let rec = pipe_b.step_marked(f, &mut clock);
                 link.propose(Proposal::from(rec));
             });
             b.push(t0.elapsed().as_secs_f64());
             b_cpu.push(thread_cpu_s() - c0);
-            seg_in_b.push(pipe_b.record().stage_us.segment * 1e-6);
+            seg_in_b.push(clock.times().segment * 1e-6);
             detections_b += pipe_b.record().detected as u64;
         }
         for _ in 0..batch {

@@ -8,13 +8,17 @@
 #     chance of being the leader passes w / (1 + w) = 1/3; see the model cards for why not the
 #     paper's 0.01). Jumping from the warm-up straight to w = 0.5 killed the last ReLU of both
 #     campaign runs within ~130 steps (2026-12-18, out/runs/campaign_*/log.jsonl "dead");
-#   - Adam, lr 1e-3 decaying as a cosine to 1e-4 over the run, batch 32 pairs, one thread;
+#   - Adam, lr 1e-3 decaying as a cosine to 1e-4 over the run, times 0.3 after 7 % of the
+#     passes (700 k of the campaign's 10 M), batch 32 pairs, one thread. The drop came in
+#     mid-campaign (2026-12-20): at 0.5-0.8 M passes both runs' validation recall swung by
+#     0.1-0.2 between checkpoints 20 k passes apart (Siamese 0.05-0.23, baseline 0.20-0.30), the
+#     mark of a step too large; the baseline had already run to 802 k passes at the full rate;
 #   - a fresh 20 000-pair bank (camera looks, indoor scenes, hard negatives) every 500 000
 #     passes, or every 1/4 of a shorter run, seeds 100, 101, ...
 recipe_args() { # passes
   local passes=$1 every=500000
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 100 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
-          --engine fast --lr 1e-3 --lr-final 1e-4 --w 0.5 --w-start balanced --ramp 4000
+          --engine fast --lr 1e-3 --lr-final 1e-4 --lr-drop-at $(( passes * 7 / 100 )) --lr-drop 0.3 --w 0.5 --w-start balanced --ramp 4000
           --warmup $(( passes / 50 )) --no-progress)
 }

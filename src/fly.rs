@@ -192,6 +192,21 @@ pub struct FlySummary {
     pub recorder: Option<RecorderStats>,
     /// The flight folder.
     pub folder: Option<PathBuf>,
+    /// Median and p99 of each stage of the core, microseconds, in
+    /// [`crate::pipeline::StageTimes::NAMES`] order (measured here, around the core).
+    pub stages: [crate::timing::StageStat; 7],
+}
+
+impl FlySummary {
+    /// The stage timings in one line: `name median/p99 us`, stage by stage.
+    pub fn stage_line(&self) -> String {
+        let parts: Vec<String> = crate::pipeline::StageTimes::NAMES
+            .iter()
+            .zip(&self.stages)
+            .map(|(n, st)| format!("{n} {:.0}/{:.0}", st.median_us, st.p99_us))
+            .collect();
+        format!("{} (median/p99 us)", parts.join(", "))
+    }
 }
 
 impl std::fmt::Display for FlySummary {
@@ -205,6 +220,7 @@ impl std::fmt::Display for FlySummary {
         )?;
         writeln!(f, "detection rate:   {rate:.1} % ({} frames)", self.detections)?;
         writeln!(f, "core commands:    {} frames with a non-zero velocity", self.commands)?;
+        writeln!(f, "stage times:      {}", self.stage_line())?;
         let l = &self.link;
         writeln!(
             f,
@@ -415,6 +431,9 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         tracing::info!(cpus = %crate::affinity::format_cpus(&cfg.inference.cpu_affinity), "pipeline thread pinned");
     }
     let mut s = FlySummary::default();
+    // Stage timings, measured here around the core (which reads no clock): summary and events.
+    let mut stage_clock = crate::timing::StageClock::default();
+    let mut stage_stats = crate::timing::StageStats::default();
     let mut camera_lost = false;
     // With `link.attitude_derotation`, whether the last frame had a fresh ATTITUDE (logged on
     // every change).
@@ -477,7 +496,8 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                     }
                     attitude_fresh = Some(attitude.is_some());
                 }
-                pipeline.step(frame.with_attitude(attitude));
+                pipeline.step_marked(frame.with_attitude(attitude), &mut stage_clock);
+                stage_stats.add(&stage_clock.times());
                 let rec = pipeline.record();
                 link.propose(Proposal::from(rec));
                 s.frames += 1;
@@ -534,8 +554,12 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     }
     link.shutdown();
     s.link = link.stats();
+    s.stages = stage_stats.stats();
     let r = recorder.lock().ok().and_then(|mut r| r.take());
     if let Some(r) = r {
+        if stage_stats.steps() > 0 {
+            r.event("stage_times", None, s.stage_line());
+        }
         r.event("shutdown", None, format!("{}: zero velocity sent", s.ended_by));
         s.recorder = Some(r.finish(Duration::from_secs(5)));
         s.folder = folder;

@@ -22,7 +22,8 @@
 //! camera in `camera`), [`segment::Segmenter`] (the inference runtime).
 //!
 //! Module map: the flight core (`config` .. `pipeline`), recorded-video sources (`source`),
-//! the replay tool (`telemetry`, `overlay`, `replay`, `cli`). The live edges (camera, MAVLink
+//! the replay tool (`telemetry`, `overlay`, `replay`, `cli`), stage timings measured around
+//! the core (`timing`). The live edges (camera, MAVLink
 //! link, failsafe, flight recorder, `fly`) are declared below the core.
 
 pub mod cli;
@@ -38,6 +39,7 @@ pub mod replay;
 pub mod segment;
 pub mod source;
 pub mod telemetry;
+pub mod timing;
 pub mod track;
 
 // Live flight edges (issue 4) are declared below this line.

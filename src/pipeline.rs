@@ -7,8 +7,11 @@
 //! cannot be used (bad buffer, inference error, heatmap with NaN/Inf) is refused in the record
 //! ([`StepRecord::refusal`]) and the command is zero.
 //!
-//! Replay (`follower replay`) and flight (`follower fly`) call the same `step`; the time in
-//! the record is the frame's, so a replay is deterministic apart from `stage_us`.
+//! Replay (`follower replay`) and flight (`follower fly`) call the same `step`. Time is an
+//! input: the record's time is the frame's, and the core never reads a clock, so a replay's
+//! records are those of the flight, bit for bit. Stage timings are the caller's: it passes a
+//! [`StageMarks`] to [`Pipeline::step_marked`], which is told each stage boundary, and reads its
+//! own clock there (`crate::timing::StageClock`); [`Pipeline::step`] passes none.
 //!
 //! Attitude de-rotation: when the frame carries the follower's roll and pitch
 //! ([`FrameRef::with_attitude`]; `follower fly` attaches the autopilot's fresh ATTITUDE when
@@ -31,8 +34,6 @@
 //! Each fix goes to the filter with its line of sight (the camera's position and the ray, in
 //! the filter's frame), so that a fix whose range disagrees with the track can still update
 //! it by its bearing ([`crate::track`]; [`StepRecord::bearing_only`]).
-
-use std::time::Instant;
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -93,8 +94,35 @@ impl Refusal {
     }
 }
 
-/// Time spent in each stage of one step, microseconds (wall clock: for profiling only, never
-/// for control).
+/// The stages of one step, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    Resize,
+    Segment,
+    Measure,
+    Localise,
+    Track,
+    Control,
+}
+
+/// Told by [`Pipeline::step_marked`] when each stage of a step ends (and once when the step
+/// begins): the edge that calls the core measures time with it; the core itself reads no clock.
+pub trait StageMarks {
+    /// The step begins.
+    fn begin(&mut self) {}
+    /// `stage` has just ended.
+    fn end(&mut self, stage: Stage);
+}
+
+/// No marks: a step that nobody times.
+pub struct NoMarks;
+
+impl StageMarks for NoMarks {
+    fn end(&mut self, _: Stage) {}
+}
+
+/// Time spent in each stage of one step, microseconds (wall clock, measured by the caller: for
+/// profiling only, never for control).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StageTimes {
     pub resize: f64,
@@ -162,7 +190,6 @@ pub struct StepRecord {
     pub setpoint_body_m: Option<Vector3<f64>>,
     /// Velocity command, body FRD (forward, right, down), m/s. Always finite, |v| <= limit.
     pub cmd_body_mps: Vector3<f64>,
-    pub stage_us: StageTimes,
 }
 
 impl StepRecord {
@@ -198,11 +225,6 @@ pub struct Pipeline {
     input: Vec<f32>,
     heatmap: Vec<f32>,
     record: StepRecord,
-}
-
-fn us(since: Instant) -> f64 {
-    // Rounded to 0.1 us: the figure is for profiling.
-    (since.elapsed().as_secs_f64() * 1e7).round() / 10.0
 }
 
 /// What the filter is offered for one blob; see [`locate`].
@@ -335,14 +357,12 @@ impl Pipeline {
     /// Refuses a frame that is not a valid `FrameRef` (for sources that hand raw buffers): the
     /// filter still advances to `t_s` if it is finite, and the command is zero.
     pub fn refuse(&mut self, t_s: f64, frame: u64, refusal: Refusal) -> &StepRecord {
-        let start = Instant::now();
         let t = if t_s.is_finite() { t_s } else { self.record.t_s };
         self.begin(t, frame);
         self.record.refusal = Some(refusal);
         self.finish_track(t, None);
         self.record.cmd_body_mps = Vector3::zeros();
         self.record.setpoint_body_m = None;
-        self.record.stage_us.total = us(start);
         &self.record
     }
 
@@ -366,7 +386,6 @@ impl Pipeline {
         r.leader_vel_body_mps = None;
         r.setpoint_body_m = None;
         r.cmd_body_mps = Vector3::zeros();
-        r.stage_us = StageTimes::default();
     }
 
     /// The farthest fix the tracker may take now: `track.max_range_m` while it holds a
@@ -408,19 +427,22 @@ impl Pipeline {
 
     /// One frame through the whole chain.
     pub fn step(&mut self, frame: FrameRef<'_>) -> &StepRecord {
-        let t0 = Instant::now();
+        self.step_marked(frame, &mut NoMarks)
+    }
+
+    /// [`Pipeline::step`], telling `marks` where each stage ends.
+    pub fn step_marked(&mut self, frame: FrameRef<'_>, marks: &mut impl StageMarks) -> &StepRecord {
+        marks.begin();
         let t = frame.t_s();
         self.begin(t, frame.index());
         let attitude = frame.attitude_rad().filter(|a| a.iter().all(|v| v.is_finite()));
         self.record.attitude_rad = attitude;
 
         self.resizer.resize(&frame, &mut self.input);
-        let t1 = Instant::now();
-        self.record.stage_us.resize = (t1 - t0).as_secs_f64() * 1e6;
+        marks.end(Stage::Resize);
 
         let seg = self.segmenter.segment(&self.input, &mut self.heatmap);
-        let t2 = Instant::now();
-        self.record.stage_us.segment = (t2 - t1).as_secs_f64() * 1e6;
+        marks.end(Stage::Segment);
         if let Err(e) = seg {
             tracing::warn!(frame = frame.index(), error = %e, "inference failed; frame refused, command zero");
             self.record.refusal = Some(Refusal::InferenceFailed);
@@ -468,8 +490,7 @@ impl Pipeline {
                 }
             }
         }
-        let t3 = Instant::now();
-        self.record.stage_us.measure = (t3 - t2).as_secs_f64() * 1e6;
+        marks.end(Stage::Measure);
 
         let mut body_fix = None;
         if let Some((c, a)) = fix {
@@ -495,27 +516,17 @@ impl Pipeline {
                 }
             }
         }
-        let t4 = Instant::now();
-        self.record.stage_us.localise = (t4 - t3).as_secs_f64() * 1e6;
+        marks.end(Stage::Localise);
 
         self.finish_track(t, body_fix);
-        let t5 = Instant::now();
-        self.record.stage_us.track = (t5 - t4).as_secs_f64() * 1e6;
+        marks.end(Stage::Track);
 
         if self.record.refusal.is_none() {
             let out = self.controller.update(self.record.track, self.record.leader_body_m);
             self.record.setpoint_body_m = out.setpoint_body_m;
             self.record.cmd_body_mps = out.cmd_body_mps;
         }
-        let t6 = Instant::now();
-        let r = &mut self.record.stage_us;
-        r.control = (t6 - t5).as_secs_f64() * 1e6;
-        r.total = (t6 - t0).as_secs_f64() * 1e6;
-        for v in
-            [&mut r.resize, &mut r.segment, &mut r.measure, &mut r.localise, &mut r.track, &mut r.control, &mut r.total]
-        {
-            *v = (*v * 10.0).round() / 10.0;
-        }
+        marks.end(Stage::Control);
         &self.record
     }
 

@@ -3,7 +3,9 @@
 //!
 //! A truncated or corrupt video ends the replay with a clear message and a non-zero exit; the
 //! telemetry and overlay files hold every frame read before it, flushed. Deterministic: frame
-//! timestamps come from the video, so two replays differ only in `stage_us`.
+//! timestamps come from the video and the core reads no clock, so two replays (and a replay of
+//! a recorded flight) write the same telemetry, byte for byte. Stage timings are measured here,
+//! around the core, and go to the summary only.
 
 use std::fmt;
 use std::io::{IsTerminal, Write};
@@ -17,13 +19,8 @@ use crate::overlay::OverlayWriter;
 use crate::pipeline::{Pipeline, StageTimes, StepRecord};
 use crate::source::{self, FrameSource, SourceError};
 use crate::telemetry::TelemetryWriter;
-
-/// Median and 99th percentile of one stage, microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct StageStat {
-    pub median_us: f64,
-    pub p99_us: f64,
-}
+pub use crate::timing::StageStat;
+use crate::timing::{StageClock, StageStats};
 
 /// What a replay did.
 #[derive(Debug, Clone, Default)]
@@ -67,14 +64,6 @@ pub struct ReplayOutcome {
     pub error: Option<anyhow::Error>,
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let k = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[k]
-}
-
 /// Where the per-frame results go.
 pub trait ReplaySink {
     fn frame(&mut self, pipeline: &Pipeline, rec: &StepRecord) -> anyhow::Result<()>;
@@ -116,7 +105,8 @@ pub fn run(
     progress: Option<&indicatif::ProgressBar>,
 ) -> ReplayOutcome {
     let mut s = ReplaySummary::default();
-    let mut times: [Vec<f64>; 7] = Default::default();
+    let mut clock = StageClock::default();
+    let mut times = StageStats::default();
     let mut error = None;
     loop {
         let frame = match src.next_frame() {
@@ -127,14 +117,12 @@ pub fn run(
                 break;
             }
         };
-        let rec = pipeline.step(frame);
+        let rec = pipeline.step_marked(frame, &mut clock);
         s.frames += 1;
         s.detections += rec.detected as u64;
         s.refused += rec.refusal.is_some() as u64;
         s.commands += rec.commanding() as u64;
-        for (v, t) in times.iter_mut().zip(rec.stage_us.values()) {
-            v.push(t);
-        }
+        times.add(&clock.times());
         let rec = rec.clone();
         if let Err(e) = sink.frame(pipeline, &rec) {
             error = Some(e);
@@ -147,10 +135,7 @@ pub fn run(
     if let Err(e) = sink.finish() {
         error.get_or_insert(e);
     }
-    for (stat, v) in s.stages.iter_mut().zip(times.iter_mut()) {
-        v.sort_by(f64::total_cmp);
-        *stat = StageStat { median_us: percentile(v, 0.5), p99_us: percentile(v, 0.99) };
-    }
+    s.stages = times.stats();
     ReplayOutcome { summary: s, error }
 }
 

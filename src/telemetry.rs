@@ -20,12 +20,12 @@
 //!   range std, 1 sigma, before the `track.min_std_m` floor; null without a raw fix),
 //!   `leader_body_m` [x, y, z] (filtered, body FRD), `track` ("searching" | "confirming" |
 //!   "tracking" | "coasting" | "lost"),
-//!   `setpoint_body_m` [x, y, z], `cmd_body_mps` [vx, vy, vz] (body FRD);
-//! - `stage_us` {resize, segment, measure, localise, track, control, total} (microseconds;
-//!   last, and the only key that differs between two replays of the same video).
+//!   `setpoint_body_m` [x, y, z], `cmd_body_mps` [vx, vy, vz] (body FRD), last.
 //!
 //! Numbers are written with Rust's shortest round-trip formatting, so the text is a pure
-//! function of the record. Writing allocates nothing (a `BufWriter` underneath).
+//! function of the record, and the record a pure function of the frames: two replays of a
+//! video, and a replay of a recorded flight, write the same bytes. Wall-clock stage timings are
+//! not telemetry (issue 14: they went from here to the summaries, [`crate::timing`]). Writing allocates nothing (a `BufWriter` underneath).
 //!
 //! Issue 13 added `bearing_only`, `range_source` and `range_std_frac`, so that a fitted range
 //! model and the bearing-only updates can be told apart from range from area and full fixes in
@@ -128,16 +128,7 @@ pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     vec3(w, r.setpoint_body_m.as_ref())?;
     w.write_all(b",\"cmd_body_mps\":")?;
     vec3(w, Some(&r.cmd_body_mps))?;
-    w.write_all(b",\"stage_us\":{")?;
-    let s = &r.stage_us;
-    for (k, (name, v)) in crate::pipeline::StageTimes::NAMES.iter().zip(s.values()).enumerate() {
-        if k > 0 {
-            w.write_all(b",")?;
-        }
-        write!(w, "\"{name}\":")?;
-        num(w, v)?;
-    }
-    w.write_all(b"}}\n")
+    w.write_all(b"}\n")
 }
 
 /// A telemetry file: buffered, flushed on [`TelemetryWriter::flush`] and on drop.
@@ -203,7 +194,6 @@ mod tests {
             "track",
             "setpoint_body_m",
             "cmd_body_mps",
-            "stage_us",
         ] {
             assert!(v.get(k).is_some(), "missing {k} in {s}");
         }
@@ -212,13 +202,13 @@ mod tests {
         assert_eq!(v["leader_body_m"][2], -0.2);
         assert_eq!(v["track"], "tracking");
         assert_eq!(v["cmd_body_mps"][1], 0.036);
-        assert_eq!(v["stage_us"]["total"], 0.0);
+        assert!(v.get("stage_us").is_none(), "no wall-clock figure: a replay writes the flight's bytes");
         assert!(v["refused"].is_null() && v["rejected"].is_null());
         assert!(v["blob_features"].is_null(), "no features recorded: null");
         assert_eq!(v["bearing_only"], false);
         assert!(v["range_source"].is_null() && v["range_std_frac"].is_null(), "no raw fix's range recorded: null");
-        // stage_us stays the last key (tests cut the line there).
-        assert!(s.rfind(",\"stage_us\":").unwrap() > s.rfind("\"blob_features\"").unwrap());
+        // cmd_body_mps stays the last key.
+        assert!(s.rfind(",\"cmd_body_mps\":").unwrap() > s.rfind("\"blob_features\"").unwrap());
     }
 
     #[test]
@@ -272,7 +262,7 @@ mod tests {
                 && at("range_std_frac") < at("leader_body_m"),
             "{s}"
         );
-        assert!(at("range_std_frac") < at("stage_us"));
+        assert!(at("range_std_frac") < at("cmd_body_mps"));
         r.range_source = Some(RangeEstimator::Area);
         r.range_std_frac = Some(f64::NAN);
         let v: serde_json::Value = serde_json::from_str(&line(&r)).unwrap();

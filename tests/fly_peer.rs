@@ -108,7 +108,7 @@ fn peer(test: &str, script: &str, run: &Run, extra: &[&str], timeout: Duration) 
 }
 
 /// `follower replay` of a recorded flight's frames with its config gives the flight's
-/// telemetry again, all but `stage_us`.
+/// telemetry again, byte for byte (the core reads no clock).
 fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
     let replayed = run.dir.path().join("replay.jsonl");
     let o = common::follower(&[
@@ -121,8 +121,8 @@ fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
         "--no-progress",
     ]);
     assert!(o.status.success(), "{}", common::text(&o));
-    let a = common::without_stage_times(&std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap());
-    let b = common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap());
+    let a = std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap();
+    let b = std::fs::read_to_string(&replayed).unwrap();
     assert_eq!(a, b, "the replay of {what} differs from the flight");
 }
 
@@ -202,7 +202,7 @@ fn udp_flight_heartbeat_setpoints_engagement_leader_loss_stall_and_sigint() {
     assert_eq!(meta["recorder"]["steps_dropped_queue_full"], 0);
     assert!(folder.join("config.toml").is_file());
 
-    // `follower replay` re-runs the flight exactly: same telemetry but for stage_us.
+    // `follower replay` re-runs the flight exactly: byte-identical telemetry.
     assert_replay_matches(&run, &folder, "the recorded flight");
 }
 
@@ -397,10 +397,7 @@ fn fly_sends_exactly_what_the_core_computes_on_the_replay_clip_and_records_it_fo
         "--no-progress",
     ]);
     assert!(o.status.success(), "{}", common::text(&o));
-    assert_eq!(
-        common::without_stage_times(&flown),
-        common::without_stage_times(&std::fs::read_to_string(&replayed).unwrap())
-    );
+    assert_eq!(flown, std::fs::read_to_string(&replayed).unwrap());
 
     // Every frame got one setpoint stamped with its time, carrying the core's command (in
     // OFFBOARD with the leader tracked) or zero (otherwise): the failsafe only ever zeroes.

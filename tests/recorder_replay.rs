@@ -2,7 +2,7 @@
 //! recorder may drop steps, and with `link.attitude_derotation` each frame carries the
 //! follower's attitude. The flight recorder writes all of it into the frame headers
 //! (`FRAME Xt=<s> Xi=<index> [Xr=<rad> Xp=<rad>]`), and `follower replay` of `frames.y4m` must
-//! give the flight's telemetry back line for line (all but `stage_us`), its `t` values the
+//! give the flight's telemetry back line for line (byte for byte), its `t` values the
 //! camera's own stamps.
 
 mod common;
@@ -74,9 +74,8 @@ fn a_recorded_flight_with_irregular_timestamps_gaps_and_attitude_replays_exactly
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         assert_eq!(v["frame"].as_u64(), Some((k + k / 10) as u64), "frame {k}: the recorded index");
     }
-    let (a, b) = (common::without_stage_times(&flown), common::without_stage_times(&text));
-    for (k, (x, y)) in a.lines().zip(b.lines()).enumerate() {
+    for (k, (x, y)) in flown.lines().zip(text.lines()).enumerate() {
         assert_eq!(x, y, "line {k} of the replay differs from the flight");
     }
-    assert_eq!(a, b);
+    assert_eq!(flown, text, "the replay's telemetry is the flight's, byte for byte");
 }

@@ -1,7 +1,7 @@
 //! End-to-end replay of the committed clip (tests/fixtures/replay_clip.y4m, rendered by the
 //! Python side: the procedural quadcopter over clutter, with an absent stretch) with the
-//! shipped model, against replay_clip_truth.jsonl: two runs byte-identical apart from
-//! `stage_us`, one line per frame, the speed limit, the detection rate, the localisation error
+//! shipped model, against replay_clip_truth.jsonl: two runs byte-identical, one line
+//! per frame, the speed limit, the detection rate, the localisation error
 //! bounds, and zero commands once the absent leader is lost. Skips, saying so, until the clip
 //! and the model exist. FOLLOWER_CLIP_LOOSE=1 scores a candidate model without the bounds.
 
@@ -33,7 +33,7 @@ fn replay_clip_against_truth() {
         }
     }
     let ta = std::fs::read_to_string(&a).unwrap();
-    assert_eq!(common::without_stage_times(&ta), common::without_stage_times(&std::fs::read_to_string(&b).unwrap()));
+    assert_eq!(ta, std::fs::read_to_string(&b).unwrap());
 
     // score() itself asserts one telemetry line per frame, timestamps that follow the video,
     // and |cmd| <= 0.2 m/s on every frame.

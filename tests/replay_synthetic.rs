@@ -2,7 +2,7 @@
 //! from the Python side): real ONNX Runtime with an identity model, the Y4M reader (file and
 //! stdin), telemetry, overlay, summary. Asserts localisation error bounds against the known
 //! positions, zero commands once the absent leader is declared lost, and two runs giving
-//! byte-identical telemetry apart from `stage_us`.
+//! byte-identical telemetry.
 
 mod common;
 
@@ -75,7 +75,7 @@ fn synthetic_clip_end_to_end() {
     }
     assert_eq!(n, 144);
 
-    // Second run, from stdin: identical telemetry apart from stage_us.
+    // Second run, from stdin: byte-identical telemetry.
     let mut child = Command::new(env!("CARGO_BIN_EXE_follower"))
         .args(["replay", "-", "--model", &s(&model), "--telemetry", &s(&tel_b)])
         .current_dir(common::repo_root())
@@ -91,5 +91,5 @@ fn synthetic_clip_end_to_end() {
     let a = std::fs::read_to_string(&tel_a).unwrap();
     let b = std::fs::read_to_string(&tel_b).unwrap();
     assert_ne!(a, "", "telemetry written");
-    assert_eq!(common::without_stage_times(&a), common::without_stage_times(&b), "replays must be deterministic");
+    assert_eq!(a, b, "replays must be deterministic");
 }

@@ -80,6 +80,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr-final", type=float, default=None,
                    help="cosine decay of the learning rate from --lr to this over --passes "
                         "(default: constant --lr)")
+    p.add_argument("--lr-drop-at", type=int, default=None,
+                   help="image passes after which the learning rate (cosine or constant) is "
+                        "multiplied by --lr-drop (default: never)")
+    p.add_argument("--lr-drop", type=float, default=0.3, help="factor of --lr-drop-at")
     p.add_argument("--ramp", type=int, default=300, help="optimizer steps of the w ramp")
     p.add_argument("--w-start", default=W_START_DEFAULT,
                    help="w at step 0 of the ramp: a number, or 'balanced' (target/background "
@@ -416,6 +420,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     meta = {
         "ws": args.ws, "w": args.w, "w_start": w_start, "target_pixel_frac": target_frac,
         "seed": args.seed, "fold": args.fold, "lr": args.lr, "lr_final": args.lr_final,
+        "lr_drop_at": args.lr_drop_at, "lr_drop": args.lr_drop,
         "batch": args.batch, "accum": args.accum, "world": world, "ramp_steps": args.ramp,
         "passes_target": args.passes, "bank": first_bank, "train_pairs": int(len(train_idx)),
         "engine": args.engine, "warmup_passes": warmup_steps * passes_per_step,
@@ -493,9 +498,10 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
             # eq. 3 starts when the warm-up ends (jumping straight to w = 0.5 there killed the
             # last ReLU within ~130 steps, in both campaign runs).
             w = args.w if warming else losses.ramped_w(step - warmup_steps, args.ramp, args.w, w_start)
-            if args.lr_final is not None:
-                for g in opt.param_groups:
-                    g["lr"] = cosine_lr(step, total_steps, args.lr, args.lr_final)
+            lr_now = scheduled_lr(step, total_steps, passes_per_step, args.lr, args.lr_final,
+                                  args.lr_drop_at, args.lr_drop)
+            for g in opt.param_groups:
+                g["lr"] = lr_now
             opt.zero_grad(set_to_none=True)
             lh_acc = ls_acc = 0.0
             for a in range(args.accum):
@@ -534,7 +540,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
                 if images_per_s == 0.0 and now > t_rate:  # first window not complete yet
                     images_per_s = passes_rate / (now - t_rate)
                 log_f.write(json.dumps({"step": step, "passes": step * passes_per_step, "L_H": lh_v,
-                                        "L_S": ls_v, "w": w, "images_per_s": images_per_s,
+                                        "L_S": ls_v, "w": w, "lr": lr_now, "images_per_s": images_per_s,
                                         "loss": "warmup_logistic" if warming else "eq3",
                                         "bank": current_bank, "time": now}) + "\n")
                 log_f.flush()
@@ -592,6 +598,17 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         (out / "final.json").write_text(json.dumps(meta, indent=2) + "\n")
         print(f"wrote {final} ({step * passes_per_step} image passes, val {stats})", flush=True)
     return 0
+
+
+def scheduled_lr(step: int, total_steps: int, passes_per_step: int, lr: float, lr_final: float | None,
+                 drop_at_passes: int | None, drop: float) -> float:
+    """Learning rate at ``step``: constant ``lr`` or its cosine decay to ``lr_final``, times
+    ``drop`` once ``drop_at_passes`` image passes are done (a function of the step alone, so a
+    resumed run follows the same schedule as an unbroken one)."""
+    base = lr if lr_final is None else cosine_lr(step, total_steps, lr, lr_final)
+    if drop_at_passes is not None and step * passes_per_step >= drop_at_passes:
+        return base * drop
+    return base
 
 
 def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:

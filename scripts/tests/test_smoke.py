@@ -181,6 +181,15 @@ def test_reference_engine_still_trains(tmp_path: Path) -> None:
                   "--warmup", "16", *TINY])
 
 
+def test_scheduled_lr_drops_once_the_passes_are_done() -> None:
+    # 64 passes a step: the drop at 6400 passes starts at step 100, and not one step before.
+    assert train.scheduled_lr(99, 1000, 64, 1e-3, None, 6400, 0.3) == pytest.approx(1e-3)
+    assert train.scheduled_lr(100, 1000, 64, 1e-3, None, 6400, 0.3) == pytest.approx(3e-4)
+    cos = train.cosine_lr(500, 1000, 1e-3, 1e-4)
+    assert train.scheduled_lr(500, 1000, 64, 1e-3, 1e-4, 6400, 0.3) == pytest.approx(0.3 * cos)
+    assert train.scheduled_lr(500, 1000, 64, 1e-3, 1e-4, None, 0.3) == pytest.approx(cos)
+
+
 def test_cosine_lr() -> None:
     assert train.cosine_lr(0, 100, 1e-3, 1e-4) == pytest.approx(1e-3)
     assert train.cosine_lr(50, 100, 1e-3, 1e-4) == pytest.approx(5.5e-4)

@@ -136,11 +136,6 @@ pub fn read_telemetry(p: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// The telemetry text without the `stage_us` objects (the only part that may differ).
-pub fn without_stage_times(text: &str) -> String {
-    text.lines().map(|l| l.find(",\"stage_us\":").map_or(l, |k| &l[..k])).collect::<Vec<_>>().join("\n")
-}
-
 pub fn vec3(v: &serde_json::Value) -> Option<[f64; 3]> {
     let a = v.as_array()?;
     Some([a[0].as_f64()?, a[1].as_f64()?, a[2].as_f64()?])
