@@ -20,8 +20,9 @@
 //! - It never blocks the control loop: the loop hands each step to a bounded queue with
 //!   `try_send`; a full queue drops that step's recording (frame and telemetry together, so
 //!   the two files stay aligned), never the flight, and counts the drop. A writer thread does
-//!   all file I/O. Frame buffers come from a small pool, so steady state allocates no frame
-//!   buffers.
+//!   all file I/O. Frame and telemetry buffers come back from the writer through a small
+//!   pool, and the writer formats each `FRAME` line into a reused string, so steady state
+//!   allocates nothing on either side (`tests/alloc_flight.rs`).
 //! - It caps its space: `max_total_mb` over the whole `dir`, this flight included (space used
 //!   by earlier flights is counted at start). Before each write it checks the budget, and at
 //!   the cap it stops recording cleanly (the flight goes on).
@@ -35,6 +36,7 @@
 use crate::link::LinkEvent;
 use crate::pipeline::StepRecord;
 use serde::Deserialize;
+use std::fmt::Write as _;
 use std::fs::{File, OpenOptions};
 use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -187,7 +189,29 @@ struct Shared {
     steps_dropped: AtomicU64,
     events_dropped: AtomicU64,
     stopped: AtomicBool,
-    pool: Mutex<Vec<Vec<u8>>>,
+    /// Spent (frame, telemetry line) buffers back from the writer, reused by the next steps:
+    /// steady state allocates neither.
+    pool: Mutex<Vec<StepBufs>>,
+}
+
+/// One step's frame bytes and telemetry line, recycled through [`Shared::pool`].
+#[derive(Default)]
+struct StepBufs {
+    frame: Vec<u8>,
+    telemetry: Vec<u8>,
+}
+
+/// How many spent step buffers the pool keeps.
+const POOL_MAX: usize = 8;
+
+impl Shared {
+    fn recycle(&self, bufs: StepBufs) {
+        if let Ok(mut p) = self.pool.lock() {
+            if p.len() < POOL_MAX {
+                p.push(bufs);
+            }
+        }
+    }
 }
 
 /// The running recorder.
@@ -197,7 +221,6 @@ pub struct Recorder {
     writer: Option<JoinHandle<RecorderStats>>,
     folder: PathBuf,
     frames: FramesKind,
-    telemetry_buf: Vec<u8>,
     t0: Instant,
 }
 
@@ -324,6 +347,7 @@ impl Recorder {
             folder: folder.clone(),
             meta: meta_json,
             stats: RecorderStats::default(),
+            frame_line: String::with_capacity(96),
         };
         let writer = std::thread::Builder::new().name("flight-recorder".into()).spawn(move || w.run())?;
         tracing::info!(folder = %folder.display(), "flight recorder on");
@@ -334,7 +358,6 @@ impl Recorder {
             folder,
             frames: params.frames,
             // A line is up to about 900 bytes with the blob features: room to spare, so it never grows.
-            telemetry_buf: Vec::with_capacity(2048),
             t0: Instant::now(),
         }))
     }
@@ -367,14 +390,15 @@ impl Recorder {
         if self.shared.stopped.load(Ordering::Relaxed) {
             return false;
         }
-        let mut frame = self.shared.pool.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        let StepBufs { mut frame, mut telemetry } =
+            self.shared.pool.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
         frame.clear();
         fill(&mut frame);
-        self.telemetry_buf.clear();
-        if crate::telemetry::write_record(&mut self.telemetry_buf, record).is_err() {
+        telemetry.clear();
+        if crate::telemetry::write_record(&mut telemetry, record).is_err() {
+            self.shared.recycle(StepBufs { frame, telemetry });
             return false;
         }
-        let telemetry = self.telemetry_buf.clone();
         let item = Item::Step {
             frame,
             width,
@@ -386,12 +410,10 @@ impl Recorder {
         };
         match self.tx.try_send(item) {
             Ok(()) => true,
-            Err(TrySendError::Full(Item::Step { frame, .. }))
-            | Err(TrySendError::Disconnected(Item::Step { frame, .. })) => {
+            Err(TrySendError::Full(Item::Step { frame, telemetry, .. }))
+            | Err(TrySendError::Disconnected(Item::Step { frame, telemetry, .. })) => {
                 self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
-                if let Ok(mut p) = self.shared.pool.lock() {
-                    p.push(frame);
-                }
+                self.shared.recycle(StepBufs { frame, telemetry });
                 false
             }
             Err(_) => false,
@@ -519,6 +541,8 @@ struct WriterState {
     folder: PathBuf,
     meta: serde_json::Value,
     stats: RecorderStats,
+    /// The Y4M `FRAME` line being written (reused).
+    frame_line: String,
 }
 
 /// Replaces `path` with `data` through a temporary file and a rename, so that a write that
@@ -610,14 +634,17 @@ impl WriterState {
                         // A Y4M file has one size: a size change (camera reopened at another
                         // size) ends the frame recording.
                         self.stop(format!("frame size changed from {}x{} to {width}x{height}", wh.0, wh.1));
-                        self.recycle(frame);
+                        self.shared.recycle(StepBufs { frame, telemetry });
                         return;
                     }
                     Some(_) => None,
                 };
-                let fh = match attitude {
-                    Some([roll, pitch]) => format!("FRAME Xt={t_s} Xi={index} Xr={roll} Xp={pitch}\n"),
-                    None => format!("FRAME Xt={t_s} Xi={index}\n"),
+                // Into a reused line: no allocation per frame.
+                let fh = &mut self.frame_line;
+                fh.clear();
+                let _ = match attitude {
+                    Some([roll, pitch]) => writeln!(fh, "FRAME Xt={t_s} Xi={index} Xr={roll} Xp={pitch}"),
+                    None => writeln!(fh, "FRAME Xt={t_s} Xi={index}"),
                 };
                 let n = header.as_ref().map_or(0, String::len) + fh.len() + frame.len() + telemetry.len();
                 if frame.len() == width * height && self.charge(n) {
@@ -625,12 +652,12 @@ impl WriterState {
                         self.files.y4m.buf.extend_from_slice(h.as_bytes());
                         self.files.y4m_header = Some((width, height));
                     }
-                    self.files.y4m.buf.extend_from_slice(fh.as_bytes());
+                    self.files.y4m.buf.extend_from_slice(self.frame_line.as_bytes());
                     self.files.y4m.buf.extend_from_slice(&frame);
                     self.files.telemetry.buf.extend_from_slice(&telemetry);
                     self.stats.steps_written += 1;
                 }
-                self.recycle(frame);
+                self.shared.recycle(StepBufs { frame, telemetry });
             }
             Item::Event(line) => {
                 if self.charge(line.len()) {
@@ -643,14 +670,6 @@ impl WriterState {
         // Write out whole units as they accumulate (one write call each buffer).
         if self.files.y4m.pending() >= 1 << 16 || self.files.telemetry.pending() >= 1 << 15 {
             self.flush_all();
-        }
-    }
-
-    fn recycle(&self, frame: Vec<u8>) {
-        if let Ok(mut p) = self.shared.pool.lock() {
-            if p.len() < 8 {
-                p.push(frame);
-            }
         }
     }
 
@@ -852,6 +871,7 @@ mod tests {
             folder: dir.path().to_path_buf(),
             meta: serde_json::json!({}),
             stats: RecorderStats::default(),
+            frame_line: String::new(),
         };
         let h = std::thread::spawn(move || w.run());
         for k in 0..5 {
@@ -894,6 +914,7 @@ mod tests {
             folder: dir.to_path_buf(),
             meta: serde_json::json!({}),
             stats: RecorderStats::default(),
+            frame_line: String::new(),
         })
     }
 

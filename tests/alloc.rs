@@ -9,6 +9,7 @@
 //!
 //! It counts Rust allocations on the calling thread (ONNX Runtime's own C++ allocator is not
 //! the global allocator, and with one intra-op thread it plans its memory once on the first run).
+//! `tests/alloc_flight.rs` counts the whole flight loop, on every thread.
 
 mod common;
 

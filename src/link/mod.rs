@@ -43,31 +43,25 @@ pub mod autopilot;
 #[doc(hidden)]
 pub mod fuzzing;
 pub mod messages;
+pub mod supervisor;
 pub mod transport;
 
-use crate::failsafe::{Decision, Failsafe, FailsafeSettings, Inputs, ModeInput, Output, Reason, TrackInput};
+use crate::failsafe::{FailsafeSettings, ModeInput, TrackInput};
 use autopilot::AutopilotKind;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
 use mavlink::MavHeader;
-use messages::GuardFault;
 use serde::Deserialize;
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+use supervisor::{Action, Level, Next, Sent, Supervisor};
 
-/// How long zero velocity streams when the link stops (end of input, a signal, a source
-/// error) before the transport closes: three zeros 10 ms apart, then at the keepalive rate,
-/// the last one this long after the first, so a lost datagram or a TCP hop cannot leave the
-/// autopilot on the last command.
-pub const SHUTDOWN_ZERO_S: Duration = Duration::from_millis(300);
+pub use supervisor::SHUTDOWN_ZERO_S;
 /// The longest the stopping link waits for the transport to drain (TCP: the peer's
 /// acknowledgement of the last bytes) before it gives up and closes anyway.
 pub const SHUTDOWN_DRAIN_MAX: Duration = Duration::from_millis(500);
-/// The gap between the first three zeros when stopping.
-const SHUTDOWN_BURST_GAP: Duration = Duration::from_millis(10);
 
 /// `[link]` in the config file, as written.
 #[derive(Debug, Clone, Deserialize)]
@@ -422,8 +416,9 @@ fn bump(a: &AtomicU64) {
     a.fetch_add(1, Ordering::Relaxed);
 }
 
+/// What the reader knows of the autopilot: the input the [`Supervisor`] decides from.
 #[derive(Debug, Clone, Copy)]
-struct ApState {
+pub struct ApState {
     system_id: Option<u8>,
     component_id: u8,
     kind: AutopilotKind,
@@ -467,72 +462,26 @@ impl ApState {
     }
 }
 
-/// Why a setpoint is what it is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum SendReason {
-    Failsafe(Reason),
-    Guard(GuardFault),
-    Shutdown,
-}
-
-impl SendReason {
-    fn text(self) -> &'static str {
-        match self {
-            SendReason::Failsafe(r) => r.text(),
-            SendReason::Guard(g) => g.text(),
-            SendReason::Shutdown => "zero: shutting down",
-        }
-    }
-    fn severity(self) -> MavSeverity {
-        match self {
-            SendReason::Failsafe(Reason::Following) => MavSeverity::MAV_SEVERITY_INFO,
-            SendReason::Failsafe(
-                Reason::NoAutopilot
-                | Reason::Disarmed
-                | Reason::NotInControlMode
-                | Reason::NoFrames
-                | Reason::LeaderSearching,
-            ) => MavSeverity::MAV_SEVERITY_NOTICE,
-            SendReason::Failsafe(Reason::LostLeaderLand | Reason::LostLeaderStopStreaming | Reason::AutopilotLost)
-            | SendReason::Guard(_) => MavSeverity::MAV_SEVERITY_CRITICAL,
-            SendReason::Failsafe(_) | SendReason::Shutdown => MavSeverity::MAV_SEVERITY_WARNING,
-        }
-    }
-}
-
-/// The setpoint side's state, shared by the frame loop ([`Link::propose`] sends a frame's
-/// setpoint on the caller's thread, at once) and the sender thread (keepalives).
-struct Control {
-    failsafe: Failsafe,
-    /// The newest proposal and when it arrived.
-    proposal: Option<(Proposal, Instant)>,
-    /// Frames stopped (camera lost): everything is stale until the next proposal.
-    stalled: bool,
-    last_setpoint: Option<Instant>,
-    last_reason: Option<SendReason>,
-    last_was_follow: bool,
-    /// Since when setpoints have streamed without a gap while the autopilot was alive.
-    stream_since: Option<Instant>,
-    last_track: Option<TrackInput>,
-    stopping: bool,
+/// The supervisor and the buffer its actions go through (kept, so that a frame's setpoint
+/// allocates nothing).
+struct Desk {
+    sup: Supervisor,
+    actions: Vec<Action>,
 }
 
 struct Shared {
     tr: transport::Transport,
     ap: Mutex<ApState>,
-    control: Mutex<Control>,
+    /// The link's decisions ([`Supervisor`]): the frame loop's proposals, the sender's turns
+    /// and the reader's port events all go through it, one at a time.
+    desk: Mutex<Desk>,
     wake: Condvar,
-    texts: Mutex<VecDeque<(MavSeverity, String)>>,
     stop: AtomicBool,
     /// Set by the sender once its last zero setpoints have gone out.
     stopped: AtomicBool,
-    /// Set by the reader when the serial port is back: the sender sends its HEARTBEAT and a
-    /// setpoint at once instead of waiting for their periods.
-    resume: AtomicBool,
     counters: Counters,
     t0: Instant,
     params: LinkParams,
-    opts: LinkOptions,
     events: EventSink,
 }
 
@@ -592,29 +541,17 @@ impl Link {
             address: address.clone(),
             error,
         })?;
+        let t0 = Instant::now();
         let shared = Arc::new(Shared {
             tr,
             ap: Mutex::new(ApState::unknown()),
-            control: Mutex::new(Control {
-                failsafe: Failsafe::new(opts.failsafe),
-                proposal: None,
-                stalled: false,
-                last_setpoint: None,
-                last_reason: None,
-                last_was_follow: false,
-                stream_since: None,
-                last_track: None,
-                stopping: false,
-            }),
+            desk: Mutex::new(Desk { sup: Supervisor::new(params, opts, t0), actions: Vec::with_capacity(32) }),
             wake: Condvar::new(),
-            texts: Mutex::new(VecDeque::new()),
             stop: AtomicBool::new(false),
             stopped: AtomicBool::new(false),
-            resume: AtomicBool::new(false),
             counters: Counters::default(),
-            t0: Instant::now(),
+            t0,
             params: params.clone(),
-            opts,
             events: events.unwrap_or_else(|| Arc::new(|_| {})),
         });
         let r = shared.clone();
@@ -634,35 +571,34 @@ impl Link {
     /// The core's proposal for a new frame: the failsafe decides, and the setpoint (stamped
     /// with the frame's time) goes out at once, on the caller's thread.
     pub fn propose(&self, p: Proposal) {
+        let sh = &self.shared;
+        let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let mut c = lock(&self.shared.control);
-        if c.stopping {
-            return;
-        }
-        c.proposal = Some((p, now));
-        c.stalled = false;
-        decide_and_send(&self.shared, &mut c, now, true);
-        drop(c);
-        self.shared.wake.notify_one();
+        let mut g = lock(&sh.desk);
+        let Desk { sup, actions } = &mut *g;
+        sup.propose(now, &ap, p, actions);
+        sh.execute(sup, &ap, now, actions);
+        drop(g);
+        sh.wake.notify_one();
     }
 
     /// Tells the link that frames stopped (camera lost, input ended): zero goes out now, not
     /// a frame timeout later.
     pub fn frames_stalled(&self) {
+        let sh = &self.shared;
+        let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let mut c = lock(&self.shared.control);
-        if c.stopping || c.stalled {
-            return;
-        }
-        c.stalled = true;
-        decide_and_send(&self.shared, &mut c, now, false);
-        drop(c);
-        self.shared.wake.notify_one();
+        let mut g = lock(&sh.desk);
+        let Desk { sup, actions } = &mut *g;
+        sup.frames_stalled(now, &ap, actions);
+        sh.execute(sup, &ap, now, actions);
+        drop(g);
+        sh.wake.notify_one();
     }
 
     /// Queues a STATUSTEXT for the ground station.
     pub fn status_text(&self, severity: MavSeverity, text: impl Into<String>) {
-        queue_text(&self.shared, severity, text.into());
+        self.shared.say(severity, text.into());
     }
 
     /// The autopilot as seen now.
@@ -751,21 +687,57 @@ impl Shared {
         }
     }
 
-    fn event(&self, frame: Option<u64>, kind: &'static str, text: String) {
+    fn event(&self, t_s: f64, frame: Option<u64>, kind: &'static str, text: String) {
         tracing::debug!(kind, text = %text, "link event");
-        (self.events)(LinkEvent { t_s: self.t0.elapsed().as_secs_f64(), frame, kind, text });
+        (self.events)(LinkEvent { t_s, frame, kind, text });
     }
-}
 
-fn queue_text(shared: &Shared, severity: MavSeverity, text: String) {
-    let mut q = lock(&shared.texts);
-    if q.len() >= 32 {
-        bump(&shared.counters.statustexts_dropped);
-        return;
+    /// Carries out the supervisor's actions, in order, and tells it whether each setpoint went
+    /// out. Only here do the threads touch the transport for what the supervisor decided.
+    fn execute(&self, sup: &mut Supervisor, ap: &ApState, now: Instant, actions: &mut Vec<Action>) {
+        for a in actions.drain(..) {
+            match a {
+                Action::Send { msg, what } => {
+                    let sent = self.send(ap, &msg);
+                    match what {
+                        Sent::Setpoint { nonzero, keepalive } => {
+                            if sent {
+                                bump(&self.counters.setpoints);
+                                if nonzero {
+                                    bump(&self.counters.setpoints_nonzero);
+                                }
+                                if keepalive {
+                                    bump(&self.counters.keepalives);
+                                }
+                            }
+                            sup.setpoint_sent(now, sent);
+                        }
+                        Sent::Heartbeat if sent => bump(&self.counters.heartbeats_sent),
+                        Sent::StatusText if sent => bump(&self.counters.statustexts),
+                        _ => {}
+                    }
+                }
+                Action::Event { t_s, frame, kind, text } => self.event(t_s, frame, kind, text),
+                Action::Log { level, frame, text } => match level {
+                    Level::Info => tracing::info!(frame, "{text}"),
+                    Level::Warn => tracing::warn!(frame, "{text}"),
+                    Level::Error => tracing::error!(frame, "{text}"),
+                },
+                Action::TextDropped => bump(&self.counters.statustexts_dropped),
+            }
+        }
     }
-    q.push_back((severity, text));
-    drop(q);
-    shared.wake.notify_one();
+
+    /// Queues a STATUSTEXT (sent by the sender at the rate limit).
+    fn say(&self, severity: MavSeverity, text: String) {
+        let ap = *lock(&self.ap);
+        let mut g = lock(&self.desk);
+        let Desk { sup, actions } = &mut *g;
+        sup.say(severity, text, actions);
+        self.execute(sup, &ap, Instant::now(), actions);
+        drop(g);
+        self.wake.notify_one();
+    }
 }
 
 fn view_of(ap: &ApState, now: Instant) -> AutopilotView {
@@ -844,31 +816,24 @@ fn reader_loop(shared: &Shared) {
 fn port_lost(shared: &Shared, why: String) {
     bump(&shared.counters.port_losses);
     lock(&shared.ap).port_lost = true;
-    let frame = {
-        let mut c = lock(&shared.control);
-        // A gap in the stream: PX4 wants a fresh second of it before OFFBOARD.
-        c.stream_since = None;
-        c.proposal.map(|(p, _)| p.frame)
-    };
-    let text = format!("MAVLink port lost: {why}; reopening");
-    tracing::error!("{text}");
-    shared.event(frame, "port_lost", text);
-    queue_text(shared, MavSeverity::MAV_SEVERITY_CRITICAL, "MAVLink port lost: zero until back".into());
+    let ap = *lock(&shared.ap);
+    let now = Instant::now();
+    let mut g = lock(&shared.desk);
+    let Desk { sup, actions } = &mut *g;
+    sup.port_lost(now, &why, actions);
+    shared.execute(sup, &ap, now, actions);
 }
 
 /// The serial port is open again: HEARTBEAT and setpoints resume at once (zero until the
 /// autopilot's next HEARTBEAT).
 fn port_back(shared: &Shared) {
-    let frame = {
-        let mut c = lock(&shared.control);
-        // Due now: the keepalive sends at its next turn.
-        c.last_setpoint = None;
-        c.proposal.map(|(p, _)| p.frame)
-    };
-    tracing::info!(port = %shared.params.address, "MAVLink port back");
-    shared.event(frame, "port_back", "MAVLink port back".into());
-    queue_text(shared, MavSeverity::MAV_SEVERITY_NOTICE, "MAVLink port back".into());
-    shared.resume.store(true, Ordering::SeqCst);
+    let ap = *lock(&shared.ap);
+    let now = Instant::now();
+    let mut g = lock(&shared.desk);
+    let Desk { sup, actions } = &mut *g;
+    sup.port_back(now, &shared.params.address, actions);
+    shared.execute(sup, &ap, now, actions);
+    drop(g);
     shared.wake.notify_all();
 }
 
@@ -913,384 +878,54 @@ fn apply_message(ap: &mut ApState, wanted_sysid: Option<u8>, header: MavHeader, 
     }
 }
 
-/// `time_boot_ms` for a setpoint: the frame's own time for a frame's setpoint (the frame clock:
-/// V4L2 time since boot for a camera, index / rate for a Y4M stream, which is what the
-/// simulator's lockstep matches), and that time plus the wall time since the frame for a
-/// keepalive.
-fn stamp_ms(shared: &Shared, c: &Control, now: Instant, new_frame: bool) -> u32 {
-    let ms = match c.proposal {
-        Some((p, at)) if p.t_s.is_finite() => {
-            let extra = if new_frame { 0.0 } else { now.saturating_duration_since(at).as_secs_f64() };
-            ((p.t_s + extra) * 1000.0).round()
-        }
-        _ => now.saturating_duration_since(shared.t0).as_secs_f64() * 1000.0,
-    };
-    (ms.max(0.0) as u64 & 0xffff_ffff) as u32
-}
-
-/// One setpoint decision and send. Called with the control state locked, by the frame loop
-/// (`new_frame`) or the sender thread (keepalive, stale frame, shutdown).
-fn decide_and_send(sh: &Shared, c: &mut Control, now: Instant, new_frame: bool) {
-    let ap = *lock(&sh.ap);
-    let v = view_of(&ap, now);
-    let params = &sh.params;
-    let opts = &sh.opts;
-    let frame = c.proposal.map(|(p, _)| p.frame);
-
-    // Leader acquired / lost, from the frames' track state.
-    if new_frame {
-        if let Some((p, _)) = c.proposal {
-            let tracked = matches!(p.track, TrackInput::Tracking | TrackInput::Coasting);
-            let was = c.last_track.is_some_and(|t| matches!(t, TrackInput::Tracking | TrackInput::Coasting));
-            if tracked && !was {
-                queue_text(sh, MavSeverity::MAV_SEVERITY_INFO, "leader acquired".into());
-                sh.event(frame, "leader", "acquired".into());
-            } else if !tracked && was {
-                queue_text(sh, MavSeverity::MAV_SEVERITY_WARNING, "leader lost".into());
-                sh.event(frame, "leader", "lost".into());
-            }
-            c.last_track = Some(p.track);
-        }
-    }
-
-    let frame_age = match (c.proposal, c.stalled) {
-        (_, true) => Some(f64::INFINITY),
-        (Some((_, at)), false) => Some(now.saturating_duration_since(at).as_secs_f64()),
-        (None, false) => None,
-    };
-    let yaw_on = params.yaw_rate_control;
-    let (out, reason, yaw) = if c.stopping {
-        (Some([0f32; 3]), SendReason::Shutdown, yaw_on.then_some(0.0))
-    } else {
-        let track = c.proposal.map_or(TrackInput::Searching, |(p, _)| p.track);
-        let d: Decision = c.failsafe.update(&Inputs {
-            now_s: now.saturating_duration_since(sh.t0).as_secs_f64(),
-            frame_age_s: frame_age,
-            track,
-            heartbeat_age_s: ap.usable_heartbeat_age_s(&v),
-            armed: v.armed,
-            mode: v.mode,
-        });
-        if d.request_land {
-            match (autopilot::land_params(ap.kind), ap.system_id) {
-                (Some(p), Some(sys)) => {
-                    sh.send(&ap, &messages::set_mode(sys, ap.component_id, p));
-                    sh.event(frame, "land_request", format!("{} LAND requested", ap.kind.name()));
-                }
-                _ => sh.event(frame, "land_request", "LAND not available for this autopilot".into()),
-            }
-        }
-        match d.output {
-            Output::Follow => {
-                let p = c.proposal.map(|(p, _)| p);
-                let yaw_rate = match (yaw_on, p.and_then(|p| p.leader_body_m)) {
-                    (true, Some(l)) => (params.yaw_rate_gain_per_s * l[1].atan2(l[0]))
-                        .clamp(-params.max_yaw_rate_rps, params.max_yaw_rate_rps),
-                    _ => 0.0,
-                };
-                let cmd = p.map_or([0.0; 3], |p| p.cmd_body_mps);
-                match messages::check_velocity(cmd, yaw_rate, opts.max_speed_mps, params.max_yaw_rate_rps) {
-                    Ok((vel, y)) => (Some(vel), SendReason::Failsafe(d.reason), yaw_on.then_some(y)),
-                    Err(g) => (Some([0.0; 3]), SendReason::Guard(g), yaw_on.then_some(0.0)),
-                }
-            }
-            Output::Zero => (Some([0.0; 3]), SendReason::Failsafe(d.reason), yaw_on.then_some(0.0)),
-            Output::StopStreaming => (None, SendReason::Failsafe(d.reason), None),
-        }
-    };
-    if c.last_reason != Some(reason) {
-        match reason {
-            SendReason::Failsafe(Reason::Following) => tracing::info!(frame, "{}", reason.text()),
-            _ => tracing::warn!(frame, "{}", reason.text()),
-        }
-        sh.event(frame, "reason", reason.text().to_string());
-        queue_text(sh, reason.severity(), reason.text().to_string());
-        c.last_reason = Some(reason);
-    }
-    let alive = ap.usable_heartbeat_age_s(&v).is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
-    match out {
-        Some(vel) => {
-            let target = ap.system_id.unwrap_or(params.system_id);
-            let msg = messages::velocity_setpoint(stamp_ms(sh, c, now, new_frame), target, ap.component_id, vel, yaw);
-            let sent = sh.send(&ap, &msg);
-            if sent {
-                bump(&sh.counters.setpoints);
-                if vel != [0.0; 3] {
-                    bump(&sh.counters.setpoints_nonzero);
-                }
-                if !new_frame {
-                    bump(&sh.counters.keepalives);
-                }
-            }
-            // A setpoint that did not go out is a gap in the stream.
-            if alive && sent {
-                c.stream_since.get_or_insert(now);
-            } else {
-                c.stream_since = None;
-            }
-        }
-        None => c.stream_since = None,
-    }
-    c.last_setpoint = Some(now);
-    c.last_was_follow = reason == SendReason::Failsafe(Reason::Following);
-}
-
-/// The sender thread's own memory (events, `--engage`, ATTITUDE requests, STATUSTEXT rate).
-struct SenderState {
-    was_alive: bool,
-    last_mode: Option<(bool, u32, ModeInput)>,
-    last_ack_n: u64,
-    engage_done: bool,
-    engage_attempts: u32,
-    engage_last: Option<Instant>,
-    engage_mode_at_start: Option<u32>,
-    attitude_last_request: Option<Instant>,
-    tokens: f64,
-    last_refill: Instant,
-}
-
-fn send_texts(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64>) {
-    if sh.tr.is_down() {
-        // Nothing can go out: the texts wait in the queue for the port to come back.
-        return;
-    }
-    let now = Instant::now();
-    let rate = sh.params.statustext_max_per_s;
-    st.tokens = (st.tokens + now.duration_since(st.last_refill).as_secs_f64() * rate).min(rate.max(1.0));
-    st.last_refill = now;
-    // Over the rate, texts wait in the queue (which drops beyond 32).
-    while st.tokens >= 1.0 {
-        let Some((sev, text)) = lock(&sh.texts).pop_front() else { break };
-        st.tokens -= 1.0;
-        if sh.send(ap, &messages::statustext(sev, &text)) {
-            bump(&sh.counters.statustexts);
-        }
-        sh.event(frame, "statustext", text);
-    }
-}
-
-/// The sender's last act: zero velocity for [`SHUTDOWN_ZERO_S`] (three 10 ms apart, so that a
-/// lost UDP datagram cannot leave the last command standing, then every `keepalive`, the last
-/// one [`SHUTDOWN_ZERO_S`] after the first), the goodbye STATUSTEXT after the first zeros, the
-/// transport drained, then the mark that [`LinkStopper::stop`] waits for. `Control::stopping`
-/// is set. The control state is locked only for each send, so a frame loop that proposes
-/// meanwhile returns at once instead of waiting out the tail.
-fn stop_streaming(sh: &Shared, st: &mut SenderState, ap: &ApState, frame: Option<u64>, keepalive: Duration) {
-    let first = Instant::now();
-    let end = first + SHUTDOWN_ZERO_S;
-    let mut next = first;
-    let mut sent = 0u32;
-    loop {
-        let now = Instant::now();
-        if now < next {
-            std::thread::sleep(next - now);
-        }
-        decide_and_send(sh, &mut lock(&sh.control), Instant::now(), false);
-        sent += 1;
-        if sent == 3 {
-            queue_text(sh, MavSeverity::MAV_SEVERITY_NOTICE, "follower stopping: zero velocity".into());
-            st.tokens = st.tokens.max(2.0);
-            send_texts(sh, st, ap, frame);
-        }
-        if next >= end {
-            break;
-        }
-        next = (next + if sent < 3 { SHUTDOWN_BURST_GAP } else { keepalive }).min(end);
-    }
-    let held = first.elapsed();
-    if let Err(why) = sh.tr.finish(SHUTDOWN_DRAIN_MAX) {
-        tracing::warn!("MAVLink link not drained at the end: {why}");
-    }
-    sh.event(
-        frame,
-        "shutdown",
-        format!("zero velocity sent for {} ms ({sent} setpoints), link stopped", held.as_millis()),
-    );
-    sh.stopped.store(true, Ordering::SeqCst);
-}
-
+/// The sender thread: the supervisor's turns ([`Supervisor::tick`]) when they are due, or
+/// sooner on a proposal, a text, a port event or a stop; at the stop, the tail of zeros, the
+/// transport drained, then the mark that [`LinkStopper::stop`] waits for.
 fn sender_loop(sh: Arc<Shared>) {
-    let params = sh.params.clone();
-    let opts = sh.opts;
-    let keepalive = Duration::from_secs_f64(params.keepalive_period_s);
-    let frame_timeout = Duration::from_secs_f64(opts.failsafe.frame_timeout_s);
-    let mut st = SenderState {
-        was_alive: false,
-        last_mode: None,
-        last_ack_n: 0,
-        engage_done: !opts.engage,
-        engage_attempts: 0,
-        engage_last: None,
-        engage_mode_at_start: None,
-        attitude_last_request: None,
-        tokens: params.statustext_max_per_s.max(1.0),
-        last_refill: Instant::now(),
-    };
-    let mut next_heartbeat = Instant::now();
-    queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, "follower started".into());
     loop {
-        let now = Instant::now();
         let ap = *lock(&sh.ap);
-        let v = view_of(&ap, now);
-        let alive = ap.usable_heartbeat_age_s(&v).is_some_and(|a| a < opts.failsafe.autopilot_timeout_s);
-
-        if sh.resume.swap(false, Ordering::SeqCst) {
-            // The serial port is back: HEARTBEAT now (the setpoint is due already).
-            next_heartbeat = now;
-        }
-        if now >= next_heartbeat {
-            if sh.send(&ap, &messages::heartbeat()) {
-                bump(&sh.counters.heartbeats_sent);
-            }
-            next_heartbeat += Duration::from_secs(1);
-            if next_heartbeat <= now {
-                next_heartbeat = now + Duration::from_secs(1);
-            }
-        }
-
-        let mut c = lock(&sh.control);
-        let frame = c.proposal.map(|(p, _)| p.frame);
-
-        // Autopilot found / lost / mode changes / acks.
-        if alive != st.was_alive {
-            if alive {
-                let text = format!("autopilot found: {} sysid {}", ap.kind.name(), ap.system_id.unwrap_or(0));
-                tracing::info!("{text}");
-                sh.event(frame, "autopilot_found", text.clone());
-                queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, text);
-                st.attitude_last_request = None;
-            } else {
-                let text = if ap.port_lost {
-                    "autopilot lost: MAVLink port gone".to_string()
-                } else {
-                    format!("autopilot lost: no heartbeat for {:.1} s", v.heartbeat_age_s.unwrap_or(0.0))
-                };
-                tracing::warn!("{text}");
-                sh.event(frame, "autopilot_lost", text);
-                st.last_mode = None;
-            }
-            st.was_alive = alive;
-        }
-        if alive {
-            let m = (ap.armed, ap.custom_mode, ap.mode);
-            if st.last_mode != Some(m) {
-                let text = format!(
-                    "autopilot {} {}",
-                    if ap.armed { "armed" } else { "disarmed" },
-                    autopilot::mode_name(ap.kind, ap.custom_mode)
-                );
-                tracing::info!("{text}");
-                sh.event(frame, "mode", text);
-                st.last_mode = Some(m);
-            }
-        }
-        if let Some((cmd, result, n)) = ap.last_ack {
-            if n != st.last_ack_n {
-                st.last_ack_n = n;
-                sh.event(frame, "command_ack", format!("command {cmd} result {result}"));
-            }
-        }
-
-        if sh.stop.load(Ordering::SeqCst) {
+        let now = Instant::now();
+        let mut g = lock(&sh.desk);
+        let Desk { sup, actions } = &mut *g;
+        if sh.stop.load(Ordering::SeqCst) && !sup.stopping() {
             // From now on only zero goes out (`propose` and `frames_stalled` do nothing).
-            c.stopping = true;
-            drop(c);
-            stop_streaming(&sh, &mut st, &ap, frame, keepalive);
-            return;
+            sup.stop();
         }
-
-        // Keepalive: at least every keepalive period, and at once when the frame that allowed
-        // a non-zero command goes stale.
-        let due = c.last_setpoint.is_none_or(|t| now.saturating_duration_since(t) >= keepalive);
-        let stale = c.last_was_follow
-            && (c.stalled || c.proposal.is_none_or(|(_, at)| now.saturating_duration_since(at) >= frame_timeout));
-        if due || stale {
-            decide_and_send(&sh, &mut c, now, false);
-        }
-
-        // --engage: request the mode at most `engage_max_attempts` times, only before it has
-        // ever been confirmed, and give up for good if the pilot changes mode meanwhile: once
-        // the pilot has left the mode it is never requested again (the failsafe keeps the
-        // setpoints zero outside the mode, and follows again if the pilot selects it again).
-        if !st.engage_done {
-            if alive && v.mode == ModeInput::Control {
-                st.engage_done = true;
-                let text = format!("engaged: {} confirmed", ap.kind.control_mode_name());
-                sh.event(frame, "engaged", text.clone());
-                queue_text(&sh, MavSeverity::MAV_SEVERITY_INFO, text);
-            } else if alive && st.engage_mode_at_start.is_some_and(|m| m != ap.custom_mode) {
-                st.engage_done = true;
-                let text = "engage cancelled: pilot changed mode".to_string();
-                sh.event(frame, "engage_cancelled", text.clone());
-                queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
-            } else if alive
-                && v.armed
-                && c.stream_since.is_some_and(|t| now.duration_since(t).as_secs_f64() >= params.engage_stream_s)
-                && st.engage_last.is_none_or(|t| now.duration_since(t).as_secs_f64() >= params.engage_retry_s)
-            {
-                match (autopilot::engage_params(ap.kind), ap.system_id) {
-                    (Some(p), Some(sys)) if st.engage_attempts < params.engage_max_attempts => {
-                        st.engage_attempts += 1;
-                        st.engage_last = Some(now);
-                        st.engage_mode_at_start.get_or_insert(ap.custom_mode);
-                        sh.send(&ap, &messages::set_mode(sys, ap.component_id, p));
-                        let text = format!(
-                            "engage: requesting {} ({}/{})",
-                            ap.kind.control_mode_name(),
-                            st.engage_attempts,
-                            params.engage_max_attempts
-                        );
-                        sh.event(frame, "engage_request", text.clone());
-                        queue_text(&sh, MavSeverity::MAV_SEVERITY_NOTICE, text);
-                    }
-                    (Some(_), _) => {
-                        st.engage_done = true;
-                        let text = "engage failed: mode not confirmed".to_string();
-                        sh.event(frame, "engage_failed", text.clone());
-                        queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
-                    }
-                    (None, _) => {
-                        st.engage_done = true;
-                        let text = format!("engage refused: {}", ap.kind.name());
-                        sh.event(frame, "engage_failed", text.clone());
-                        queue_text(&sh, MavSeverity::MAV_SEVERITY_WARNING, text);
-                    }
+        let next = sup.tick(now, &ap, sh.tr.is_down(), actions);
+        sh.execute(sup, &ap, now, actions);
+        let frame = sup.frame();
+        match next {
+            Next::Done(done) => {
+                drop(g);
+                if let Err(why) = sh.tr.finish(SHUTDOWN_DRAIN_MAX) {
+                    tracing::warn!("MAVLink link not drained at the end: {why}");
+                }
+                sh.event(
+                    sh.t0.elapsed().as_secs_f64(),
+                    frame,
+                    "shutdown",
+                    format!(
+                        "zero velocity sent for {} ms ({} setpoints), link stopped",
+                        done.held.as_millis(),
+                        done.setpoints
+                    ),
+                );
+                sh.stopped.store(true, Ordering::SeqCst);
+                return;
+            }
+            Next::At(deadline) => {
+                let wait = deadline.saturating_duration_since(Instant::now());
+                if wait.is_zero() {
+                    continue;
+                }
+                if sup.stopping() {
+                    // The tail's own schedule: proposals no longer wake it.
+                    drop(g);
+                    std::thread::sleep(wait);
+                } else if !sh.stop.load(Ordering::SeqCst) {
+                    let _ = sh.wake.wait_timeout(g, wait);
                 }
             }
-        }
-
-        // ATTITUDE for de-rotation: ask until it arrives, every 2 s.
-        if params.attitude_derotation && alive {
-            let fresh = v.attitude.is_some_and(|(_, age)| age <= params.attitude_max_age_s);
-            if !fresh && st.attitude_last_request.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(2)) {
-                if let Some(sys) = ap.system_id {
-                    sh.send(&ap, &messages::request_attitude(sys, ap.component_id, params.attitude_rate_hz));
-                    sh.event(frame, "attitude_request", format!("ATTITUDE at {} Hz", params.attitude_rate_hz));
-                }
-                st.attitude_last_request = Some(now);
-            }
-        }
-
-        // Sleep until the next thing is due (25 ms at most), or a proposal, text or stop.
-        let mut deadline = next_heartbeat.min(now + Duration::from_millis(25));
-        if let Some(t) = c.last_setpoint {
-            deadline = deadline.min(t + keepalive);
-        }
-        if c.last_was_follow {
-            if let Some((_, at)) = c.proposal {
-                deadline = deadline.min(at + frame_timeout);
-            }
-        }
-        drop(c);
-        send_texts(&sh, &mut st, &ap, frame);
-        if !lock(&sh.texts).is_empty() {
-            let rate = params.statustext_max_per_s;
-            deadline = deadline.min(now + Duration::from_secs_f64(((1.0 - st.tokens) / rate).clamp(0.001, 1.0)));
-        }
-        let c = lock(&sh.control);
-        let wait = deadline.saturating_duration_since(Instant::now());
-        if !wait.is_zero() && !sh.stop.load(Ordering::SeqCst) {
-            let _ = sh.wake.wait_timeout(c, wait);
         }
     }
 }
@@ -1480,7 +1115,9 @@ mod tests {
         };
         let params = cfg.validate(Path::new("/")).unwrap();
         let failsafe = FailsafeSettings {
-            frame_timeout_s: 0.1,
+            // Well above the 20 ms frame period: a loaded CI machine can pause the test's
+            // frame loop for 100 ms, and a stale zero there is correct but not under test.
+            frame_timeout_s: 0.5,
             autopilot_timeout_s: 5.0,
             lost_leader_timeout_s: 3.0,
             lost_leader_action: LostLeaderAction::Hover,

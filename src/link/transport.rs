@@ -20,8 +20,8 @@
 //!   the decoder wait for up to 280 bytes of the next datagrams, which at 1 Hz of HEARTBEAT
 //!   alone hides the autopilot for many seconds. Here each datagram is decoded on its own
 //!   (a MAVLink frame never spans datagrams): garbage costs only its own datagram. Sending
-//!   and signing use the crate's encoder (`write_versioned_msg_signed`), receiving its decoder
-//!   and signature check (`MavlinkReader::read_*_signed`).
+//!   and signing use the crate's encoder, receiving its raw frame types, CRC and signature
+//!   check, framed per datagram on the stack ([`decode_datagram`]).
 //!
 //! - `file:` (reading a capture): the `mavlink` crate's connection.
 //!
@@ -209,13 +209,22 @@ fn signing_data(signing: &Option<Signing>, sign_outgoing: bool) -> Option<Signin
     signing.as_ref().map(|s| SigningData::from_config(SigningConfig::new(s.key, s.link_id, sign_outgoing, false)))
 }
 
-/// One message as MAVLink 2 bytes, with the transport's own sequence number, signed when
-/// `sign` is set.
-fn encode(header: &MavHeader, msg: &MavMessage, seq: &AtomicU8, sign: Option<&SigningData>) -> Result<Vec<u8>, String> {
+/// The longest MAVLink 2 frame: 10 header bytes, 255 payload, 2 checksum, 13 signature.
+const MAX_FRAME: usize = 280;
+
+/// One message as MAVLink 2 bytes in a stack buffer (no allocation per message), with the
+/// transport's own sequence number, signed when `sign` is set. Returns the frame's length.
+fn encode(
+    header: &MavHeader,
+    msg: &MavMessage,
+    seq: &AtomicU8,
+    sign: Option<&SigningData>,
+    out: &mut [u8; MAX_FRAME],
+) -> Result<usize, String> {
     let header = MavHeader { sequence: seq.fetch_add(1, Ordering::Relaxed), ..*header };
-    let mut buf = Vec::with_capacity(300);
-    mavlink::write_versioned_msg_signed(&mut buf, MavlinkVersion::V2, header, msg, sign).map_err(|e| e.to_string())?;
-    Ok(buf)
+    let mut rest: &mut [u8] = out;
+    mavlink::write_versioned_msg_signed(&mut rest, MavlinkVersion::V2, header, msg, sign).map_err(|e| e.to_string())?;
+    Ok(MAX_FRAME - rest.len())
 }
 
 fn open_port(
@@ -256,8 +265,9 @@ impl TcpTransport {
     }
 
     fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
-        let buf = encode(header, msg, &self.seq, self.sign.as_ref()).map_err(SendError::Failed)?;
-        lock(&self.writer).write_all(&buf).map_err(|e| SendError::Failed(e.to_string()))
+        let mut buf = [0u8; MAX_FRAME];
+        let n = encode(header, msg, &self.seq, self.sign.as_ref(), &mut buf).map_err(SendError::Failed)?;
+        lock(&self.writer).write_all(&buf[..n]).map_err(|e| SendError::Failed(e.to_string()))
     }
 
     fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
@@ -319,8 +329,9 @@ impl SerialTransport {
     fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
         let mut w = lock(&self.writer);
         let Some(port) = w.as_mut() else { return Err(SendError::PortDown) };
-        let buf = encode(header, msg, &self.seq, self.sign.as_ref()).map_err(SendError::Failed)?;
-        match port.write_all(&buf) {
+        let mut buf = [0u8; MAX_FRAME];
+        let n = encode(header, msg, &self.seq, self.sign.as_ref(), &mut buf).map_err(SendError::Failed)?;
+        match port.write_all(&buf[..n]) {
             Ok(()) => Ok(()),
             // A full output buffer (nobody reading): the port is still there.
             Err(e) if is_idle(&e) => Err(SendError::Failed(e.to_string())),
@@ -441,27 +452,88 @@ impl SerialTransport {
 /// Decodes one UDP datagram on its own (a MAVLink frame never spans datagrams) and hands each
 /// message to `f`; with `verify`, only MAVLink 2 frames correctly signed with its key pass.
 /// Returns whether any message did. Shared with the fuzzing harness (`link::fuzzing`).
+///
+/// It frames the datagram itself, as the crate's decoder does (find a start marker, check the
+/// length, the CRC with the message's CRC_EXTRA and the signature, else retry one byte on), but
+/// on the stack: the crate's `MavlinkReader` allocates a 16 KiB buffer per reader, and a reader
+/// kept across datagrams would carry a partial frame into the next one. A frame that passes its
+/// checksum but does not decode (an unknown message) is skipped, and the rest of the datagram
+/// is still read.
 pub(crate) fn decode_datagram(
     datagram: &[u8],
     verify: Option<&SigningData>,
     f: &mut dyn FnMut(MavHeader, MavMessage),
 ) -> bool {
-    let mut reader = MavlinkReader::new(datagram);
-    let mut any = false;
-    loop {
-        let r = match verify {
-            Some(v) => reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, Some(v)),
-            None => reader.read_any_message_signed::<MavMessage>(None),
-        };
-        match r {
-            Ok((h, m)) => {
-                any = true;
-                f(h, m);
+    use mavlink::consts::{v1, v2, CHECKSUM_SIZE, PAYLOAD_LEN_OFFSET, STX_SIZE};
+    use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, Message};
+    const STX_V1: u8 = 0xFE;
+    const STX_V2: u8 = 0xFD;
+    let (mut at, mut any) = (0usize, false);
+    while at < datagram.len() {
+        let rest = &datagram[at..];
+        let marker = rest[0];
+        let frame_len = match marker {
+            STX_V2 if rest.len() > v2::INCOMPAT_FLAGS_OFFSET => {
+                let flags = rest[v2::INCOMPAT_FLAGS_OFFSET];
+                if flags & !v2::SUPPORTED_IFLAGS != 0 {
+                    None
+                } else {
+                    let header = v2::MIN_HEADER_SIZE
+                        + if flags & v2::IFLAG_SYSID32 != 0 { v2::SYSID32_EXTRA_HEADER_SIZE } else { 0 };
+                    let signature = if flags & v2::IFLAG_SIGNED != 0 { v2::SIGNATURE_SIZE } else { 0 };
+                    Some(STX_SIZE + header + usize::from(rest[PAYLOAD_LEN_OFFSET]) + CHECKSUM_SIZE + signature)
+                }
             }
-            // End of this datagram (or an unparsable rest of it).
-            Err(_) => return any,
+            // Signed input is MAVLink 2 only.
+            STX_V1 if verify.is_none() && rest.len() > PAYLOAD_LEN_OFFSET => {
+                Some(STX_SIZE + v1::HEADER_SIZE + usize::from(rest[PAYLOAD_LEN_OFFSET]) + CHECKSUM_SIZE)
+            }
+            _ => None,
+        };
+        let Some(n) = frame_len.filter(|&n| n <= rest.len()) else {
+            at += 1;
+            continue;
+        };
+        let decoded = if marker == STX_V2 {
+            let mut raw = MAVLinkV2MessageRaw::new();
+            raw.as_mut_slice()[..n].copy_from_slice(&rest[..n]);
+            if !raw.has_valid_crc::<MavMessage>() || verify.is_some_and(|v| !v.verify_signature(&raw)) {
+                None
+            } else {
+                let h = MavHeader {
+                    system_id: raw.system_id(),
+                    component_id: raw.component_id(),
+                    sequence: raw.sequence(),
+                };
+                Some(MavMessage::parse(MavlinkVersion::V2, raw.message_id(), raw.payload()).map(|m| (h, m)))
+            }
+        } else {
+            let mut raw = MAVLinkV1MessageRaw::new();
+            raw.as_mut_slice()[..n].copy_from_slice(&rest[..n]);
+            if !raw.has_valid_crc::<MavMessage>() {
+                None
+            } else {
+                let h = MavHeader {
+                    system_id: u32::from(raw.system_id()),
+                    component_id: raw.component_id(),
+                    sequence: raw.sequence(),
+                };
+                Some(MavMessage::parse(MavlinkVersion::V1, u32::from(raw.message_id()), raw.payload()).map(|m| (h, m)))
+            }
+        };
+        match decoded {
+            // Not a frame: resynchronise one byte on, as a stream decoder does.
+            None => at += 1,
+            Some(parsed) => {
+                at += n;
+                if let Ok((h, m)) = parsed {
+                    any = true;
+                    f(h, m);
+                }
+            }
         }
     }
+    any
 }
 
 fn resolve(addr: &str) -> io::Result<SocketAddr> {
@@ -535,8 +607,9 @@ impl Transport {
                     // udpin before the first datagram: nobody to talk to yet.
                     return Ok(());
                 };
-                let buf = encode(header, msg, &u.seq, u.sign.as_ref()).map_err(SendError::Failed)?;
-                u.sock.send_to(&buf, dest).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
+                let mut buf = [0u8; MAX_FRAME];
+                let n = encode(header, msg, &u.seq, u.sign.as_ref(), &mut buf).map_err(SendError::Failed)?;
+                u.sock.send_to(&buf[..n], dest).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
             }
         }
     }
