@@ -334,7 +334,10 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
             }
         })
     };
-    let mut link = Link::open(
+    // Journaled when recorded (`link_inputs.jsonl`, `setpoints.jsonl`): held until the
+    // recorder is there.
+    let open = if recorder_params.enabled { Link::open_journaled } else { Link::open };
+    let mut link = open(
         &link_params,
         LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: max_speed },
         Some(events),
@@ -362,6 +365,9 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     let frames_kind = recorder.as_ref().map(Recorder::frames_kind);
     if let Some(r) = &recorder {
         let _ = sink.set(r.events());
+        link.attach_journal(r.link_journal());
+    } else {
+        link.close_journal();
     }
     let recorder = Arc::new(Mutex::new(recorder));
 

@@ -12,6 +12,9 @@
 //! - `telemetry.jsonl`: the core's per-frame record in the replay schema (`crate::telemetry`),
 //!   one line per frame in `frames.y4m`, in the same order;
 //! - `events.jsonl`: link and flight events (`{"t_s", "frame", "event", "text"}`);
+//! - `link_inputs.jsonl` and `setpoints.jsonl`: the link's journal, what its supervisor was told
+//!   and every message it sent (`crate::link::journal`), so that `follower replay FLIGHT_DIR`
+//!   re-runs the link's decisions too;
 //! - `flight.json`: what flew (source, link, config file, model, versions) and, at the end,
 //!   the counters (frames, drops, why recording stopped);
 //! - `config.toml`: a copy of the config file used, if any.
@@ -162,6 +165,11 @@ pub struct RecorderStats {
     pub events_written: u64,
     /// Events dropped because the queue was full.
     pub events_dropped_queue_full: u64,
+    /// Lines of the link's journal written (`link_inputs.jsonl` and `setpoints.jsonl`).
+    pub link_lines_written: u64,
+    /// Lines of the link's journal dropped because the queue was full (a replay of the link
+    /// then stops at the gap).
+    pub link_lines_dropped_queue_full: u64,
     /// Items discarded after recording stopped.
     pub discarded_after_stop: u64,
     /// Bytes written by this flight.
@@ -181,6 +189,18 @@ enum Item {
         telemetry: Vec<u8>,
     },
     Event(Vec<u8>),
+    /// An input of the link's supervisor (`link_inputs.jsonl`).
+    LinkInput {
+        n: u64,
+        t_ns: u64,
+        input: crate::link::journal::LinkInput,
+    },
+    /// A message the link sent (`setpoints.jsonl`).
+    Sent {
+        t_ns: u64,
+        system_id: u32,
+        msg: mavlink::dialects::common::MavMessage,
+    },
     Stop,
 }
 
@@ -188,6 +208,9 @@ enum Item {
 struct Shared {
     steps_dropped: AtomicU64,
     events_dropped: AtomicU64,
+    link_dropped: AtomicU64,
+    /// Steps in the queue (at most `queue_steps`: the queue also carries the link's lines).
+    steps_queued: std::sync::atomic::AtomicUsize,
     stopped: AtomicBool,
     /// Spent (frame, telemetry line) buffers back from the writer, reused by the next steps:
     /// steady state allocates neither.
@@ -214,10 +237,43 @@ impl Shared {
     }
 }
 
+/// Room in the queue for the link's journal and events beyond `queue_steps` steps: a few
+/// seconds of its inputs (about 150 a second with ATTITUDE at 50 Hz).
+const LINK_QUEUE: usize = 1024;
+
+/// The link's journal into the flight folder (`link_inputs.jsonl`, `setpoints.jsonl`; see
+/// `crate::link::journal`). Never blocks: a full queue drops the line and counts it.
+pub struct LinkJournal {
+    tx: SyncSender<Item>,
+    shared: Arc<Shared>,
+}
+
+impl LinkJournal {
+    fn push(&self, item: Item) {
+        if self.shared.stopped.load(Ordering::Relaxed) {
+            return;
+        }
+        if self.tx.try_send(item).is_err() {
+            self.shared.link_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+impl crate::link::journal::LinkTap for LinkJournal {
+    fn input(&self, n: u64, t_ns: u64, input: crate::link::journal::LinkInput) {
+        self.push(Item::LinkInput { n, t_ns, input });
+    }
+    fn sent(&self, t_ns: u64, system_id: u32, msg: &mavlink::dialects::common::MavMessage) {
+        self.push(Item::Sent { t_ns, system_id, msg: msg.clone() });
+    }
+}
+
 /// The running recorder.
 pub struct Recorder {
     tx: SyncSender<Item>,
     shared: Arc<Shared>,
+    /// `queue_steps`.
+    step_cap: usize,
     writer: Option<JoinHandle<RecorderStats>>,
     folder: PathBuf,
     frames: FramesKind,
@@ -332,9 +388,11 @@ impl Recorder {
             y4m: LineFile::new(open("frames.y4m")?),
             telemetry: LineFile::new(open("telemetry.jsonl")?),
             events: LineFile::new(open("events.jsonl")?),
+            link_inputs: Some(LineFile::new(open("link_inputs.jsonl")?)),
+            setpoints: Some(LineFile::new(open("setpoints.jsonl")?)),
             y4m_header: None,
         };
-        let (tx, rx) = sync_channel(params.queue_steps);
+        let (tx, rx) = sync_channel(params.queue_steps + LINK_QUEUE);
         let shared = Arc::new(Shared::default());
         let budget = params.max_total_bytes.saturating_sub(used + dir_size(&folder) + RESERVE);
         let w = WriterState {
@@ -348,12 +406,14 @@ impl Recorder {
             meta: meta_json,
             stats: RecorderStats::default(),
             frame_line: String::with_capacity(96),
+            link_line: String::with_capacity(1024),
         };
         let writer = std::thread::Builder::new().name("flight-recorder".into()).spawn(move || w.run())?;
         tracing::info!(folder = %folder.display(), "flight recorder on");
         Ok(Some(Recorder {
             tx,
             shared,
+            step_cap: params.queue_steps,
             writer: Some(writer),
             folder,
             frames: params.frames,
@@ -390,6 +450,10 @@ impl Recorder {
         if self.shared.stopped.load(Ordering::Relaxed) {
             return false;
         }
+        if self.shared.steps_queued.load(Ordering::Relaxed) >= self.step_cap {
+            self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
+            return false;
+        }
         let StepBufs { mut frame, mut telemetry } =
             self.shared.pool.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
         frame.clear();
@@ -409,7 +473,10 @@ impl Recorder {
             telemetry,
         };
         match self.tx.try_send(item) {
-            Ok(()) => true,
+            Ok(()) => {
+                self.shared.steps_queued.fetch_add(1, Ordering::Relaxed);
+                true
+            }
             Err(TrySendError::Full(Item::Step { frame, telemetry, .. }))
             | Err(TrySendError::Disconnected(Item::Step { frame, telemetry, .. })) => {
                 self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
@@ -418,6 +485,11 @@ impl Recorder {
             }
             Err(_) => false,
         }
+    }
+
+    /// The link's journal into this flight's folder (`Link::attach_journal`).
+    pub fn link_journal(&self) -> Arc<LinkJournal> {
+        Arc::new(LinkJournal { tx: self.tx.clone(), shared: self.shared.clone() })
     }
 
     /// A handle for events (e.g. the link's).
@@ -528,6 +600,9 @@ struct Files {
     y4m: LineFile,
     telemetry: LineFile,
     events: LineFile,
+    /// The link's journal (none in some unit tests).
+    link_inputs: Option<LineFile>,
+    setpoints: Option<LineFile>,
     y4m_header: Option<(usize, usize)>,
 }
 
@@ -543,6 +618,8 @@ struct WriterState {
     stats: RecorderStats,
     /// The Y4M `FRAME` line being written (reused).
     frame_line: String,
+    /// The link journal's line being written (reused).
+    link_line: String,
 }
 
 /// Replaces `path` with `data` through a temporary file and a rename, so that a write that
@@ -588,6 +665,7 @@ impl WriterState {
         self.sync_all();
         self.stats.steps_dropped_queue_full = self.shared.steps_dropped.load(Ordering::Relaxed);
         self.stats.events_dropped_queue_full = self.shared.events_dropped.load(Ordering::Relaxed);
+        self.stats.link_lines_dropped_queue_full = self.shared.link_dropped.load(Ordering::Relaxed);
         // Final counters into flight.json (best effort: the disk may be full).
         let mut meta = self.meta.clone();
         meta["ended_unix_s"] = serde_json::json!(unix_now());
@@ -625,6 +703,7 @@ impl WriterState {
     fn write(&mut self, item: Item) {
         match item {
             Item::Step { frame, width, height, t_s, index, attitude, telemetry } => {
+                self.shared.steps_queued.fetch_sub(1, Ordering::Relaxed);
                 let header = match self.files.y4m_header {
                     None => {
                         let (n, d) = fps_ratio(self.fps);
@@ -665,11 +744,33 @@ impl WriterState {
                     self.stats.events_written += 1;
                 }
             }
+            Item::LinkInput { n, t_ns, input } => {
+                crate::link::journal::write_input_line(&mut self.link_line, n, t_ns, &input);
+                self.write_link_line(true);
+            }
+            Item::Sent { t_ns, system_id, msg } => {
+                crate::link::journal::write_sent_line(&mut self.link_line, t_ns, system_id, &msg);
+                self.write_link_line(false);
+            }
             Item::Stop => {}
         }
         // Write out whole units as they accumulate (one write call each buffer).
-        if self.files.y4m.pending() >= 1 << 16 || self.files.telemetry.pending() >= 1 << 15 {
+        let link_pending = self.files.link_inputs.as_ref().map_or(0, LineFile::pending)
+            + self.files.setpoints.as_ref().map_or(0, LineFile::pending);
+        if self.files.y4m.pending() >= 1 << 16 || self.files.telemetry.pending() >= 1 << 15 || link_pending >= 1 << 16 {
             self.flush_all();
+        }
+    }
+
+    fn write_link_line(&mut self, input: bool) {
+        let present = if input { self.files.link_inputs.is_some() } else { self.files.setpoints.is_some() };
+        if !present || !self.charge(self.link_line.len()) {
+            return;
+        }
+        let file = if input { self.files.link_inputs.as_mut() } else { self.files.setpoints.as_mut() };
+        if let Some(f) = file {
+            f.buf.extend_from_slice(self.link_line.as_bytes());
+            self.stats.link_lines_written += 1;
         }
     }
 
@@ -692,7 +793,9 @@ impl WriterState {
             }
         };
         let events = self.files.events.flush();
-        if let Some(e) = [steps, events].into_iter().find_map(Result::err) {
+        let inputs = self.files.link_inputs.as_mut().map_or(Ok(()), LineFile::flush);
+        let sent = self.files.setpoints.as_mut().map_or(Ok(()), LineFile::flush);
+        if let Some(e) = [steps, events, inputs, sent].into_iter().find_map(Result::err) {
             self.stop(format!("write error: {e}"));
         }
     }
@@ -703,6 +806,8 @@ impl WriterState {
             self.files.y4m.file.sync_data(),
             self.files.telemetry.file.sync_data(),
             self.files.events.file.sync_data(),
+            self.files.link_inputs.as_ref().map_or(Ok(()), |f| f.file.sync_data()),
+            self.files.setpoints.as_ref().map_or(Ok(()), |f| f.file.sync_data()),
         ];
         if let Some(e) = r.into_iter().find_map(Result::err) {
             self.stop(format!("write error: {e}"));
@@ -863,7 +968,14 @@ mod tests {
         let shared = Arc::new(Shared::default());
         let w = WriterState {
             rx,
-            files: Files { y4m: lf(), telemetry: lf(), events: lf(), y4m_header: None },
+            files: Files {
+                y4m: lf(),
+                telemetry: lf(),
+                events: lf(),
+                link_inputs: None,
+                setpoints: None,
+                y4m_header: None,
+            },
             shared: shared.clone(),
             budget: u64::MAX,
             fps: 20.0,
@@ -872,6 +984,7 @@ mod tests {
             meta: serde_json::json!({}),
             stats: RecorderStats::default(),
             frame_line: String::new(),
+            link_line: String::new(),
         };
         let h = std::thread::spawn(move || w.run());
         for k in 0..5 {
@@ -906,7 +1019,14 @@ mod tests {
         let (_tx, rx) = sync_channel(1);
         Some(WriterState {
             rx,
-            files: Files { y4m, telemetry, events: real("events.jsonl"), y4m_header: None },
+            files: Files {
+                y4m,
+                telemetry,
+                events: real("events.jsonl"),
+                link_inputs: None,
+                setpoints: None,
+                y4m_header: None,
+            },
             shared: Arc::new(Shared::default()),
             budget: u64::MAX,
             fps: 20.0,
@@ -915,6 +1035,7 @@ mod tests {
             meta: serde_json::json!({}),
             stats: RecorderStats::default(),
             frame_line: String::new(),
+            link_line: String::new(),
         })
     }
 

@@ -9,7 +9,7 @@
 //!   MAVLink encode on this thread), the sender thread's keepalive and HEARTBEAT, the reader
 //!   thread's decode;
 //! - the flight recorder, `Recorder::step_model_input`, and its writer thread (frames, telemetry,
-//!   its periodic flush and sync).
+//!   the link's journal of inputs and sent messages, its periodic flush and sync).
 //!
 //! A counting global allocator counts every allocation of every thread of the process while the
 //! window is open, except the autopilot's (the peer, not the follower). The window opens after
@@ -236,12 +236,13 @@ fn main() {
     let link_params =
         LinkConfig { address, attitude_derotation: true, ..LinkConfig::default() }.validate(d.path()).unwrap();
     let failsafe = cfg.raw.failsafe.validate().unwrap().settings(FPS);
-    let mut link = Link::open(
+    let mut link = Link::open_journaled(
         &link_params,
         LinkOptions { engage: false, failsafe, max_speed_mps: cfg.control.max_speed_mps },
         Some(sink),
     )
     .unwrap();
+    link.attach_journal(recorder.link_journal());
 
     let mut pipeline = follower::pipeline::Pipeline::from_config(&cfg).unwrap();
     let (iw, ih) = pipeline.input_size();
@@ -295,6 +296,8 @@ fn main() {
     link.shutdown();
     let folder = recorder.folder().to_path_buf();
     let written = recorder.finish(Duration::from_secs(5));
+    let journal = std::fs::read_to_string(folder.join("link_inputs.jsonl")).unwrap().lines().count();
+    let sent = std::fs::read_to_string(folder.join("setpoints.jsonl")).unwrap().lines().count();
     stop.store(true, Ordering::SeqCst);
     ap.join().unwrap();
 
@@ -313,6 +316,8 @@ fn main() {
     );
     assert_eq!(recorded, frames, "every step was handed to the recorder");
     assert_eq!(written.steps_written, frames as u64, "the recorder wrote every step: {written:?}");
+    assert!(journal > 2 * frames && sent > frames, "the link's journal: {journal} inputs, {sent} messages sent");
+    assert_eq!(written.link_lines_dropped_queue_full, 0, "{written:?}");
 
     assert_eq!(
         allocations,

@@ -108,7 +108,9 @@ fn peer(test: &str, script: &str, run: &Run, extra: &[&str], timeout: Duration) 
 }
 
 /// `follower replay` of a recorded flight's frames with its config gives the flight's
-/// telemetry again, byte for byte (the core reads no clock).
+/// telemetry again, byte for byte (the core reads no clock); and `follower replay FLIGHT_DIR
+/// --setpoints FILE`, which re-runs the link's supervisor and failsafe on the recorded autopilot
+/// messages, turns and times, writes every message the flight sent, byte for byte.
 fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
     let replayed = run.dir.path().join("replay.jsonl");
     let o = common::follower(&[
@@ -124,6 +126,29 @@ fn assert_replay_matches(run: &Run, folder: &Path, what: &str) {
     let a = std::fs::read_to_string(folder.join("telemetry.jsonl")).unwrap();
     let b = std::fs::read_to_string(&replayed).unwrap();
     assert_eq!(a, b, "the replay of {what} differs from the flight");
+
+    let setpoints = run.dir.path().join("setpoints_replayed.jsonl");
+    let telemetry = run.dir.path().join("replay_of_folder.jsonl");
+    let o = common::follower(&[
+        "replay",
+        folder.to_str().unwrap(),
+        "--setpoints",
+        setpoints.to_str().unwrap(),
+        "--telemetry",
+        telemetry.to_str().unwrap(),
+        "--no-progress",
+    ]);
+    assert!(o.status.success(), "{}", common::text(&o));
+    assert_eq!(a, std::fs::read_to_string(&telemetry).unwrap(), "the folder's replay of {what} differs");
+    let flown = std::fs::read_to_string(folder.join("setpoints.jsonl")).unwrap();
+    let again = std::fs::read_to_string(&setpoints).unwrap();
+    let velocity = flown.lines().filter(|l| l.contains("SET_POSITION_TARGET_LOCAL_NED")).count();
+    assert!(velocity > 20, "{what}: {velocity} setpoints in the flight's setpoints.jsonl");
+    for (k, (x, y)) in flown.lines().zip(again.lines()).enumerate() {
+        assert_eq!(x, y, "{what}: message {k} the link re-run would send differs from the one it sent");
+    }
+    assert_eq!(flown.lines().count(), again.lines().count(), "{what}: messages sent vs re-run");
+    assert_eq!(flown, again, "{what}: the re-run link's messages are the flight's, byte for byte");
 }
 
 /// The one flight folder under `run`'s recorder dir.

@@ -38,16 +38,22 @@
 //!   signed input is dropped.
 //! - Events (found, lost, mode changes, failsafe reasons, commands, STATUSTEXTs) go to an
 //!   [`EventSink`]; the flight recorder writes them as JSON lines.
+//! - Every decision above is the pure [`Supervisor`]'s (`supervisor`): the threads feed it
+//!   under one lock (the desk) and carry out its actions. With [`Link::open_journaled`] each of
+//!   its inputs, and every message sent, goes to the flight recorder (`journal`), so a replay
+//!   re-runs the link's decisions exactly.
 
 pub mod autopilot;
 #[doc(hidden)]
 pub mod fuzzing;
+pub mod journal;
 pub mod messages;
 pub mod supervisor;
 pub mod transport;
 
 use crate::failsafe::{FailsafeSettings, ModeInput, TrackInput};
 use autopilot::AutopilotKind;
+use journal::LinkInput;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
 use mavlink::MavHeader;
 use serde::Deserialize;
@@ -483,6 +489,8 @@ struct Shared {
     t0: Instant,
     params: LinkParams,
     events: EventSink,
+    /// The journal (`journal`), when the flight is recorded.
+    journal: Option<journal::DeferredTap>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -528,6 +536,39 @@ pub struct Link {
 impl Link {
     /// Opens the connection and starts the reader and sender threads.
     pub fn open(params: &LinkParams, opts: LinkOptions, events: Option<EventSink>) -> Result<Link, LinkError> {
+        Self::open_inner(params, opts, events, false)
+    }
+
+    /// [`Link::open`], keeping a journal of the supervisor's inputs and of what is sent
+    /// (`journal`), held until [`Link::attach_journal`] (or dropped at [`Link::close_journal`]).
+    pub fn open_journaled(
+        params: &LinkParams,
+        opts: LinkOptions,
+        events: Option<EventSink>,
+    ) -> Result<Link, LinkError> {
+        Self::open_inner(params, opts, events, true)
+    }
+
+    /// The journal goes to `tap` from now on, starting with what was held since the link opened.
+    pub fn attach_journal(&self, tap: Arc<dyn journal::LinkTap>) {
+        if let Some(j) = &self.shared.journal {
+            j.attach(tap);
+        }
+    }
+
+    /// No journal after all (recording is off): drop what was held.
+    pub fn close_journal(&self) {
+        if let Some(j) = &self.shared.journal {
+            j.close();
+        }
+    }
+
+    fn open_inner(
+        params: &LinkParams,
+        opts: LinkOptions,
+        events: Option<EventSink>,
+        journaled: bool,
+    ) -> Result<Link, LinkError> {
         let address = params.address.clone();
         let signing =
             params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
@@ -553,6 +594,7 @@ impl Link {
             t0,
             params: params.clone(),
             events: events.unwrap_or_else(|| Arc::new(|_| {})),
+            journal: journaled.then(journal::DeferredTap::default),
         });
         let r = shared.clone();
         std::thread::Builder::new()
@@ -572,9 +614,10 @@ impl Link {
     /// with the frame's time) goes out at once, on the caller's thread.
     pub fn propose(&self, p: Proposal) {
         let sh = &self.shared;
+        let mut g = lock(&sh.desk);
         let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let mut g = lock(&sh.desk);
+        sh.journal(now, || LinkInput::Propose(p));
         let Desk { sup, actions } = &mut *g;
         sup.propose(now, &ap, p, actions);
         sh.execute(sup, &ap, now, actions);
@@ -586,9 +629,10 @@ impl Link {
     /// a frame timeout later.
     pub fn frames_stalled(&self) {
         let sh = &self.shared;
+        let mut g = lock(&sh.desk);
         let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let mut g = lock(&sh.desk);
+        sh.journal(now, || LinkInput::Stalled);
         let Desk { sup, actions } = &mut *g;
         sup.frames_stalled(now, &ap, actions);
         sh.execute(sup, &ap, now, actions);
@@ -672,8 +716,29 @@ impl Shared {
         }
     }
 
-    fn send(&self, ap: &ApState, msg: &MavMessage) -> bool {
-        match self.tr.send(&self.header(ap), msg) {
+    /// Journals an input (built only when the flight is journaled). Called with the desk held,
+    /// so that the journal's order is the order of effect.
+    fn journal(&self, now: Instant, input: impl FnOnce() -> LinkInput) {
+        if let Some(j) = &self.journal {
+            j.input(journal::ns_since(self.t0, now), input());
+        }
+    }
+
+    fn send(&self, ap: &ApState, msg: &MavMessage, now: Instant) -> bool {
+        let header = self.header(ap);
+        let sent = self.send_header(&header, msg);
+        if let Some(j) = &self.journal {
+            if sent {
+                j.sent(journal::ns_since(self.t0, now), header.system_id, msg);
+            } else {
+                j.input(journal::ns_since(self.t0, now), LinkInput::SendFailed);
+            }
+        }
+        sent
+    }
+
+    fn send_header(&self, header: &MavHeader, msg: &MavMessage) -> bool {
+        match self.tr.send(header, msg) {
             Ok(()) => true,
             // Reported once by the reader (`port_lost`), not once per message.
             Err(transport::SendError::PortDown) => false,
@@ -698,7 +763,7 @@ impl Shared {
         for a in actions.drain(..) {
             match a {
                 Action::Send { msg, what } => {
-                    let sent = self.send(ap, &msg);
+                    let sent = self.send(ap, &msg, now);
                     match what {
                         Sent::Setpoint { nonzero, keepalive } => {
                             if sent {
@@ -730,11 +795,13 @@ impl Shared {
 
     /// Queues a STATUSTEXT (sent by the sender at the rate limit).
     fn say(&self, severity: MavSeverity, text: String) {
-        let ap = *lock(&self.ap);
         let mut g = lock(&self.desk);
+        let ap = *lock(&self.ap);
+        let now = Instant::now();
+        self.journal(now, || LinkInput::Say { severity, text: text.clone() });
         let Desk { sup, actions } = &mut *g;
         sup.say(severity, text, actions);
-        self.execute(sup, &ap, Instant::now(), actions);
+        self.execute(sup, &ap, now, actions);
         drop(g);
         self.wake.notify_one();
     }
@@ -815,10 +882,14 @@ fn reader_loop(shared: &Shared) {
 /// the reopened port; the texts wait in the queue until then.
 fn port_lost(shared: &Shared, why: String) {
     bump(&shared.counters.port_losses);
-    lock(&shared.ap).port_lost = true;
-    let ap = *lock(&shared.ap);
-    let now = Instant::now();
     let mut g = lock(&shared.desk);
+    let ap = {
+        let mut ap = lock(&shared.ap);
+        ap.port_lost = true;
+        *ap
+    };
+    let now = Instant::now();
+    shared.journal(now, || LinkInput::PortLost { why: why.clone() });
     let Desk { sup, actions } = &mut *g;
     sup.port_lost(now, &why, actions);
     shared.execute(sup, &ap, now, actions);
@@ -827,9 +898,10 @@ fn port_lost(shared: &Shared, why: String) {
 /// The serial port is open again: HEARTBEAT and setpoints resume at once (zero until the
 /// autopilot's next HEARTBEAT).
 fn port_back(shared: &Shared) {
+    let mut g = lock(&shared.desk);
     let ap = *lock(&shared.ap);
     let now = Instant::now();
-    let mut g = lock(&shared.desk);
+    shared.journal(now, || LinkInput::PortBack);
     let Desk { sup, actions } = &mut *g;
     sup.port_back(now, &shared.params.address, actions);
     shared.execute(sup, &ap, now, actions);
@@ -838,7 +910,15 @@ fn port_back(shared: &Shared) {
 }
 
 fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
-    apply_message(&mut lock(&shared.ap), shared.params.autopilot_system_id, header, msg, Instant::now());
+    if shared.journal.is_some() && journal::journals(msg) {
+        // Under the desk, like every other input, so the journal has it in its place.
+        let _desk = lock(&shared.desk);
+        let now = Instant::now();
+        apply_message(&mut lock(&shared.ap), shared.params.autopilot_system_id, header, msg, now);
+        shared.journal(now, || LinkInput::Message { header, msg: msg.clone() });
+    } else {
+        apply_message(&mut lock(&shared.ap), shared.params.autopilot_system_id, header, msg, Instant::now());
+    }
 }
 
 /// What one message from the autopilot changes in the link's view of it (`wanted_sysid`:
@@ -883,15 +963,18 @@ fn apply_message(ap: &mut ApState, wanted_sysid: Option<u8>, header: MavHeader, 
 /// transport drained, then the mark that [`LinkStopper::stop`] waits for.
 fn sender_loop(sh: Arc<Shared>) {
     loop {
+        let mut g = lock(&sh.desk);
         let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let mut g = lock(&sh.desk);
         let Desk { sup, actions } = &mut *g;
         if sh.stop.load(Ordering::SeqCst) && !sup.stopping() {
             // From now on only zero goes out (`propose` and `frames_stalled` do nothing).
+            sh.journal(now, || LinkInput::Stop);
             sup.stop();
         }
-        let next = sup.tick(now, &ap, sh.tr.is_down(), actions);
+        let port_down = sh.tr.is_down();
+        sh.journal(now, || LinkInput::Tick { port_down });
+        let next = sup.tick(now, &ap, port_down, actions);
         sh.execute(sup, &ap, now, actions);
         let frame = sup.frame();
         match next {

@@ -648,7 +648,7 @@ impl Supervisor {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::failsafe::{FailsafeSettings, LostLeaderAction};
     use crate::link::autopilot::AutopilotKind;
@@ -658,8 +658,9 @@ mod tests {
     const PX4_OFFBOARD_CUSTOM_MODE: u32 = PX4_MAIN_MODE_OFFBOARD << 16;
     use std::path::Path;
 
-    /// A supervisor at `t0` with the shipped defaults (`engage`: `--engage`).
-    fn supervisor(engage: bool, t0: Instant) -> Supervisor {
+    /// The shipped link defaults, and the tests' failsafe (frames time out after 0.1 s, the
+    /// autopilot after 5 s, the leader after 3 s; hover), at most 2 m/s.
+    pub(crate) fn test_link(engage: bool) -> (LinkParams, LinkOptions) {
         let params = LinkConfig::default().validate(Path::new("/")).unwrap();
         let failsafe = FailsafeSettings {
             frame_timeout_s: 0.1,
@@ -667,7 +668,13 @@ mod tests {
             lost_leader_timeout_s: 3.0,
             lost_leader_action: LostLeaderAction::Hover,
         };
-        Supervisor::new(&params, LinkOptions { engage, failsafe, max_speed_mps: 2.0 }, t0)
+        (params, LinkOptions { engage, failsafe, max_speed_mps: 2.0 })
+    }
+
+    /// A supervisor at `t0` with [`test_link`] (`engage`: `--engage`).
+    fn supervisor(engage: bool, t0: Instant) -> Supervisor {
+        let (params, opts) = test_link(engage);
+        Supervisor::new(&params, opts, t0)
     }
 
     fn settings(s: &Supervisor) -> FailsafeSettings {

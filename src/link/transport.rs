@@ -210,7 +210,7 @@ fn signing_data(signing: &Option<Signing>, sign_outgoing: bool) -> Option<Signin
 }
 
 /// The longest MAVLink 2 frame: 10 header bytes, 255 payload, 2 checksum, 13 signature.
-const MAX_FRAME: usize = 280;
+pub(crate) const MAX_FRAME: usize = 280;
 
 /// One message as MAVLink 2 bytes in a stack buffer (no allocation per message), with the
 /// transport's own sequence number, signed when `sign` is set. Returns the frame's length.
