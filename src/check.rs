@@ -625,7 +625,7 @@ fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
             while !stop.load(Ordering::SeqCst) {
                 match conn.recv() {
                     Ok((header, MavMessage::HEARTBEAT(hb))) => {
-                        let mut h = heard.lock().unwrap_or_else(|e| e.into_inner());
+                        let mut h = crate::civil::lock(&heard);
                         h.messages += 1;
                         let sysid = header.system_id;
                         let wanted = params.autopilot_system_id.is_none_or(|w| u32::from(w) == sysid);
@@ -645,7 +645,7 @@ fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
                         let _ = tx.send(Ok(detail));
                         return;
                     }
-                    Ok(_) => heard.lock().unwrap_or_else(|e| e.into_inner()).messages += 1,
+                    Ok(_) => crate::civil::lock(&heard).messages += 1,
                     Err(_) => std::thread::sleep(Duration::from_millis(20)),
                 }
             }
@@ -656,7 +656,7 @@ fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
     }
     let r = rx.recv_timeout(timeout);
     stop.store(true, Ordering::SeqCst);
-    let heard = heard.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    let heard = crate::civil::lock(&heard).clone();
     match r {
         Ok(Ok(d)) => Line::new(
             "heartbeat",
@@ -785,20 +785,9 @@ fn check_recorder(p: &RecorderParams, cfg: &Config, req: &CaptureRequest) -> Lin
 // clock
 // ---------------------------------------------------------------------------------------------
 
-/// UTC date and time, `YYYY-MM-DD HH:MM:SS UTC` (days-to-civil, proleptic Gregorian).
+/// UTC date and time, `YYYY-MM-DD HH:MM:SS UTC`.
 pub fn utc_string(unix_s: i64) -> String {
-    let days = unix_s.div_euclid(86_400);
-    let secs = unix_s.rem_euclid(86_400);
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02} UTC", secs / 3600, secs / 60 % 60, secs % 60)
+    crate::civil::Utc::from_unix(unix_s).to_string()
 }
 
 /// The verdict on the clock: `now` and the build time, Unix seconds.
@@ -858,13 +847,6 @@ mod tests {
         assert!(parse_serial("udpout:127.0.0.1:14540").is_none());
         assert!(matches!(parse_serial("serial:/dev/ttyACM0"), Some(Err(_))));
         assert!(matches!(parse_serial("serial:/dev/ttyACM0:fast"), Some(Err(_))));
-    }
-
-    #[test]
-    fn utc_dates() {
-        assert_eq!(utc_string(0), "1970-01-01 00:00:00 UTC");
-        assert_eq!(utc_string(951_782_400), "2000-02-29 00:00:00 UTC");
-        assert_eq!(utc_string(1_798_761_599), "2026-12-31 23:59:59 UTC");
     }
 
     #[test]

@@ -19,11 +19,18 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::Vector3;
 use serde::Deserialize;
 
+// The core modules own their validated sections; this loader builds them (and re-exports them
+// for its users). No core module depends on this one (tests/module_graph.rs).
+pub use crate::control::ControlConfig;
+pub use crate::localise::{mount_rotation, CameraConfig, LeaderConfig};
 use crate::measure::BlobMode;
+pub use crate::measure::MeasureConfig;
 use crate::range::RangeModelMode;
+pub use crate::segment::{InferenceConfig, BLOB_AREA_GAIN_RANGE};
+pub use crate::track::TrackConfig;
 
 /// A configuration error; the message names the offending key where there is one.
 #[derive(Debug, thiserror::Error)]
@@ -242,9 +249,6 @@ impl Default for RawInference {
     }
 }
 
-/// The blob area gains a config or a model file may declare, inclusive.
-pub const BLOB_AREA_GAIN_RANGE: (f64, f64) = (0.05, 20.0);
-
 /// `[measure]`: from heatmap to blob (eqs. 6-9).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -381,113 +385,6 @@ pub struct Config {
     // -- Live-flight sections (issue 4) go here: source, link, failsafe, recorder. --
     /// The raw file as read, for sections validated by their own modules.
     pub raw: RawConfig,
-}
-
-#[derive(Debug, Clone)]
-pub struct CameraConfig {
-    /// Horizontal / vertical field of view, radians.
-    pub hfov_rad: f64,
-    pub vfov_rad: f64,
-    /// Rotation taking camera-frame vectors (x right, y down, z forward) to body FRD.
-    pub body_from_camera: Matrix3<f64>,
-    /// Camera optical centre in body FRD, metres.
-    pub offset_body_m: Vector3<f64>,
-}
-
-#[derive(Debug, Clone)]
-pub struct LeaderConfig {
-    pub width_m: f64,
-    pub height_m: f64,
-    pub silhouette_fill: f64,
-    pub side_area_m2: f64,
-    pub top_area_m2: f64,
-}
-
-impl LeaderConfig {
-    /// Effective frontal area, m^2 (width * height * fill).
-    pub fn effective_area_m2(&self) -> f64 {
-        self.width_m * self.height_m * self.silhouette_fill
-    }
-
-    /// The apparent-area model's coefficients, m^2: front (width * height * fill), side and
-    /// top (the growth per unit |q_r| and |q_d| of the level-frame ray, right and down): see
-    /// [`crate::localise`].
-    pub fn face_areas_m2(&self) -> Vector3<f64> {
-        Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
-    }
-}
-
-#[derive(Debug, Clone)]
-pub struct InferenceConfig {
-    /// Resolved model path.
-    pub model: PathBuf,
-    /// Resolved library path, if configured.
-    pub onnxruntime_library: Option<PathBuf>,
-    pub input_name: String,
-    pub output_name: String,
-    pub input_width: usize,
-    pub input_height: usize,
-    pub intra_threads: usize,
-    /// CPUs to pin the flight core's thread to (see `crate::affinity`); empty: not pinned.
-    pub cpu_affinity: Vec<usize>,
-    /// `inference.blob_area_gain`: Some(gain) overrides the model's own; None takes the model's
-    /// metadata (1.0 when it has none).
-    pub blob_area_gain: Option<f64>,
-    /// `inference.range_model`: whether the model's fitted range model flies when its file has
-    /// one (`Model`), or range from area with the gain always does (`Area`).
-    pub range_model: RangeModelMode,
-}
-
-#[derive(Debug, Clone)]
-pub struct MeasureConfig {
-    pub threshold: f32,
-    pub min_area_px: usize,
-    pub max_area_frac: f64,
-    /// `measure.blob`.
-    pub blob: BlobMode,
-    /// `measure.hysteresis_threshold`: h_low of the blob features' hysteresis blob, in
-    /// (0, threshold].
-    pub hysteresis_threshold: f32,
-}
-
-#[derive(Debug, Clone)]
-pub struct TrackConfig {
-    pub min_range_m: f64,
-    pub max_range_m: f64,
-    pub acquire_max_range_m: f64,
-    pub accel_std_mps2: f64,
-    pub centroid_std_px: f64,
-    pub range_std_frac: f64,
-    pub min_std_m: f64,
-    pub init_velocity_std_mps: f64,
-    pub gate_mahalanobis_sq: f64,
-    pub lost_after_s: f64,
-    pub reinit_after_s: f64,
-    pub confirm_fixes: u32,
-}
-
-#[derive(Debug, Clone)]
-pub struct ControlConfig {
-    pub formation_offset_m: Vector3<f64>,
-    pub gain_per_s: f64,
-    /// Dead-zone radius, metres (half the configured diameter).
-    pub dead_zone_radius_m: f64,
-    pub max_speed_mps: f64,
-}
-
-/// The mounting rotation: body_from_camera = R_z(yaw) R_y(pitch) R_x(roll) * B, where B maps the
-/// camera axes (x right, y down, z forward) onto a forward-looking camera's body axes
-/// (forward = z_cam, right = x_cam, down = y_cam). Positive pitch tilts the camera up
-/// (aerospace convention: rotation about body y, right-handed).
-pub fn mount_rotation(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> Matrix3<f64> {
-    #[rustfmt::skip]
-    let b = Matrix3::new(
-        0.0, 0.0, 1.0,
-        1.0, 0.0, 0.0,
-        0.0, 1.0, 0.0,
-    );
-    let r = Rotation3::from_euler_angles(roll_rad, pitch_rad, yaw_rad);
-    r.matrix() * b
 }
 
 fn resolve(base: &Path, p: &str) -> PathBuf {
@@ -677,6 +574,19 @@ impl RawConfig {
 }
 
 impl Config {
+    /// The sections the flight core is built from.
+    pub fn core(&self) -> crate::pipeline::CoreParams<'_> {
+        crate::pipeline::CoreParams {
+            base_dir: &self.base_dir,
+            camera: &self.camera,
+            leader: &self.leader,
+            inference: &self.inference,
+            measure: &self.measure,
+            track: &self.track,
+            control: &self.control,
+        }
+    }
+
     /// Read and validate a config file. Relative paths in it resolve against the parent of the
     /// file's folder (the repository root for `config/follower.toml`).
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
@@ -763,6 +673,23 @@ pub enum ResolveError {
     Config(#[from] ConfigError),
     #[error("no current folder: {0}")]
     NoCurrentDir(std::io::Error),
+}
+
+// The core is built from its own parameter structs (`Pipeline::new`); these build it from a
+// whole config, for its callers' convenience, here at the top where the config lives.
+impl crate::pipeline::Pipeline {
+    /// Builds the core with the ONNX Runtime segmenter named by the config.
+    pub fn from_config(cfg: &Config) -> Result<Self, crate::pipeline::PipelineError> {
+        Self::new(cfg.core())
+    }
+
+    /// Builds the core around any segmenter of the configured input size.
+    pub fn with_segmenter(
+        cfg: &Config,
+        segmenter: Box<dyn crate::segment::Segmenter>,
+    ) -> Result<Self, crate::pipeline::PipelineError> {
+        Self::with_segmenter_params(cfg.core(), segmenter)
+    }
 }
 
 #[cfg(test)]

@@ -15,8 +15,17 @@
 
 use nalgebra::Vector3;
 
-use crate::config::ControlConfig;
 use crate::track::TrackState;
+
+/// `[control]`, validated (owned here; `crate::config` loads it).
+#[derive(Debug, Clone)]
+pub struct ControlConfig {
+    pub formation_offset_m: Vector3<f64>,
+    pub gain_per_s: f64,
+    /// Dead-zone radius, metres (half the configured diameter).
+    pub dead_zone_radius_m: f64,
+    pub max_speed_mps: f64,
+}
 
 /// The controller: a plain struct, no I/O, no clock.
 #[derive(Debug, Clone)]

@@ -197,18 +197,6 @@ pub struct FlySummary {
     pub stages: [crate::timing::StageStat; 7],
 }
 
-impl FlySummary {
-    /// The stage timings in one line: `name median/p99 us`, stage by stage.
-    pub fn stage_line(&self) -> String {
-        let parts: Vec<String> = crate::pipeline::StageTimes::NAMES
-            .iter()
-            .zip(&self.stages)
-            .map(|(n, st)| format!("{n} {:.0}/{:.0}", st.median_us, st.p99_us))
-            .collect();
-        format!("{} (median/p99 us)", parts.join(", "))
-    }
-}
-
 impl std::fmt::Display for FlySummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let rate = if self.frames == 0 { 0.0 } else { 100.0 * self.detections as f64 / self.frames as f64 };
@@ -220,7 +208,7 @@ impl std::fmt::Display for FlySummary {
         )?;
         writeln!(f, "detection rate:   {rate:.1} % ({} frames)", self.detections)?;
         writeln!(f, "core commands:    {} frames with a non-zero velocity", self.commands)?;
-        writeln!(f, "stage times:      {}", self.stage_line())?;
+        write!(f, "{}", crate::timing::StageTable(&self.stages))?;
         let l = &self.link;
         writeln!(
             f,
@@ -408,7 +396,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                 tracing::info!("signal while waiting for a frame: stopping from the watchdog");
                 let _ = crate::sdnotify::stopping();
                 stopper.stop(link::STOP_WAIT);
-                let r = recorder.lock().ok().and_then(|mut r| r.take());
+                let r = crate::civil::lock(&recorder).take();
                 if let Some(r) = r {
                     r.event("shutdown", None, "signal: zero velocity sent, recorder flushed");
                     let _ = r.finish(Duration::from_secs(3));
@@ -448,10 +436,8 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     let mut last_corrupt_log: Option<Instant> = None;
     let mut exit = ExitCode::SUCCESS;
     let record_event = |kind: &'static str, frame: Option<u64>, text: String| {
-        if let Ok(r) = recorder.lock() {
-            if let Some(r) = r.as_ref() {
-                r.event(kind, frame, text);
-            }
+        if let Some(r) = crate::civil::lock(&recorder).as_ref() {
+            r.event(kind, frame, text);
         }
     };
     loop {
@@ -509,13 +495,11 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
                 s.frames += 1;
                 s.detections += rec.detected as u64;
                 s.commands += rec.commanding() as u64;
-                if let Ok(mut r) = recorder.lock() {
-                    if let Some(r) = r.as_mut() {
-                        match frames_kind {
-                            Some(FramesKind::Camera) => r.step(frame.luma(), fw, fh, rec),
-                            _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
-                        };
-                    }
+                if let Some(r) = crate::civil::lock(&recorder).as_mut() {
+                    match frames_kind {
+                        Some(FramesKind::Camera) => r.step(frame.luma(), fw, fh, rec),
+                        _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
+                    };
                 }
             }
             Ok(None) => {
@@ -561,10 +545,10 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     link.shutdown();
     s.link = link.stats();
     s.stages = stage_stats.stats();
-    let r = recorder.lock().ok().and_then(|mut r| r.take());
+    let r = crate::civil::lock(&recorder).take();
     if let Some(r) = r {
         if stage_stats.steps() > 0 {
-            r.event("stage_times", None, s.stage_line());
+            r.event("stage_times", None, format!("{:#}", crate::timing::StageTable(&s.stages)));
         }
         r.event("shutdown", None, format!("{}: zero velocity sent", s.ended_by));
         s.recorder = Some(r.finish(Duration::from_secs(5)));

@@ -26,6 +26,7 @@
 //! the core (`timing`). The live edges (camera, MAVLink
 //! link, failsafe, flight recorder, `fly`) are declared below the core.
 
+pub mod civil;
 pub mod cli;
 pub mod config;
 pub mod control;

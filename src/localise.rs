@@ -57,7 +57,7 @@
 //!
 //! Body frame (FRD: x forward, y right, z down, origin at the follower's reference point):
 //! p_body = R_bc p_cam + t, where R_bc = R_z(yaw) R_y(pitch) R_x(roll) B is the configured
-//! mounting (see [`crate::config::mount_rotation`]; B maps a forward-looking camera's axes, so
+//! mounting (see [`mount_rotation`]; B maps a forward-looking camera's axes, so
 //! that with zero angles forward = z_cam, right = x_cam, down = y_cam) and t is the camera's
 //! offset in the body frame.
 //!
@@ -82,7 +82,58 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::config::{CameraConfig, LeaderConfig, TrackConfig};
+use crate::track::TrackConfig;
+use nalgebra::Rotation3;
+
+/// `[camera]`, validated (owned here; `crate::config` loads it).
+#[derive(Debug, Clone)]
+pub struct CameraConfig {
+    /// Horizontal / vertical field of view, radians.
+    pub hfov_rad: f64,
+    pub vfov_rad: f64,
+    /// Rotation taking camera-frame vectors (x right, y down, z forward) to body FRD.
+    pub body_from_camera: Matrix3<f64>,
+    /// Camera optical centre in body FRD, metres.
+    pub offset_body_m: Vector3<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub struct LeaderConfig {
+    pub width_m: f64,
+    pub height_m: f64,
+    pub silhouette_fill: f64,
+    pub side_area_m2: f64,
+    pub top_area_m2: f64,
+}
+
+impl LeaderConfig {
+    /// Effective frontal area, m^2 (width * height * fill).
+    pub fn effective_area_m2(&self) -> f64 {
+        self.width_m * self.height_m * self.silhouette_fill
+    }
+
+    /// The apparent-area model's coefficients, m^2: front (width * height * fill), side and
+    /// top (the growth per unit |q_r| and |q_d| of the level-frame ray, right and down): see
+    /// [`crate::localise`].
+    pub fn face_areas_m2(&self) -> Vector3<f64> {
+        Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
+    }
+}
+
+/// The mounting rotation: body_from_camera = R_z(yaw) R_y(pitch) R_x(roll) * B, where B maps the
+/// camera axes (x right, y down, z forward) onto a forward-looking camera's body axes
+/// (forward = z_cam, right = x_cam, down = y_cam). Positive pitch tilts the camera up
+/// (aerospace convention: rotation about body y, right-handed).
+pub fn mount_rotation(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> Matrix3<f64> {
+    #[rustfmt::skip]
+    let b = Matrix3::new(
+        0.0, 0.0, 1.0,
+        1.0, 0.0, 0.0,
+        0.0, 1.0, 0.0,
+    );
+    let r = Rotation3::from_euler_angles(roll_rad, pitch_rad, yaw_rad);
+    r.matrix() * b
+}
 
 /// The rotation from the body frame (FRD) to the level, yaw-only frame, for roll and pitch in
 /// rad (the autopilot's ATTITUDE convention: Z-Y-X Euler angles, roll about x, pitch about y,
@@ -239,8 +290,9 @@ impl CameraModel {
 
 #[cfg(test)]
 mod tests {
+    use super::mount_rotation;
     use super::*;
-    use crate::config::{mount_rotation, Config};
+    use crate::config::Config;
     use std::path::Path;
 
     fn model() -> CameraModel {

@@ -37,7 +37,18 @@
 //! telemetry only: nothing downstream reads them, and the blob, centroid and area are the same
 //! with or without them.
 
-use crate::config::MeasureConfig;
+/// `[measure]`, validated (owned here; `crate::config` loads it).
+#[derive(Debug, Clone)]
+pub struct MeasureConfig {
+    pub threshold: f32,
+    pub min_area_px: usize,
+    pub max_area_frac: f64,
+    /// `measure.blob`.
+    pub blob: BlobMode,
+    /// `measure.hysteresis_threshold`: h_low of the blob features' hysteresis blob, in
+    /// (0, threshold].
+    pub hysteresis_threshold: f32,
+}
 
 /// Which thresholded pixels make the blob: config key `measure.blob`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -37,13 +37,17 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::config::{Config, TrackConfig};
+use crate::control::ControlConfig;
 use crate::control::Controller;
 use crate::frame::{AreaResizer, FrameRef};
 use crate::localise::{level_from_body, CameraModel, Fix};
+use crate::localise::{CameraConfig, LeaderConfig};
+use crate::measure::MeasureConfig;
 use crate::measure::{Blob, BlobFeatures, BlobFinder, Measurement};
 use crate::range::{RangeEstimator, RangeModel};
+use crate::segment::InferenceConfig;
 use crate::segment::{GainSource, OrtSegmenter, RangeModelSource, SegmentError, Segmenter, RANGE_MODEL_KEY};
+use crate::track::TrackConfig;
 use crate::track::{FixOutcome, Observation, TrackState, Tracker};
 
 /// Why a frame gave no detection (an ordinary value, not an error).
@@ -212,7 +216,7 @@ pub enum PipelineError {
 pub struct Pipeline {
     resizer: AreaResizer,
     segmenter: Box<dyn Segmenter>,
-    measure_cfg: crate::config::MeasureConfig,
+    measure_cfg: MeasureConfig,
     /// Label and flood-fill buffers of `measure.blob = "largest"`, sized for the model input.
     blob_finder: BlobFinder,
     camera: CameraModel,
@@ -221,7 +225,7 @@ pub struct Pipeline {
     range_model: Option<RangeModel>,
     tracker: Tracker,
     controller: Controller,
-    track_cfg: crate::config::TrackConfig,
+    track_cfg: TrackConfig,
     input: Vec<f32>,
     heatmap: Vec<f32>,
     record: StepRecord,
@@ -265,15 +269,29 @@ fn locate(
     Located { fix, filter_m: to_filter(fix.body_m), camera_m: to_filter(camera.offset_body_m), cov }
 }
 
+/// What the core is built from: the validated sections of the config file that it reads
+/// (the loader, `Config::core`, lends them).
+#[derive(Debug, Clone, Copy)]
+pub struct CoreParams<'a> {
+    /// The folder relative paths resolve against.
+    pub base_dir: &'a std::path::Path,
+    pub camera: &'a CameraConfig,
+    pub leader: &'a LeaderConfig,
+    pub inference: &'a InferenceConfig,
+    pub measure: &'a MeasureConfig,
+    pub track: &'a TrackConfig,
+    pub control: &'a ControlConfig,
+}
+
 impl Pipeline {
-    /// Builds the core with the ONNX Runtime segmenter named by the config.
-    pub fn from_config(cfg: &Config) -> Result<Self, PipelineError> {
-        let seg = OrtSegmenter::new(&cfg.inference, &cfg.base_dir)?;
-        Self::with_segmenter(cfg, Box::new(seg))
+    /// Builds the core with the ONNX Runtime segmenter named by `cfg.inference`.
+    pub fn new(cfg: CoreParams<'_>) -> Result<Self, PipelineError> {
+        let seg = OrtSegmenter::new(cfg.inference, cfg.base_dir)?;
+        Self::with_segmenter_params(cfg, Box::new(seg))
     }
 
     /// Builds the core around any segmenter of the configured input size.
-    pub fn with_segmenter(cfg: &Config, segmenter: Box<dyn Segmenter>) -> Result<Self, PipelineError> {
+    pub fn with_segmenter_params(cfg: CoreParams<'_>, segmenter: Box<dyn Segmenter>) -> Result<Self, PipelineError> {
         let want = (cfg.inference.input_width, cfg.inference.input_height);
         let got = segmenter.input_size();
         if got != want {
@@ -316,7 +334,7 @@ impl Pipeline {
             segmenter,
             measure_cfg: cfg.measure.clone(),
             blob_finder: BlobFinder::new(w, h),
-            camera: CameraModel::new(w, h, &cfg.camera, &cfg.leader).with_blob_area_gain(gain),
+            camera: CameraModel::new(w, h, cfg.camera, cfg.leader).with_blob_area_gain(gain),
             range_model,
             tracker: Tracker::new(cfg.track.clone()),
             controller: Controller::new(cfg.control.clone()),
@@ -539,6 +557,7 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
     use std::path::Path;
 
     /// heatmap = luma / 255: a bright disc in the frame is the leader, exactly.

@@ -229,10 +229,9 @@ const POOL_MAX: usize = 8;
 
 impl Shared {
     fn recycle(&self, bufs: StepBufs) {
-        if let Ok(mut p) = self.pool.lock() {
-            if p.len() < POOL_MAX {
-                p.push(bufs);
-            }
+        let mut p = crate::civil::lock(&self.pool);
+        if p.len() < POOL_MAX {
+            p.push(bufs);
         }
     }
 }
@@ -316,28 +315,11 @@ pub fn dir_size(dir: &Path) -> u64 {
     total
 }
 
-/// UTC civil date and time of a Unix time (Howard Hinnant's days-to-civil algorithm).
-fn utc(unix_s: u64) -> (i64, u32, u32, u32, u32, u32) {
-    let days = (unix_s / 86_400) as i64;
-    let secs = unix_s % 86_400;
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    (y, m, d, (secs / 3600) as u32, (secs / 60 % 60) as u32, (secs % 60) as u32)
-}
-
 /// A new, empty flight folder under `dir`.
 fn new_flight_folder(dir: &Path) -> std::io::Result<PathBuf> {
     std::fs::create_dir_all(dir)?;
     let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let (y, mo, d, h, mi, s) = utc(now);
-    let base = format!("flight-{y:04}{mo:02}{d:02}-{h:02}{mi:02}{s:02}");
+    let base = format!("flight-{}", crate::civil::Utc::from_unix(now as i64).compact());
     for n in 0..1000 {
         let name = if n == 0 { base.clone() } else { format!("{base}-{n}") };
         let p = dir.join(name);
@@ -454,8 +436,7 @@ impl Recorder {
             self.shared.steps_dropped.fetch_add(1, Ordering::Relaxed);
             return false;
         }
-        let StepBufs { mut frame, mut telemetry } =
-            self.shared.pool.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        let StepBufs { mut frame, mut telemetry } = crate::civil::lock(&self.shared.pool).pop().unwrap_or_default();
         frame.clear();
         fill(&mut frame);
         telemetry.clear();
@@ -818,13 +799,6 @@ impl WriterState {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn utc_dates() {
-        assert_eq!(utc(0), (1970, 1, 1, 0, 0, 0));
-        assert_eq!(utc(951_782_400), (2000, 2, 29, 0, 0, 0));
-        assert_eq!(utc(1_797_260_645), (2026, 12, 14, 15, 4, 5));
-    }
 
     #[test]
     fn config_defaults_and_errors_name_the_key() {

@@ -23,7 +23,7 @@ use anyhow::Context;
 use clap::Args;
 
 use crate::overlay::OverlayWriter;
-use crate::pipeline::{Pipeline, StageTimes, StepRecord};
+use crate::pipeline::{Pipeline, StepRecord};
 use crate::source::{self, FrameSource, SourceError};
 use crate::telemetry::TelemetryWriter;
 pub use crate::timing::StageStat;
@@ -37,7 +37,7 @@ pub struct ReplaySummary {
     pub refused: u64,
     /// Frames with a non-zero velocity command.
     pub commands: u64,
-    /// Per stage, in [`StageTimes::NAMES`] order.
+    /// Per stage, in [`crate::pipeline::StageTimes::NAMES`] order.
     pub stages: [StageStat; 7],
 }
 
@@ -57,11 +57,7 @@ impl fmt::Display for ReplaySummary {
         writeln!(f, "detection rate:   {:.1} % ({} frames)", 100.0 * self.detection_rate(), self.detections)?;
         writeln!(f, "refused frames:   {}", self.refused)?;
         writeln!(f, "commands issued:  {} frames with a non-zero velocity", self.commands)?;
-        writeln!(f, "stage time (us):  median / p99")?;
-        for (name, s) in StageTimes::NAMES.iter().zip(&self.stages) {
-            writeln!(f, "  {name:<9} {:>9.1} / {:>9.1}", s.median_us, s.p99_us)?;
-        }
-        Ok(())
+        write!(f, "{}", crate::timing::StageTable(&self.stages))
     }
 }
 

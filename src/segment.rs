@@ -34,8 +34,32 @@ use ort::session::builder::GraphOptimizationLevel;
 use ort::session::{HasSelectedOutputs, OutputSelector, RunOptions, Session};
 use ort::value::{Tensor, TensorElementType, ValueType};
 
-use crate::config::InferenceConfig;
 use crate::range::{RangeModel, RangeModelMode};
+
+/// The blob area gains a config or a model file may declare, inclusive.
+pub const BLOB_AREA_GAIN_RANGE: (f64, f64) = (0.05, 20.0);
+
+/// `[inference]`, validated (owned here; `crate::config` loads it).
+#[derive(Debug, Clone)]
+pub struct InferenceConfig {
+    /// Resolved model path.
+    pub model: PathBuf,
+    /// Resolved library path, if configured.
+    pub onnxruntime_library: Option<PathBuf>,
+    pub input_name: String,
+    pub output_name: String,
+    pub input_width: usize,
+    pub input_height: usize,
+    pub intra_threads: usize,
+    /// CPUs to pin the flight core's thread to (see `crate::affinity`); empty: not pinned.
+    pub cpu_affinity: Vec<usize>,
+    /// `inference.blob_area_gain`: Some(gain) overrides the model's own; None takes the model's
+    /// metadata (1.0 when it has none).
+    pub blob_area_gain: Option<f64>,
+    /// `inference.range_model`: whether the model's fitted range model flies when its file has
+    /// one (`Model`), or range from area with the gain always does (`Area`).
+    pub range_model: RangeModelMode,
+}
 
 /// The segmentation seam: fills a heatmap the size of the input.
 pub trait Segmenter: Send {
@@ -387,7 +411,7 @@ impl OrtSegmenter {
         let blob_area_gain = match session.metadata().ok().and_then(|m| m.custom(BLOB_AREA_GAIN_KEY)) {
             None => None,
             Some(text) => {
-                let (lo, hi) = crate::config::BLOB_AREA_GAIN_RANGE;
+                let (lo, hi) = BLOB_AREA_GAIN_RANGE;
                 match text.trim().parse::<f64>() {
                     Ok(g) if (lo..=hi).contains(&g) => Some(g),
                     _ => {

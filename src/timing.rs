@@ -71,6 +71,30 @@ pub struct StageStat {
     pub p99_us: f64,
 }
 
+/// The stage timings of a run for people: `{}` writes a table (a line per stage, median and p99
+/// in microseconds), `{:#}` the same on one line (`resize 42/108, ... (median/p99 us)`), for a
+/// log or an event. The replay and the flight summaries both print it.
+pub struct StageTable<'a>(pub &'a [StageStat; 7]);
+
+impl std::fmt::Display for StageTable<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if !f.alternate() {
+            writeln!(f, "stage time (us):  median / p99")?;
+        }
+        for (k, (name, s)) in StageTimes::NAMES.iter().zip(self.0).enumerate() {
+            if f.alternate() {
+                write!(f, "{}{name} {:.0}/{:.0}", if k == 0 { "" } else { ", " }, s.median_us, s.p99_us)?;
+            } else {
+                writeln!(f, "  {name:<9} {:>9.1} / {:>9.1}", s.median_us, s.p99_us)?;
+            }
+        }
+        if f.alternate() {
+            write!(f, " (median/p99 us)")?;
+        }
+        Ok(())
+    }
+}
+
 /// Histogram bins per factor of ten: a percentile is read to within 10^(1/2/BINS_PER_DECADE)
 /// (about 1.2 %) of the true value.
 const BINS_PER_DECADE: usize = 100;

@@ -50,7 +50,22 @@
 
 use nalgebra::{Matrix3, Matrix6, SMatrix, Vector3, Vector6};
 
-use crate::config::TrackConfig;
+/// `[track]`, validated (owned here; `crate::config` loads it).
+#[derive(Debug, Clone)]
+pub struct TrackConfig {
+    pub min_range_m: f64,
+    pub max_range_m: f64,
+    pub acquire_max_range_m: f64,
+    pub accel_std_mps2: f64,
+    pub centroid_std_px: f64,
+    pub range_std_frac: f64,
+    pub min_std_m: f64,
+    pub init_velocity_std_mps: f64,
+    pub gate_mahalanobis_sq: f64,
+    pub lost_after_s: f64,
+    pub reinit_after_s: f64,
+    pub confirm_fixes: u32,
+}
 
 /// Track state, as written to telemetry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

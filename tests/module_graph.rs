@@ -1,7 +1,8 @@
 //! The module graph of `src/` (issue 14.5): the command line is the top, and no module below it
 //! depends on it. Reads the sources (every `crate::NAME` path), so a `use crate::cli` added to a
-//! subcommand fails here. The other cycle of issue 14 (`config` and the core modules) is still
-//! there; this test pins the part that is fixed.
+//! subcommand fails here. And `config` is the loader at the top: the core modules own their
+//! parameter structs, and none of them (nor any edge) depends on `config`; only the subcommands
+//! do. Unit tests (`#[cfg(test)] mod tests`) may build a config for their defaults.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -23,6 +24,8 @@ fn graph() -> BTreeMap<String, BTreeSet<String>> {
     }
     for (module, path) in files {
         let text = std::fs::read_to_string(&path).unwrap();
+        // The module's own code, not its unit tests.
+        let text = text.split("#[cfg(test)]\nmod tests").next().unwrap_or("").to_string();
         let deps = g.entry(module.clone()).or_default();
         for (i, _) in text.match_indices("crate::") {
             let rest = &text[i + "crate::".len()..];
@@ -47,5 +50,34 @@ fn nothing_below_the_command_line_depends_on_it() {
     // The subcommands' own modules are below cli, and cli reaches them.
     for sub in ["replay", "fly", "check"] {
         assert!(g["cli"].contains(sub), "cli dispatches to {sub}: {:?}", g["cli"]);
+    }
+}
+
+#[test]
+fn the_config_loader_is_at_the_top_and_no_core_module_or_edge_depends_on_it() {
+    let g = graph();
+    let allowed = ["cli", "main", "fly", "replay", "check", "config"];
+    let users: Vec<&String> =
+        g.iter().filter(|(m, d)| d.contains("config") && !allowed.contains(&m.as_str())).map(|(m, _)| m).collect();
+    assert!(users.is_empty(), "modules below the loader that depend on config: {users:?}");
+    // It does load the core's sections, from the modules that own them.
+    for owner in ["localise", "segment", "measure", "track", "control", "pipeline", "link", "recorder", "failsafe"] {
+        assert!(g["config"].contains(owner), "config builds {owner}'s parameters: {:?}", g["config"]);
+    }
+    // And the core pipeline's modules reach nothing above them (no cycle through config).
+    fn reaches(g: &BTreeMap<String, BTreeSet<String>>, from: &str, to: &str) -> bool {
+        let (mut seen, mut stack) = (BTreeSet::new(), vec![from.to_string()]);
+        while let Some(m) = stack.pop() {
+            if m == to {
+                return true;
+            }
+            if seen.insert(m.clone()) {
+                stack.extend(g.get(&m).into_iter().flatten().cloned());
+            }
+        }
+        false
+    }
+    for core in ["segment", "measure", "localise", "track", "control", "pipeline", "failsafe", "link", "recorder"] {
+        assert!(!reaches(&g, core, "config"), "{core} reaches config");
     }
 }

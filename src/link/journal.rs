@@ -505,7 +505,7 @@ struct DeferredState {
 
 impl DeferredTap {
     fn state(&self) -> std::sync::MutexGuard<'_, DeferredState> {
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
+        crate::civil::lock(&self.state)
     }
 
     /// From now on the journal goes to `target`, starting with what was held.

@@ -59,7 +59,7 @@ use mavlink::MavHeader;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use supervisor::{Action, Level, Next, Sent, Supervisor};
@@ -493,10 +493,7 @@ struct Shared {
     journal: Option<journal::DeferredTap>,
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    // A panic elsewhere must not stop the link: take the data as it is.
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
+use crate::civil::lock;
 
 /// Options that come from the command line and the rest of the config.
 #[derive(Debug, Clone, Copy)]

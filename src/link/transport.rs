@@ -41,7 +41,7 @@ use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpS
 use std::os::fd::{AsRawFd, RawFd};
 use std::os::unix::fs::MetadataExt;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 /// First delay before reopening a lost serial port; it doubles after each failed try.
@@ -158,9 +158,7 @@ pub enum Transport {
     Udp(Box<UdpTransport>),
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
+use crate::civil::lock;
 
 /// A read or write error that only means "nothing yet" on a port that is still there.
 fn is_idle(e: &io::Error) -> bool {
