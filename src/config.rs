@@ -19,7 +19,6 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use nalgebra::Vector3;
 use serde::Deserialize;
 
 // The core modules own their validated sections; this loader builds them (and re-exports them
@@ -50,63 +49,12 @@ impl ConfigError {
     }
 }
 
-// ---------------------------------------------------------------------------------------------
-// Validation helpers, shared with the other sections' modules.
-// ---------------------------------------------------------------------------------------------
+// Validation: the checks are `crate::validate`'s, the same for every section.
+pub use crate::validate::{finite, finite3, in_range, non_negative, ordered, positive, Invalid};
 
-/// `v` must be finite.
-pub fn finite(key: &str, v: f64) -> Result<f64, ConfigError> {
-    if v.is_finite() {
-        Ok(v)
-    } else {
-        Err(ConfigError::invalid(key, format!("must be a finite number, got {v}")))
-    }
-}
-
-/// `v` must be finite and > 0.
-pub fn positive(key: &str, v: f64) -> Result<f64, ConfigError> {
-    let v = finite(key, v)?;
-    if v > 0.0 {
-        Ok(v)
-    } else {
-        Err(ConfigError::invalid(key, format!("must be > 0, got {v}")))
-    }
-}
-
-/// `v` must be finite and >= 0.
-pub fn non_negative(key: &str, v: f64) -> Result<f64, ConfigError> {
-    let v = finite(key, v)?;
-    if v >= 0.0 {
-        Ok(v)
-    } else {
-        Err(ConfigError::invalid(key, format!("must be >= 0, got {v}")))
-    }
-}
-
-/// `v` must be finite and in `[lo, hi]`.
-pub fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
-    let v = finite(key, v)?;
-    if (lo..=hi).contains(&v) {
-        Ok(v)
-    } else {
-        Err(ConfigError::invalid(key, format!("must be in [{lo}, {hi}], got {v}")))
-    }
-}
-
-/// A 3-vector of finite numbers.
-pub fn finite3(key: &str, v: [f64; 3]) -> Result<Vector3<f64>, ConfigError> {
-    for (i, x) in v.iter().enumerate() {
-        finite(&format!("{key}[{i}]"), *x)?;
-    }
-    Ok(Vector3::from(v))
-}
-
-/// `lo` (named `lo_key`) must be strictly below `hi` (named `hi_key`).
-pub fn ordered(lo_key: &str, lo: f64, hi_key: &str, hi: f64) -> Result<(), ConfigError> {
-    if lo < hi {
-        Ok(())
-    } else {
-        Err(ConfigError::invalid(lo_key, format!("must be below `{hi_key}` ({hi}), got {lo} (inverted limits)")))
+impl From<Invalid> for ConfigError {
+    fn from(e: Invalid) -> Self {
+        ConfigError::Invalid { key: e.key, message: e.message }
     }
 }
 
@@ -695,6 +643,7 @@ impl crate::pipeline::Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector3;
 
     fn parse(text: &str) -> Result<Config, ConfigError> {
         Config::from_toml_str(text, Path::new("/repo/config/follower.toml"))

@@ -26,6 +26,7 @@
 //!    action: keep hovering (zero), request LAND once, or stop streaming;
 //! 4. otherwise (track `tracking` or `coasting`, fresh frames, in control): follow.
 
+use crate::validate::{positive_at_most, Invalid};
 use serde::Deserialize;
 use std::fmt;
 
@@ -229,14 +230,6 @@ pub struct FailsafeParams {
     pub lost_leader_action: LostLeaderAction,
 }
 
-fn positive(key: &str, v: f64) -> Result<f64, String> {
-    if v.is_finite() && v > 0.0 {
-        Ok(v)
-    } else {
-        Err(format!("{key} must be a positive finite number, got {v}"))
-    }
-}
-
 /// The longest timeout accepted (s). Timeouts become `Duration`s in the link's sender thread,
 /// and a huge one would panic there (issue 7: `frame_timeout_periods = 1e300` killed the
 /// sender, and with it the heartbeat and the zero on a stall); nothing sensible waits an hour.
@@ -245,36 +238,26 @@ pub const MAX_TIMEOUT_S: f64 = 3600.0;
 /// The most frame periods `failsafe.frame_timeout_periods` accepts.
 pub const MAX_FRAME_TIMEOUT_PERIODS: f64 = 100.0;
 
-fn at_most(key: &str, v: f64, max: f64, unit: &str) -> Result<f64, String> {
-    if v <= max {
-        Ok(v)
-    } else {
-        Err(format!("{key} must be at most {max} {unit}, got {v}"))
-    }
-}
-
 impl FailsafeConfig {
     /// Checks every field; the error names the key.
-    pub fn validate(&self) -> Result<FailsafeParams, String> {
-        let frame_timeout_periods = positive("failsafe.frame_timeout_periods", self.frame_timeout_periods)?;
+    pub fn validate(&self) -> Result<FailsafeParams, Invalid> {
+        let frame_timeout_periods = positive_at_most(
+            "failsafe.frame_timeout_periods",
+            self.frame_timeout_periods,
+            MAX_FRAME_TIMEOUT_PERIODS,
+            "frame periods",
+        )?;
         if frame_timeout_periods < 1.0 {
-            return Err(format!(
-                "failsafe.frame_timeout_periods must be at least 1 frame period, got {}",
-                frame_timeout_periods
+            return Err(Invalid::new(
+                "failsafe.frame_timeout_periods",
+                format!("must be at least 1 frame period, got {frame_timeout_periods}"),
             ));
         }
-        at_most("failsafe.frame_timeout_periods", frame_timeout_periods, MAX_FRAME_TIMEOUT_PERIODS, "frame periods")?;
-        let autopilot_timeout_s = positive("failsafe.autopilot_timeout_s", self.autopilot_timeout_s)?;
-        let lost_leader_timeout_s = positive("failsafe.lost_leader_timeout_s", self.lost_leader_timeout_s)?;
+        let timeout = |key: &str, v: f64| positive_at_most(key, v, MAX_TIMEOUT_S, "s");
         Ok(FailsafeParams {
             frame_timeout_periods,
-            autopilot_timeout_s: at_most("failsafe.autopilot_timeout_s", autopilot_timeout_s, MAX_TIMEOUT_S, "s")?,
-            lost_leader_timeout_s: at_most(
-                "failsafe.lost_leader_timeout_s",
-                lost_leader_timeout_s,
-                MAX_TIMEOUT_S,
-                "s",
-            )?,
+            autopilot_timeout_s: timeout("failsafe.autopilot_timeout_s", self.autopilot_timeout_s)?,
+            lost_leader_timeout_s: timeout("failsafe.lost_leader_timeout_s", self.lost_leader_timeout_s)?,
             lost_leader_action: self.lost_leader_action,
         })
     }
@@ -619,7 +602,7 @@ mod tests {
             [("autopilot_timeout_s", "-1.0"), ("lost_leader_timeout_s", "nan"), ("frame_timeout_periods", "0.5")]
         {
             let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate().unwrap_err();
+            let e = c.validate().unwrap_err().to_string();
             assert!(e.contains(&format!("failsafe.{k}")), "{e}");
         }
     }
@@ -637,7 +620,7 @@ mod tests {
             ("lost_leader_timeout_s", "3601"),
         ] {
             let c: FailsafeConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate().unwrap_err();
+            let e = c.validate().unwrap_err().to_string();
             assert!(e.contains(&format!("failsafe.{k}")) && e.contains("at most"), "{k}: {e}");
         }
         let c = FailsafeConfig {

@@ -250,7 +250,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     let root = cfg.base_dir.clone();
     crate::affinity::check_allowed(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
     let raw = cfg.raw.clone();
-    let mut source = raw.source.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let mut source = raw.source.validate()?;
     if let Some(s) = &args.source {
         source.spec = SourceSpec::parse(s).map_err(|e| anyhow::anyhow!("--source: {e}"))?;
     }
@@ -259,15 +259,15 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         (Some(p), Some(_)) => Some(p),
         (None, d) => d,
     };
-    let mut link_params = raw.link.validate(&root).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let mut link_params = raw.link.validate(&root)?;
     if let Some(l) = &args.link {
         if l.trim().is_empty() {
             bail!("--link: give a MAVLink address, e.g. serial:/dev/ttyACM0:921600");
         }
         link_params.address = l.trim().to_string();
     }
-    let failsafe = raw.failsafe.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
-    let mut recorder_params = raw.recorder.validate(&root).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let failsafe = raw.failsafe.validate()?;
+    let mut recorder_params = raw.recorder.validate(&root)?;
     if let Some(d) = std::env::var_os("FOLLOWER_RECORDER_DIR").filter(|d| !d.is_empty()) {
         recorder_params.dir = PathBuf::from(d);
     }

@@ -42,6 +42,7 @@ pub mod source;
 pub mod telemetry;
 pub mod timing;
 pub mod track;
+pub mod validate;
 
 // Live flight edges (issue 4) are declared below this line.
 pub mod camera;

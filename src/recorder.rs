@@ -38,6 +38,7 @@
 
 use crate::link::LinkEvent;
 use crate::pipeline::StepRecord;
+use crate::validate::{int_in_range, not_empty, positive, positive_at_most, Invalid};
 use serde::Deserialize;
 use std::fmt::Write as _;
 use std::fs::{File, OpenOptions};
@@ -110,19 +111,11 @@ pub struct RecorderParams {
 
 impl RecorderConfig {
     /// Checks every field; relative paths resolve against `root`. The error names the key.
-    pub fn validate(&self, root: &Path) -> Result<RecorderParams, String> {
-        if self.dir.trim().is_empty() {
-            return Err("recorder.dir must not be empty".into());
-        }
-        if !(self.max_total_mb.is_finite() && self.max_total_mb > 0.0) {
-            return Err(format!("recorder.max_total_mb must be a positive number of MiB, got {}", self.max_total_mb));
-        }
-        if !(1..=100_000).contains(&self.queue_steps) {
-            return Err(format!("recorder.queue_steps must be in [1, 100000], got {}", self.queue_steps));
-        }
-        if !(self.flush_interval_s.is_finite() && self.flush_interval_s > 0.0 && self.flush_interval_s <= 60.0) {
-            return Err(format!("recorder.flush_interval_s must be in (0, 60] s, got {}", self.flush_interval_s));
-        }
+    pub fn validate(&self, root: &Path) -> Result<RecorderParams, Invalid> {
+        not_empty("recorder.dir", &self.dir)?;
+        positive("recorder.max_total_mb", self.max_total_mb)?;
+        int_in_range("recorder.queue_steps", self.queue_steps, 1, 100_000)?;
+        positive_at_most("recorder.flush_interval_s", self.flush_interval_s, 60.0, "s")?;
         let d = Path::new(self.dir.trim());
         Ok(RecorderParams {
             enabled: self.enabled,
@@ -809,7 +802,7 @@ mod tests {
         assert_eq!(p.frames, FramesKind::ModelInput);
         for (k, v) in [("max_total_mb", "-1"), ("queue_steps", "0"), ("flush_interval_s", "nan"), ("dir", "\"\"")] {
             let c: RecorderConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate(Path::new("/repo")).unwrap_err();
+            let e = c.validate(Path::new("/repo")).unwrap_err().to_string();
             assert!(e.contains(&format!("recorder.{k}")), "{k}: {e}");
         }
         assert!(toml::from_str::<RecorderConfig>("frames = \"raw\"").is_err());

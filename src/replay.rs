@@ -223,8 +223,8 @@ fn link_replay(
     // The signing key signs bytes, and decides nothing: the replay does not need the file.
     let mut link_cfg = cfg.raw.link.clone();
     link_cfg.signing_key_file.clear();
-    let params = link_cfg.validate(&cfg.base_dir).map_err(|e| anyhow::anyhow!("config: {e}"))?;
-    let failsafe = cfg.raw.failsafe.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
+    let params = link_cfg.validate(&cfg.base_dir)?;
+    let failsafe = cfg.raw.failsafe.validate()?;
     let opts =
         crate::link::LinkOptions { engage, failsafe: failsafe.settings(fps), max_speed_mps: cfg.control.max_speed_mps };
     let w = std::io::BufWriter::new(create(out)?);

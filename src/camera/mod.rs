@@ -21,6 +21,7 @@ pub mod convert;
 
 use crate::frame::FrameRef;
 use crate::source::{FrameSource, SourceError};
+use crate::validate::{int_in_range, positive_at_most, Invalid};
 use convert::{ConvertError, LumaConverter, PixelFormat};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -135,36 +136,21 @@ pub struct CaptureRequest {
 
 impl SourceConfig {
     /// Checks every field; the error names the key.
-    pub fn validate(&self) -> Result<SourceParams, String> {
-        let spec = SourceSpec::parse(self.uri.trim()).map_err(|e| format!("source.uri: {e}"))?;
-        let dim = |k: &str, v: u32| {
-            if (8..=8192).contains(&v) {
-                Ok(v)
-            } else {
-                Err(format!("source.{k} must be in [8, 8192], got {v}"))
-            }
-        };
+    pub fn validate(&self) -> Result<SourceParams, Invalid> {
+        let spec = SourceSpec::parse(self.uri.trim()).map_err(|e| Invalid::new("source.uri", e))?;
+        let dim = |k: &str, v: u32| int_in_range(&format!("source.{k}"), v, 8, 8192);
         // At most an hour: `Duration::from_secs_f64` panics on a huge value (issue 7:
         // `read_timeout_s = 1e300` panicked at start), and no camera wait is that long.
-        let secs = |k: &str, v: f64| {
-            if v.is_finite() && v > 0.0 && v <= 3600.0 {
-                Ok(Duration::from_secs_f64(v))
-            } else {
-                Err(format!("source.{k} must be a positive number of seconds, at most 3600, got {v}"))
-            }
-        };
-        if !(1..=240).contains(&self.fps) {
-            return Err(format!("source.fps must be in [1, 240], got {}", self.fps));
-        }
-        if !(2..=32).contains(&self.buffers) {
-            return Err(format!("source.buffers must be in [2, 32], got {}", self.buffers));
-        }
+        let secs =
+            |k: &str, v: f64| positive_at_most(&format!("source.{k}"), v, 3600.0, "s").map(Duration::from_secs_f64);
+        int_in_range("source.fps", self.fps, 1, 240)?;
+        int_in_range("source.buffers", self.buffers, 2, 32)?;
         let reopen_min = secs("reopen_min_s", self.reopen_min_s)?;
         let reopen_max = secs("reopen_max_s", self.reopen_max_s)?;
         if reopen_min > reopen_max {
-            return Err(format!(
-                "source.reopen_min_s must not exceed source.reopen_max_s ({} > {})",
-                self.reopen_min_s, self.reopen_max_s
+            return Err(Invalid::new(
+                "source.reopen_min_s",
+                format!("must not exceed source.reopen_max_s ({} > {})", self.reopen_min_s, self.reopen_max_s),
             ));
         }
         Ok(SourceParams {
@@ -524,7 +510,7 @@ mod tests {
             ("reopen_min_s", "10.0"),
         ] {
             let c: SourceConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate().unwrap_err();
+            let e = c.validate().unwrap_err().to_string();
             assert!(e.contains(&format!("source.{k}")), "{k}: {e}");
         }
         assert!(toml::from_str::<SourceConfig>("device = 1").is_err());
@@ -538,7 +524,7 @@ mod tests {
             let text =
                 if k == "reopen_max_s" { format!("{k} = 1e300") } else { format!("{k} = 1e300\nreopen_max_s = 1e300") };
             let c: SourceConfig = toml::from_str(&text).unwrap();
-            let e = c.validate().unwrap_err();
+            let e = c.validate().unwrap_err().to_string();
             assert!(e.contains("source.") && e.contains("at most 3600"), "{k}: {e}");
         }
         let c: SourceConfig = toml::from_str("read_timeout_s = 3600.0\nreopen_max_s = 3600.0").unwrap();

@@ -52,6 +52,7 @@ pub mod supervisor;
 pub mod transport;
 
 use crate::failsafe::{FailsafeSettings, ModeInput, TrackInput};
+use crate::validate::{int_in_range, not_empty, positive, Invalid};
 use autopilot::AutopilotKind;
 use journal::LinkInput;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
@@ -193,12 +194,8 @@ pub struct LinkParams {
     pub statustext_max_per_s: f64,
 }
 
-fn pos(key: &str, v: f64) -> Result<f64, String> {
-    if v.is_finite() && v > 0.0 {
-        Ok(v)
-    } else {
-        Err(format!("link.{key} must be a positive finite number, got {v}"))
-    }
+fn pos(key: &str, v: f64) -> Result<f64, Invalid> {
+    positive(&format!("link.{key}"), v)
 }
 
 /// Reads a signing key file: 32 raw bytes, or 64 hexadecimal digits (surrounding white space
@@ -234,17 +231,14 @@ pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
 impl LinkConfig {
     /// Checks every field, loads the signing key; relative paths resolve against `root`. The
     /// error names the key.
-    pub fn validate(&self, root: &Path) -> Result<LinkParams, String> {
-        if self.address.trim().is_empty() {
-            return Err("link.address must not be empty".into());
-        }
-        if self.system_id == 0 {
-            return Err("link.system_id must be 1..=255, got 0".into());
-        }
+    pub fn validate(&self, root: &Path) -> Result<LinkParams, Invalid> {
+        let address = not_empty("link.address", &self.address)?;
+        int_in_range("link.system_id", self.system_id, 1, 255)?;
         let keepalive = pos("keepalive_rate_hz", self.keepalive_rate_hz)?;
         if keepalive < 10.0 {
-            return Err(format!(
-                "link.keepalive_rate_hz must be at least 10 (the setpoint stream never drops below 10 Hz), got {keepalive}"
+            return Err(Invalid::new(
+                "link.keepalive_rate_hz",
+                format!("must be at least 10 (the setpoint stream never drops below 10 Hz), got {keepalive}"),
             ));
         }
         let signing = if self.signing_key_file.trim().is_empty() {
@@ -252,14 +246,12 @@ impl LinkConfig {
         } else {
             let p = Path::new(self.signing_key_file.trim());
             let path = if p.is_absolute() { p.to_path_buf() } else { root.join(p) };
-            let key = load_signing_key(&path).map_err(|e| format!("link.signing_key_file: {e}"))?;
+            let key = load_signing_key(&path).map_err(|e| Invalid::new("link.signing_key_file", e))?;
             Some(SigningKey { key, path })
         };
-        if self.engage_max_attempts == 0 {
-            return Err("link.engage_max_attempts must be at least 1".into());
-        }
+        int_in_range("link.engage_max_attempts", self.engage_max_attempts, 1, u32::MAX)?;
         Ok(LinkParams {
-            address: self.address.trim().to_string(),
+            address: address.to_string(),
             system_id: self.system_id,
             autopilot_system_id: (self.autopilot_system_id != 0).then_some(self.autopilot_system_id),
             keepalive_period_s: 1.0 / keepalive,
@@ -1401,7 +1393,7 @@ mod tests {
             ("signing_key_file", "\"/nonexistent/key\""),
         ] {
             let c: LinkConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate(Path::new("/")).unwrap_err();
+            let e = c.validate(Path::new("/")).unwrap_err().to_string();
             assert!(e.contains(&format!("link.{k}")), "{k}: {e}");
         }
     }
