@@ -48,310 +48,30 @@ pub mod autopilot;
 pub mod fuzzing;
 pub mod journal;
 pub mod messages;
+mod settings;
+mod state;
 pub mod supervisor;
 pub mod transport;
 
-use crate::failsafe::{FailsafeSettings, ModeInput, TrackInput};
-use crate::validate::{int_in_range, not_empty, positive, Invalid};
-use autopilot::AutopilotKind;
+use crate::civil::lock;
+use crate::failsafe::FailsafeSettings;
 use journal::LinkInput;
 use mavlink::dialects::common::{MavMessage, MavSeverity};
 use mavlink::MavHeader;
-use serde::Deserialize;
-use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use supervisor::{Action, Level, Next, Sent, Supervisor};
 
+pub use settings::{load_signing_key, LinkConfig, LinkParams, SigningKey};
+pub use state::ApState;
+use state::{apply_message, view_of};
+pub use state::{Attitude, AutopilotView, EventSink, LinkEvent, Proposal};
 pub use supervisor::SHUTDOWN_ZERO_S;
 /// The longest the stopping link waits for the transport to drain (TCP: the peer's
 /// acknowledgement of the last bytes) before it gives up and closes anyway.
 pub const SHUTDOWN_DRAIN_MAX: Duration = Duration::from_millis(500);
-
-/// `[link]` in the config file, as written.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkConfig {
-    /// Any `mavlink::connect` address: `serial:/dev/ttyACM0:921600` (default),
-    /// `udpout:127.0.0.1:14540`, `udpin:0.0.0.0:14550`, `tcpout:127.0.0.1:5760`. `--link`
-    /// overrides it.
-    pub address: String,
-    /// The system id this binary uses until the autopilot's first HEARTBEAT gives its own
-    /// (default 1). After that the binary sends with the autopilot's system id.
-    pub system_id: u8,
-    /// Only accept the autopilot with this system id (1..=255); 0 (default) locks on to the
-    /// first autopilot HEARTBEAT.
-    pub autopilot_system_id: u8,
-    /// The least rate of the setpoint stream when frames stop: the sender repeats (zero)
-    /// setpoints at this rate (Hz, default 20, at least 10).
-    pub keepalive_rate_hz: f64,
-    /// Also command a yaw rate that turns the follower toward the leader (mask 1479 instead
-    /// of 3527; default false).
-    pub yaw_rate_control: bool,
-    /// Yaw rate per radian of bearing to the leader (1/s, default 1.0).
-    pub yaw_rate_gain_per_s: f64,
-    /// Saturation of that yaw rate (deg/s, default 20).
-    pub max_yaw_rate_dps: f64,
-    /// `--engage`: stream setpoints this long before requesting the mode (s, default 1.5; PX4
-    /// accepts OFFBOARD only after about 1 s of stream).
-    pub engage_stream_s: f64,
-    /// `--engage`: seconds between mode requests until the HEARTBEAT confirms it (default 1.0).
-    pub engage_retry_s: f64,
-    /// `--engage`: give up after this many unconfirmed requests (default 5).
-    pub engage_max_attempts: u32,
-    /// MAVLink 2 signing key file: 32 raw bytes or 64 hexadecimal digits. Empty (default): no
-    /// signing. Relative paths resolve against the repository root (the config folder's
-    /// parent). With a key, output is signed and unsigned or badly signed input is refused.
-    pub signing_key_file: String,
-    /// The signing link id (default 0).
-    pub signing_link_id: u8,
-    /// Ask for ATTITUDE and de-rotate the camera measurement by the follower's roll and pitch
-    /// before the filter (default false).
-    pub attitude_derotation: bool,
-    /// ATTITUDE rate to request (Hz, default 50).
-    pub attitude_rate_hz: f64,
-    /// An ATTITUDE older than this is not used (s, default 0.2).
-    pub attitude_max_age_s: f64,
-    /// Most STATUSTEXTs per second to the ground station (default 5; extra ones are dropped
-    /// and counted).
-    pub statustext_max_per_s: f64,
-}
-
-impl Default for LinkConfig {
-    fn default() -> Self {
-        LinkConfig {
-            address: "serial:/dev/ttyACM0:921600".into(),
-            system_id: 1,
-            autopilot_system_id: 0,
-            keepalive_rate_hz: 20.0,
-            yaw_rate_control: false,
-            yaw_rate_gain_per_s: 1.0,
-            max_yaw_rate_dps: 20.0,
-            engage_stream_s: 1.5,
-            engage_retry_s: 1.0,
-            engage_max_attempts: 5,
-            signing_key_file: String::new(),
-            signing_link_id: 0,
-            attitude_derotation: false,
-            attitude_rate_hz: 50.0,
-            attitude_max_age_s: 0.2,
-            statustext_max_per_s: 5.0,
-        }
-    }
-}
-
-/// A MAVLink 2 signing key.
-#[derive(Clone)]
-pub struct SigningKey {
-    /// The secret.
-    pub key: [u8; 32],
-    /// The file it came from.
-    pub path: PathBuf,
-}
-
-impl std::fmt::Debug for SigningKey {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "SigningKey({})", self.path.display())
-    }
-}
-
-/// The validated `[link]` section.
-#[derive(Debug, Clone)]
-pub struct LinkParams {
-    /// The address (`--link` may replace it).
-    pub address: String,
-    /// See [`LinkConfig::system_id`].
-    pub system_id: u8,
-    /// `Some(id)` to accept only that autopilot.
-    pub autopilot_system_id: Option<u8>,
-    /// The keepalive period (s).
-    pub keepalive_period_s: f64,
-    /// Yaw-rate control on.
-    pub yaw_rate_control: bool,
-    /// Yaw-rate gain (1/s).
-    pub yaw_rate_gain_per_s: f64,
-    /// Yaw-rate limit (rad/s).
-    pub max_yaw_rate_rps: f64,
-    /// See [`LinkConfig::engage_stream_s`].
-    pub engage_stream_s: f64,
-    /// See [`LinkConfig::engage_retry_s`].
-    pub engage_retry_s: f64,
-    /// See [`LinkConfig::engage_max_attempts`].
-    pub engage_max_attempts: u32,
-    /// The signing key, when signing is on.
-    pub signing: Option<SigningKey>,
-    /// The signing link id.
-    pub signing_link_id: u8,
-    /// Attitude de-rotation on.
-    pub attitude_derotation: bool,
-    /// See [`LinkConfig::attitude_rate_hz`].
-    pub attitude_rate_hz: f64,
-    /// See [`LinkConfig::attitude_max_age_s`].
-    pub attitude_max_age_s: f64,
-    /// See [`LinkConfig::statustext_max_per_s`].
-    pub statustext_max_per_s: f64,
-}
-
-fn pos(key: &str, v: f64) -> Result<f64, Invalid> {
-    positive(&format!("link.{key}"), v)
-}
-
-/// Reads a signing key file: 32 raw bytes, or 64 hexadecimal digits (surrounding white space
-/// ignored).
-pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
-    // At most a little more than the longest key: a path to a device or a huge file (a wrong
-    // `signing_key_file = "/dev/zero"`) must not hang the start or fill the memory.
-    let mut bytes = Vec::with_capacity(128);
-    std::fs::File::open(path)
-        .and_then(|f| std::io::Read::read_to_end(&mut std::io::Read::take(f, 4096), &mut bytes))
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    if bytes.len() == 32 {
-        let mut k = [0u8; 32];
-        k.copy_from_slice(&bytes);
-        return Ok(k);
-    }
-    let text = std::str::from_utf8(&bytes).map(str::trim).unwrap_or("");
-    if text.len() == 64 && text.bytes().all(|b| b.is_ascii_hexdigit()) {
-        let mut k = [0u8; 32];
-        for (i, k) in k.iter_mut().enumerate() {
-            *k = u8::from_str_radix(&text[2 * i..2 * i + 2], 16).map_err(|e| e.to_string())?;
-        }
-        return Ok(k);
-    }
-    Err(format!(
-        "{} is not a signing key: want 32 raw bytes or 64 hexadecimal digits, found {} bytes{}",
-        path.display(),
-        bytes.len(),
-        if bytes.len() >= 4096 { " or more" } else { "" }
-    ))
-}
-
-impl LinkConfig {
-    /// Checks every field, loads the signing key; relative paths resolve against `root`. The
-    /// error names the key.
-    pub fn validate(&self, root: &Path) -> Result<LinkParams, Invalid> {
-        let address = not_empty("link.address", &self.address)?;
-        int_in_range("link.system_id", self.system_id, 1, 255)?;
-        let keepalive = pos("keepalive_rate_hz", self.keepalive_rate_hz)?;
-        if keepalive < 10.0 {
-            return Err(Invalid::new(
-                "link.keepalive_rate_hz",
-                format!("must be at least 10 (the setpoint stream never drops below 10 Hz), got {keepalive}"),
-            ));
-        }
-        let signing = if self.signing_key_file.trim().is_empty() {
-            None
-        } else {
-            let p = Path::new(self.signing_key_file.trim());
-            let path = if p.is_absolute() { p.to_path_buf() } else { root.join(p) };
-            let key = load_signing_key(&path).map_err(|e| Invalid::new("link.signing_key_file", e))?;
-            Some(SigningKey { key, path })
-        };
-        int_in_range("link.engage_max_attempts", self.engage_max_attempts, 1, u32::MAX)?;
-        Ok(LinkParams {
-            address: address.to_string(),
-            system_id: self.system_id,
-            autopilot_system_id: (self.autopilot_system_id != 0).then_some(self.autopilot_system_id),
-            keepalive_period_s: 1.0 / keepalive,
-            yaw_rate_control: self.yaw_rate_control,
-            yaw_rate_gain_per_s: pos("yaw_rate_gain_per_s", self.yaw_rate_gain_per_s)?,
-            max_yaw_rate_rps: pos("max_yaw_rate_dps", self.max_yaw_rate_dps)?.to_radians(),
-            engage_stream_s: pos("engage_stream_s", self.engage_stream_s)?,
-            engage_retry_s: pos("engage_retry_s", self.engage_retry_s)?,
-            engage_max_attempts: self.engage_max_attempts,
-            signing,
-            signing_link_id: self.signing_link_id,
-            attitude_derotation: self.attitude_derotation,
-            attitude_rate_hz: pos("attitude_rate_hz", self.attitude_rate_hz)?,
-            attitude_max_age_s: pos("attitude_max_age_s", self.attitude_max_age_s)?,
-            statustext_max_per_s: pos("statustext_max_per_s", self.statustext_max_per_s)?,
-        })
-    }
-}
-
-/// What the flight core proposes for one frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Proposal {
-    /// The frame index (for events and logs).
-    pub frame: u64,
-    /// The frame's timestamp (s, the source's clock): the setpoint's `time_boot_ms`.
-    pub t_s: f64,
-    /// Velocity command, body frame FRD (m/s).
-    pub cmd_body_mps: [f64; 3],
-    /// Leader position in the body frame FRD (m), for yaw-rate control; `None` if unknown.
-    pub leader_body_m: Option<[f64; 3]>,
-    /// The track state.
-    pub track: TrackInput,
-}
-
-impl From<&crate::pipeline::StepRecord> for Proposal {
-    /// What one step of the flight core proposes to the link.
-    fn from(rec: &crate::pipeline::StepRecord) -> Self {
-        Proposal {
-            frame: rec.frame,
-            t_s: rec.t_s,
-            cmd_body_mps: rec.cmd_body_mps.into(),
-            leader_body_m: rec.leader_body_m.map(Into::into),
-            track: rec.track.into(),
-        }
-    }
-}
-
-/// The follower's attitude from ATTITUDE (rad). With `attitude_derotation` on, `follower fly`
-/// hands the fresh roll and pitch to the flight core with each frame, which de-rotates the
-/// camera measurement itself (`crate::localise::level_from_body`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Attitude {
-    /// Roll (rad).
-    pub roll: f64,
-    /// Pitch (rad).
-    pub pitch: f64,
-    /// Yaw (rad).
-    pub yaw: f64,
-}
-
-/// The autopilot as the link sees it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AutopilotView {
-    /// Its system id, once locked on.
-    pub system_id: Option<u8>,
-    /// Its component id.
-    pub component_id: u8,
-    /// PX4, ArduCopter, ...
-    pub kind: AutopilotKind,
-    /// Armed.
-    pub armed: bool,
-    /// Mode for the failsafe.
-    pub mode: ModeInput,
-    /// Raw `custom_mode`.
-    pub custom_mode: u32,
-    /// Age of the newest HEARTBEAT (s).
-    pub heartbeat_age_s: Option<f64>,
-    /// HEARTBEATs received from it.
-    pub heartbeats: u64,
-    /// Newest ATTITUDE and its age (s).
-    pub attitude: Option<(Attitude, f64)>,
-}
-
-/// A link event, for the flight recorder and the log.
-#[derive(Debug, Clone, PartialEq)]
-pub struct LinkEvent {
-    /// Seconds since the link opened (monotonic).
-    pub t_s: f64,
-    /// The newest frame index the core had proposed, if any.
-    pub frame: Option<u64>,
-    /// A short machine-readable kind: `autopilot_found`, `autopilot_lost`, `mode`, `reason`,
-    /// `engage_request`, `engaged`, `land_request`, `statustext`, `attitude_request`,
-    /// `shutdown`, ...
-    pub kind: &'static str,
-    /// Human-readable detail.
-    pub text: String,
-}
-
-/// Where link events go.
-pub type EventSink = Arc<dyn Fn(LinkEvent) + Send + Sync>;
 
 /// Counters, for the summary at the end and for tests.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -414,52 +134,6 @@ fn bump(a: &AtomicU64) {
     a.fetch_add(1, Ordering::Relaxed);
 }
 
-/// What the reader knows of the autopilot: the input the [`Supervisor`] decides from.
-#[derive(Debug, Clone, Copy)]
-pub struct ApState {
-    system_id: Option<u8>,
-    component_id: u8,
-    kind: AutopilotKind,
-    armed: bool,
-    mode: ModeInput,
-    custom_mode: u32,
-    last_heartbeat: Option<Instant>,
-    heartbeats: u64,
-    attitude: Option<(Attitude, Instant)>,
-    last_ack: Option<(u32, u32, u64)>,
-    /// The serial port was lost and no HEARTBEAT has arrived since: the autopilot counts as
-    /// lost whatever the age of the one before.
-    port_lost: bool,
-}
-
-impl ApState {
-    /// Before the first HEARTBEAT: nothing known about the autopilot.
-    fn unknown() -> Self {
-        ApState {
-            system_id: None,
-            component_id: autopilot::AUTOPILOT_COMPONENT_ID,
-            kind: AutopilotKind::Other,
-            armed: false,
-            mode: ModeInput::Unknown,
-            custom_mode: 0,
-            last_heartbeat: None,
-            heartbeats: 0,
-            attitude: None,
-            last_ack: None,
-            port_lost: false,
-        }
-    }
-
-    /// The HEARTBEAT age the failsafe and the found / lost logic use (see `port_lost`).
-    fn usable_heartbeat_age_s(&self, v: &AutopilotView) -> Option<f64> {
-        if self.port_lost {
-            v.heartbeat_age_s.map(|_| f64::INFINITY)
-        } else {
-            v.heartbeat_age_s
-        }
-    }
-}
-
 /// The supervisor and the buffer its actions go through (kept, so that a frame's setpoint
 /// allocates nothing).
 struct Desk {
@@ -484,8 +158,6 @@ struct Shared {
     /// The journal (`journal`), when the flight is recorded.
     journal: Option<journal::DeferredTap>,
 }
-
-use crate::civil::lock;
 
 /// Options that come from the command line and the rest of the config.
 #[derive(Debug, Clone, Copy)]
@@ -796,20 +468,6 @@ impl Shared {
     }
 }
 
-fn view_of(ap: &ApState, now: Instant) -> AutopilotView {
-    AutopilotView {
-        system_id: ap.system_id,
-        component_id: ap.component_id,
-        kind: ap.kind,
-        armed: ap.armed,
-        mode: ap.mode,
-        custom_mode: ap.custom_mode,
-        heartbeat_age_s: ap.last_heartbeat.map(|t| now.saturating_duration_since(t).as_secs_f64()),
-        heartbeats: ap.heartbeats,
-        attitude: ap.attitude.map(|(a, t)| (a, now.saturating_duration_since(t).as_secs_f64())),
-    }
-}
-
 fn view(shared: &Shared, now: Instant) -> AutopilotView {
     view_of(&lock(&shared.ap), now)
 }
@@ -910,43 +568,6 @@ fn handle_message(shared: &Shared, header: MavHeader, msg: &MavMessage) {
     }
 }
 
-/// What one message from the autopilot changes in the link's view of it (`wanted_sysid`:
-/// `link.autopilot_system_id`). Pure apart from `now`; the fuzzing harness calls it too.
-fn apply_message(ap: &mut ApState, wanted_sysid: Option<u8>, header: MavHeader, msg: &MavMessage, now: Instant) {
-    let Ok(sysid) = u8::try_from(header.system_id) else { return };
-    match msg {
-        MavMessage::HEARTBEAT(hb) => {
-            if !autopilot::is_autopilot_heartbeat(header.component_id, hb) {
-                return;
-            }
-            let wanted = wanted_sysid.or(ap.system_id);
-            if wanted.is_some_and(|w| w != sysid) {
-                return;
-            }
-            ap.system_id = Some(sysid);
-            ap.component_id = header.component_id;
-            ap.kind = autopilot::kind_of(hb);
-            ap.armed = autopilot::is_armed(hb);
-            ap.mode = autopilot::mode_of(hb);
-            ap.custom_mode = hb.custom_mode;
-            ap.last_heartbeat = Some(now);
-            ap.heartbeats += 1;
-            ap.port_lost = false;
-        }
-        MavMessage::ATTITUDE(a) if ap.system_id == Some(sysid) && header.component_id == ap.component_id => {
-            let att = Attitude { roll: a.roll as f64, pitch: a.pitch as f64, yaw: a.yaw as f64 };
-            if att.roll.is_finite() && att.pitch.is_finite() {
-                ap.attitude = Some((att, now));
-            }
-        }
-        MavMessage::COMMAND_ACK(a) if ap.system_id == Some(sysid) => {
-            let n = ap.last_ack.map_or(1, |(_, _, n)| n + 1);
-            ap.last_ack = Some((a.command as u32, a.result as u32, n));
-        }
-        _ => {}
-    }
-}
-
 /// The sender thread: the supervisor's turns ([`Supervisor::tick`]) when they are due, or
 /// sooner on a proposal, a text, a port event or a stop; at the stop, the tail of zeros, the
 /// transport drained, then the mark that [`LinkStopper::stop`] waits for.
@@ -1005,6 +626,8 @@ fn sender_loop(sh: Arc<Shared>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::failsafe::TrackInput;
+    use std::path::Path;
 
     #[test]
     fn a_panicking_link_thread_body_is_restarted_until_it_returns() {
@@ -1370,58 +993,5 @@ mod tests {
         let (_, last) = assert_zero_tail(&ap, t_stop, took);
         assert!(lock(&ap.closed).unwrap() >= last);
         assert_eq!(link.stats().recv_errors, 0, "{:?}", link.stats());
-    }
-
-    #[test]
-    fn config_defaults_validate() {
-        let c: LinkConfig = toml::from_str("").unwrap();
-        let p = c.validate(Path::new("/")).unwrap();
-        assert_eq!(p.address, "serial:/dev/ttyACM0:921600");
-        assert!((p.keepalive_period_s - 0.05).abs() < 1e-12);
-        assert!(p.signing.is_none());
-        assert!(toml::from_str::<LinkConfig>("nope = 1").is_err());
-    }
-
-    #[test]
-    fn config_errors_name_the_key() {
-        for (k, v) in [
-            ("keepalive_rate_hz", "5.0"),
-            ("keepalive_rate_hz", "nan"),
-            ("system_id", "0"),
-            ("yaw_rate_gain_per_s", "-1.0"),
-            ("engage_max_attempts", "0"),
-            ("signing_key_file", "\"/nonexistent/key\""),
-        ] {
-            let c: LinkConfig = toml::from_str(&format!("{k} = {v}")).unwrap();
-            let e = c.validate(Path::new("/")).unwrap_err().to_string();
-            assert!(e.contains(&format!("link.{k}")), "{k}: {e}");
-        }
-    }
-
-    #[test]
-    fn signing_keys_raw_or_hex() {
-        let dir = tempfile::tempdir().unwrap();
-        let raw = dir.path().join("raw.key");
-        std::fs::write(&raw, [7u8; 32]).unwrap();
-        assert_eq!(load_signing_key(&raw).unwrap(), [7u8; 32]);
-        let hex = dir.path().join("hex.key");
-        std::fs::write(&hex, format!("{}\n", "0a".repeat(32))).unwrap();
-        assert_eq!(load_signing_key(&hex).unwrap(), [10u8; 32]);
-        let bad = dir.path().join("bad.key");
-        std::fs::write(&bad, "short").unwrap();
-        assert!(load_signing_key(&bad).is_err());
-        let c = LinkConfig { signing_key_file: "hex.key".into(), ..Default::default() };
-        assert_eq!(c.validate(dir.path()).unwrap().signing.unwrap().key, [10u8; 32]);
-    }
-
-    /// Issue 7 (hardening): a key file that never ends (a device) or is huge is refused at once.
-    #[test]
-    fn issue7_an_endless_or_huge_key_file_is_refused_without_reading_it_all() {
-        let e = load_signing_key(Path::new("/dev/zero")).unwrap_err();
-        assert!(e.contains("not a signing key") && e.contains("4096 bytes"), "{e}");
-        let dir = tempfile::tempdir().unwrap();
-        let big = dir.path().join("big.key");
-        std::fs::write(&big, vec![b'a'; 1 << 20]).unwrap();
-        assert!(load_signing_key(&big).unwrap_err().contains("4096 bytes"));
     }
 }
