@@ -9,22 +9,13 @@ pub(super) struct Heard {
     other_heartbeats: u64,
 }
 
-pub(super) fn connect(params: &LinkParams) -> std::io::Result<mavlink::Connection<MavMessage>> {
-    let mut conn = match parse_serial(&params.address) {
-        Some(Ok((port, baud))) => {
-            use mavlink::Connectable;
-            // 100 ms read timeout: the crate's 1 ms default makes a reader spin.
-            mavlink::SerialConfig::new(port, baud).timeout(Duration::from_millis(100)).connect::<MavMessage>()?
-        }
-        Some(Err(e)) => return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, e)),
-        None => mavlink::connect::<MavMessage>(&params.address)?,
-    };
-    conn.set_protocol_version(mavlink::MavlinkVersion::V2);
-    match &params.signing {
-        Some(k) => conn.setup_signing(Some(mavlink::SigningConfig::new(k.key, params.signing_link_id, true, false))),
-        None => conn.set_allow_recv_any_version(true),
+/// The link's own transport for `params` (the same as `follower fly` opens, signing included).
+pub(super) fn connect(params: &LinkParams) -> std::io::Result<Box<dyn Transport>> {
+    if let Some(Err(e)) = parse_serial(&params.address) {
+        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, e));
     }
-    Ok(conn)
+    let signing = params.signing.as_ref().map(|k| Signing { key: k.key, link_id: params.signing_link_id });
+    transport::open(&params.address, signing)
 }
 
 pub(super) fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
@@ -37,7 +28,7 @@ pub(super) fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
         let (params, stop, heard) = (params.clone(), stop.clone(), heard.clone());
         let spawned = std::thread::Builder::new().name("check-heartbeat".into()).spawn(move || {
             let conn = match connect(&params) {
-                Ok(c) => Arc::new(c),
+                Ok(c) => Arc::<dyn Transport>::from(c),
                 Err(e) => {
                     let _ = tx.send(Err(format!("cannot open {}: {e}", params.address)));
                     return;
@@ -66,30 +57,33 @@ pub(super) fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
                 });
             }
             while !stop.load(Ordering::SeqCst) {
-                match conn.recv() {
-                    Ok((header, MavMessage::HEARTBEAT(hb))) => {
-                        let mut h = crate::civil::lock(&heard);
-                        h.messages += 1;
-                        let sysid = header.system_id;
-                        let wanted = params.autopilot_system_id.is_none_or(|w| u32::from(w) == sysid);
-                        if !autopilot::is_autopilot_heartbeat(header.component_id, &hb) || !wanted {
-                            h.other_heartbeats += 1;
-                            continue;
-                        }
-                        let kind = autopilot::kind_of(&hb);
-                        let detail = format!(
-                            "system {sysid}: {} {:?}, mode {}, {}, status {:?}",
-                            kind.name(),
-                            hb.mavtype,
-                            autopilot::mode_name(kind, hb.custom_mode),
-                            if autopilot::is_armed(&hb) { "ARMED" } else { "disarmed" },
-                            hb.system_status
-                        );
-                        let _ = tx.send(Ok(detail));
+                let mut found = None;
+                let r = conn.recv(&mut |header, msg| {
+                    let mut h = crate::civil::lock(&heard);
+                    h.messages += 1;
+                    let MavMessage::HEARTBEAT(hb) = msg else { return };
+                    let sysid = header.system_id;
+                    let wanted = params.autopilot_system_id.is_none_or(|w| u32::from(w) == sysid);
+                    if !autopilot::is_autopilot_heartbeat(header.component_id, &hb) || !wanted {
+                        h.other_heartbeats += 1;
                         return;
                     }
-                    Ok(_) => crate::civil::lock(&heard).messages += 1,
-                    Err(_) => std::thread::sleep(Duration::from_millis(20)),
+                    let kind = autopilot::kind_of(&hb);
+                    found.get_or_insert(format!(
+                        "system {sysid}: {} {:?}, mode {}, {}, status {:?}",
+                        kind.name(),
+                        hb.mavtype,
+                        autopilot::mode_name(kind, hb.custom_mode),
+                        if autopilot::is_armed(&hb) { "ARMED" } else { "disarmed" },
+                        hb.system_status
+                    ));
+                });
+                if let Some(detail) = found {
+                    let _ = tx.send(Ok(detail));
+                    return;
+                }
+                if r.is_err() {
+                    std::thread::sleep(Duration::from_millis(20));
                 }
             }
         });

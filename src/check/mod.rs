@@ -31,10 +31,10 @@ use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::MavConnection;
 
 use crate::camera::{CaptureRequest, SourceSpec, V4lCamera};
 use crate::config::Config;
+use crate::link::transport::{self, Signing, Transport};
 use crate::link::{autopilot, messages, LinkParams};
 use crate::recorder::{FramesKind, RecorderParams};
 use crate::segment::{self, GainSource, Segmenter};

@@ -1,5 +1,6 @@
-//! The MAVLink link to the autopilot: one transport (serial, UDP or TCP, any
-//! `mavlink::connect` address; see [`transport`]), a reader thread and a sender thread.
+//! The MAVLink link to the autopilot: one transport (serial, UDP, TCP, a `file:` capture or an
+//! in-memory pair, all one [`transport::Transport`] trait; see [`transport`]), a reader thread
+//! and a sender thread.
 //!
 //! Design:
 //! - The **reader thread** blocks on the transport and keeps [`AutopilotView`] current: the
@@ -142,7 +143,7 @@ struct Desk {
 }
 
 struct Shared {
-    tr: transport::Transport,
+    tr: Box<dyn transport::Transport>,
     ap: Mutex<ApState>,
     /// The link's decisions ([`Supervisor`]): the frame loop's proposals, the sender's turns
     /// and the reader's port events all go through it, one at a time.
@@ -233,7 +234,7 @@ impl Link {
         let address = params.address.clone();
         let signing =
             params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
-        let tr = transport::Transport::open(&address, signing).map_err(|error| LinkError::Open {
+        let tr = transport::open(&address, signing).map_err(|error| LinkError::Open {
             hint: if address.starts_with("serial:") {
                 " (is the autopilot plugged in, and the port and baud rate right? \
                  `--link udpout:127.0.0.1:14540` talks to a simulator)"
@@ -243,6 +244,28 @@ impl Link {
             address: address.clone(),
             error,
         })?;
+        Self::start(tr, params, opts, events, journaled)
+    }
+
+    /// Starts the link's threads on a transport opened elsewhere: an in-memory pair
+    /// ([`transport::MemoryTransport`]) in tests, or any [`transport::Transport`].
+    pub fn open_on(
+        tr: Box<dyn transport::Transport>,
+        params: &LinkParams,
+        opts: LinkOptions,
+        events: Option<EventSink>,
+    ) -> Result<Link, LinkError> {
+        Self::start(tr, params, opts, events, false)
+    }
+
+    fn start(
+        tr: Box<dyn transport::Transport>,
+        params: &LinkParams,
+        opts: LinkOptions,
+        events: Option<EventSink>,
+        journaled: bool,
+    ) -> Result<Link, LinkError> {
+        let address = params.address.clone();
         let t0 = Instant::now();
         let shared = Arc::new(Shared {
             tr,
@@ -657,6 +680,8 @@ mod tests {
     enum FakeTx {
         Udp(UdpSocket, Arc<Mutex<Option<SocketAddr>>>),
         Tcp(TcpStream),
+        /// The far end of an in-memory pair ([`transport::MemoryTransport`]).
+        Memory(Arc<transport::MemoryTransport>),
     }
 
     /// Plays the autopilot: HEARTBEAT every 200 ms (armed, `mode`) and at once on a mode
@@ -695,6 +720,15 @@ mod tests {
                         }
                     });
                 }
+                FakeTx::Memory(end) => {
+                    let end = end.clone();
+                    std::thread::spawn(move || {
+                        use transport::Transport as _;
+                        while !halt.load(Ordering::SeqCst) {
+                            let _ = end.recv(&mut |_, m| lock(&log).push((Instant::now(), m)));
+                        }
+                    });
+                }
                 FakeTx::Tcp(stream) => {
                     let mut r = mavlink::MavlinkReader::new(stream.try_clone().unwrap());
                     std::thread::spawn(move || loop {
@@ -718,12 +752,23 @@ mod tests {
             (FakeAp::new(FakeTx::Udp(sock, Arc::new(Mutex::new(None))), px4, mode), address)
         }
 
+        /// An autopilot on the far end of an in-memory pair, and the link's end (for
+        /// [`test_link_on`]).
+        fn memory(px4: bool, mode: u32) -> (FakeAp, transport::MemoryTransport) {
+            let (link_end, ap_end) = transport::MemoryTransport::pair();
+            (FakeAp::new(FakeTx::Memory(Arc::new(ap_end)), px4, mode), link_end)
+        }
+
         fn send(&mut self, m: &MavMessage) {
             let mut b = Vec::new();
             let h = MavHeader { system_id: 7, component_id: 1, sequence: self.seq };
             self.seq = self.seq.wrapping_add(1);
             mavlink::write_versioned_msg(&mut b, mavlink::MavlinkVersion::V2, h, m).unwrap();
             match &mut self.tx {
+                FakeTx::Memory(end) => {
+                    use transport::Transport as _;
+                    let _ = end.send(&h, m);
+                }
                 FakeTx::Udp(sock, peer) => {
                     if let Some(p) = *lock(peer) {
                         let _ = sock.send_to(&b, p);
@@ -801,6 +846,17 @@ mod tests {
     }
 
     fn test_link(address: &str, engage: bool) -> Link {
+        let (params, opts) = test_params(address, engage);
+        Link::open(&params, opts, None).unwrap()
+    }
+
+    /// [`test_link`] on an in-memory transport.
+    fn test_link_on(tr: transport::MemoryTransport, engage: bool) -> Link {
+        let (params, opts) = test_params("memory:", engage);
+        Link::open_on(Box::new(tr), &params, opts, None).unwrap()
+    }
+
+    fn test_params(address: &str, engage: bool) -> (LinkParams, LinkOptions) {
         let cfg = LinkConfig {
             address: address.into(),
             engage_stream_s: 0.3,
@@ -817,7 +873,7 @@ mod tests {
             lost_leader_timeout_s: 3.0,
             lost_leader_action: LostLeaderAction::Hover,
         };
-        Link::open(&params, LinkOptions { engage, failsafe, max_speed_mps: 0.2 }, None).unwrap()
+        (params, LinkOptions { engage, failsafe, max_speed_mps: 0.2 })
     }
 
     /// Frames at 50 Hz, each proposing 0.1 m/s forward with the leader tracked, for `dur`,
@@ -859,8 +915,8 @@ mod tests {
     /// selects it again, the non-zero commands resume (still without a request).
     fn engage_then_pilot_leaves_and_comes_back(px4: bool) {
         let (pilot, control) = if px4 { (PX4_POSCTL, PX4_OFFBOARD) } else { (AP_LOITER, AP_GUIDED) };
-        let (mut ap, address) = FakeAp::udp(px4, pilot);
-        let link = test_link(&address, true);
+        let (mut ap, link_end) = FakeAp::memory(px4, pilot);
+        let link = test_link_on(link_end, true);
         let mut k = fly_until_mode_requested(&link, &mut ap);
         k = fly_for(&link, &mut ap, k, Duration::from_millis(600));
         assert_eq!(ap.mode, control, "the request was obeyed");
@@ -898,6 +954,37 @@ mod tests {
         assert_eq!(s.recv_errors, 0, "{s:?}");
     }
 
+    /// A port unplugged mid-flight (the in-memory pair's end, as a USB cable pulled): the link
+    /// counts the loss once, sends nothing while it is gone, the autopilot counts as lost and the
+    /// setpoints are zero once it is back, until the autopilot's next HEARTBEAT, after which it
+    /// follows again; no receive errors.
+    #[test]
+    fn a_port_unplugged_mid_flight_stops_everything_then_resumes_following() {
+        let (mut ap, link_end) = FakeAp::memory(false, AP_GUIDED);
+        let link_end = Arc::new(link_end);
+        let (params, opts) = test_params("memory:", false);
+        let link = Link::open_on(Box::new(link_end.clone()), &params, opts, None).unwrap();
+        let mut k = fly_for(&link, &mut ap, 0, Duration::from_millis(500));
+        let before = ap.setpoints(Instant::now() - Duration::from_millis(200));
+        assert!(!before.is_empty() && nonzero(&before) == before.len(), "following: {before:?}");
+
+        link_end.set_down(true);
+        let unplugged = Instant::now();
+        k = fly_for(&link, &mut ap, k, Duration::from_millis(600));
+        let during = lock(&ap.rx).iter().filter(|(t, _)| *t > unplugged + Duration::from_millis(50)).count();
+        assert_eq!(during, 0, "{during} messages went out through a port that is gone");
+        assert_eq!(link.stats().port_losses, 1);
+
+        link_end.set_down(false);
+        let plugged = Instant::now();
+        fly_for(&link, &mut ap, k, Duration::from_millis(800));
+        let after = ap.setpoints(plugged);
+        assert!(after.len() > 10, "setpoints resume: {}", after.len());
+        assert_eq!(after[0].1, [0.0; 3], "zero first, until a new HEARTBEAT");
+        assert!(nonzero(&after[after.len() - 5..]) == 5, "following again: {after:?}");
+        assert_eq!(link.stats().recv_errors, 0, "{:?}", link.stats());
+    }
+
     #[test]
     fn engage_px4_never_requests_offboard_again_after_the_pilot_leaves_and_follows_when_the_pilot_selects_it() {
         engage_then_pilot_leaves_and_comes_back(true);
@@ -913,9 +1000,9 @@ mod tests {
     /// answered with a request.
     #[test]
     fn engage_cancelled_by_the_pilot_is_never_retried_and_the_pilot_can_still_select_the_mode() {
-        let (mut ap, address) = FakeAp::udp(false, AP_LOITER);
+        let (mut ap, link_end) = FakeAp::memory(false, AP_LOITER);
         ap.accept = false;
-        let link = test_link(&address, true);
+        let link = test_link_on(link_end, true);
         let t0 = Instant::now();
         let mut k = fly_until_mode_requested(&link, &mut ap);
         ap.set_mode(AP_ALT_HOLD);

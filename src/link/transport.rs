@@ -23,7 +23,11 @@
 //!   and signing use the crate's encoder, receiving its raw frame types, CRC and signature
 //!   check, framed per datagram on the stack ([`decode_datagram`]).
 //!
-//! - `file:` (reading a capture): the `mavlink` crate's connection.
+//! - `file:` (reading a capture): the `mavlink` crate's connection ([`StreamTransport`]).
+//! - An in-memory pair ([`MemoryTransport`]) for tests: the same encoder and datagram decoder,
+//!   and a port that can be unplugged.
+//!
+//! All of them are one [`Transport`] trait, which is all the link and `follower check` use.
 //!
 //! A read that only timed out without data (`read_error`) is "nothing yet", on every
 //! transport: only real failures (EOF, reset, ...) reach the reader thread as errors, which
@@ -146,17 +150,53 @@ impl std::fmt::Display for SendError {
     }
 }
 
-/// TCP, serial and UDP here, `file:` through the crate.
-pub enum Transport {
-    /// The crate's connection (`file:`).
-    Stream(Box<Conn>),
-    /// TCP.
-    Tcp(Box<TcpTransport>),
-    /// A serial port that may vanish and come back.
-    Serial(Box<SerialTransport>),
-    /// Datagram-aware UDP.
-    Udp(Box<UdpTransport>),
+/// One MAVLink transport under the link (issue 14.3): serial, UDP, TCP, a `file:` capture, or
+/// an in-memory pair for tests ([`MemoryTransport`]). The link's threads use nothing else: the
+/// reader blocks in [`Transport::recv`], the sender and the frame loop call [`Transport::send`].
+pub trait Transport: Send + Sync {
+    /// Sends one message (MAVLink 2, signed when signing is on).
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError>;
+
+    /// Blocks for the next message(s) (100 ms at most on a serial port, TCP or the memory pair)
+    /// and hands each to `f`. Returns a port's loss or return when one happens, `Ok(None)` after
+    /// a read that only timed out (not an error), and an error for another transport failure
+    /// (the caller counts it, backs off and calls again).
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String>;
+
+    /// Whether the port is gone now (nothing can be sent): a serial port unplugged.
+    fn is_down(&self) -> bool {
+        false
+    }
+
+    /// The end of a flight, after the last message: waits up to `max` for what was sent to
+    /// leave this machine (TCP: acknowledged by the peer; a serial port: transmitted; UDP:
+    /// handed to the network), then on TCP closes the sending half (the peer reads everything,
+    /// then the end of the stream). Without it, a process that exits with unread input on a TCP
+    /// socket resets the connection and the kernel drops what it had not sent yet: the last
+    /// zero setpoints. `Err` says what was still queued at `max`.
+    fn finish(&self, _max: Duration) -> Result<(), String> {
+        Ok(())
+    }
 }
+
+/// A shared transport (a test keeps a handle to unplug it while the link uses it).
+impl<T: Transport + ?Sized> Transport for std::sync::Arc<T> {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        (**self).send(header, msg)
+    }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        (**self).recv(f)
+    }
+    fn is_down(&self) -> bool {
+        (**self).is_down()
+    }
+    fn finish(&self, max: Duration) -> Result<(), String> {
+        (**self).finish(max)
+    }
+}
+
+/// A `file:` capture, through the crate's connection.
+pub struct StreamTransport(Conn);
 
 use crate::civil::lock;
 
@@ -540,131 +580,217 @@ fn resolve(addr: &str) -> io::Result<SocketAddr> {
         .ok_or_else(|| io::Error::new(io::ErrorKind::AddrNotAvailable, format!("cannot resolve {addr}")))
 }
 
-impl Transport {
-    /// Opens `address` (any `mavlink::connect` address), with optional signing.
-    pub fn open(address: &str, signing: Option<Signing>) -> io::Result<Transport> {
-        let (proto, rest) = address.split_once(':').ok_or_else(|| {
-            io::Error::new(io::ErrorKind::InvalidInput, "an address is PROTOCOL:..., e.g. serial:/dev/ttyACM0:921600")
-        })?;
-        match proto {
-            "udpin" | "udpout" | "udpbcast" => {
-                let target = resolve(rest)?;
-                let (sock, dest, learn) = if proto == "udpin" {
-                    (UdpSocket::bind(target)?, None, true)
-                } else {
-                    let any: SocketAddr =
-                        if target.is_ipv6() { "[::]:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() };
-                    (UdpSocket::bind(any)?, Some(target), false)
-                };
-                if proto == "udpbcast" {
-                    sock.set_broadcast(true)?;
-                }
-                Ok(Transport::Udp(Box::new(UdpTransport {
-                    sock,
-                    dest: Mutex::new(dest),
-                    learn_dest: learn,
-                    seq: AtomicU8::new(0),
-                    sign: signing_data(&signing, true),
-                    verify: signing_data(&signing, false),
-                })))
+/// Opens `address` (any `mavlink::connect` address), with optional signing.
+pub fn open(address: &str, signing: Option<Signing>) -> io::Result<Box<dyn Transport>> {
+    let (proto, rest) = address.split_once(':').ok_or_else(|| {
+        io::Error::new(io::ErrorKind::InvalidInput, "an address is PROTOCOL:..., e.g. serial:/dev/ttyACM0:921600")
+    })?;
+    match proto {
+        "udpin" | "udpout" | "udpbcast" => {
+            let target = resolve(rest)?;
+            let (sock, dest, learn) = if proto == "udpin" {
+                (UdpSocket::bind(target)?, None, true)
+            } else {
+                let any: SocketAddr =
+                    if target.is_ipv6() { "[::]:0".parse().unwrap() } else { "0.0.0.0:0".parse().unwrap() };
+                (UdpSocket::bind(any)?, Some(target), false)
+            };
+            if proto == "udpbcast" {
+                sock.set_broadcast(true)?;
             }
-            "serial" => {
-                let (port, baud) = rest.rsplit_once(':').ok_or_else(|| {
-                    io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD")
-                })?;
-                let baud: u32 = baud
-                    .parse()
-                    .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
-                Ok(Transport::Serial(Box::new(SerialTransport::open(port, baud, signing)?)))
-            }
-            "tcpin" | "tcpout" => Ok(Transport::Tcp(Box::new(TcpTransport::open(proto, rest, signing)?))),
-            "file" => {
-                let mut conn = mavlink::connect::<MavMessage>(address)?;
-                conn.set_protocol_version(MavlinkVersion::V2);
-                match signing {
-                    Some(s) => conn.setup_signing(Some(SigningConfig::new(s.key, s.link_id, true, false))),
-                    None => conn.set_allow_recv_any_version(true),
-                }
-                Ok(Transport::Stream(Box::new(conn)))
-            }
-            other => Err(io::Error::new(
-                io::ErrorKind::InvalidInput,
-                format!("unknown protocol {other:?}: use serial:, udpin:, udpout:, udpbcast:, tcpin: or tcpout:"),
-            )),
+            Ok(Box::new(UdpTransport {
+                sock,
+                dest: Mutex::new(dest),
+                learn_dest: learn,
+                seq: AtomicU8::new(0),
+                sign: signing_data(&signing, true),
+                verify: signing_data(&signing, false),
+            }))
         }
-    }
-
-    /// Sends one message (MAVLink 2, signed when signing is on).
-    pub fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
-        match self {
-            Transport::Stream(c) => c.send(header, msg).map(|_| ()).map_err(|e| SendError::Failed(e.to_string())),
-            Transport::Tcp(t) => t.send(header, msg),
-            Transport::Serial(s) => s.send(header, msg),
-            Transport::Udp(u) => {
-                let Some(dest) = *lock(&u.dest) else {
-                    // udpin before the first datagram: nobody to talk to yet.
-                    return Ok(());
-                };
-                let mut buf = [0u8; MAX_FRAME];
-                let n = encode(header, msg, &u.seq, u.sign.as_ref(), &mut buf).map_err(SendError::Failed)?;
-                u.sock.send_to(&buf[..n], dest).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
+        "serial" => {
+            let (port, baud) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "a serial address is serial:PORT:BAUD"))?;
+            let baud: u32 = baud
+                .parse()
+                .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, format!("bad baud rate {baud:?}")))?;
+            Ok(Box::new(SerialTransport::open(port, baud, signing)?))
+        }
+        "tcpin" | "tcpout" => Ok(Box::new(TcpTransport::open(proto, rest, signing)?)),
+        "file" => {
+            let mut conn = mavlink::connect::<MavMessage>(address)?;
+            conn.set_protocol_version(MavlinkVersion::V2);
+            match signing {
+                Some(s) => conn.setup_signing(Some(SigningConfig::new(s.key, s.link_id, true, false))),
+                None => conn.set_allow_recv_any_version(true),
             }
+            Ok(Box::new(StreamTransport(conn)))
         }
+        other => Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!("unknown protocol {other:?}: use serial:, udpin:, udpout:, udpbcast:, tcpin: or tcpout:"),
+        )),
     }
+}
 
-    /// Whether the transport is a serial port that is gone now (nothing can be sent).
-    pub fn is_down(&self) -> bool {
-        matches!(self, Transport::Serial(s) if s.is_down())
+impl Transport for StreamTransport {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        self.0.send(header, msg).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
     }
-
-    /// The end of a flight, after the last message: waits up to `max` for what was sent to
-    /// leave this machine (TCP: acknowledged by the peer; a serial port: transmitted; UDP: handed
-    /// to the network), then on TCP closes the sending half (the peer reads everything, then
-    /// the end of the stream). Without it, a process that exits with unread input on a TCP
-    /// socket resets the connection and the kernel drops what it had not sent yet: the last
-    /// zero setpoints. `Err` says what was still queued at `max`.
-    pub fn finish(&self, max: Duration) -> Result<(), String> {
-        let deadline = Instant::now() + max;
-        match self {
-            Transport::Stream(_) => Ok(()),
-            Transport::Tcp(t) => t.finish(deadline),
-            Transport::Serial(s) => s.finish(deadline),
-            Transport::Udp(u) => drain_fd(u.sock.as_raw_fd(), deadline).map_err(|n| format!("{n} bytes not sent")),
-        }
-    }
-
-    /// Blocks for the next message(s) (100 ms at most on a serial port or TCP) and hands each
-    /// to `f`. Returns a serial port's loss or return when one happens, `Ok(None)` after a read
-    /// that only timed out (not an error), and an error for another transport failure (the
-    /// caller counts it, backs off and calls again).
-    pub fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
-        match self {
-            Transport::Stream(c) => match c.recv() {
-                Ok((h, m)) => {
-                    f(h, m);
-                    Ok(None)
-                }
-                Err(e) => read_error(&e).map_or(Ok(None), Err),
-            },
-            Transport::Tcp(t) => t.recv(f),
-            Transport::Serial(s) => s.recv(f),
-            Transport::Udp(u) => {
-                let mut buf = [0u8; 65536];
-                let (n, from) = match u.sock.recv_from(&mut buf) {
-                    Ok(x) => x,
-                    // ICMP port unreachable from an earlier send: not an error of this read.
-                    Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(None),
-                    // A timeout without a datagram (or an interrupted read): nothing yet.
-                    Err(e) if is_idle(&e) => return Ok(None),
-                    Err(e) => return Err(e.to_string()),
-                };
-                let any = decode_datagram(&buf[..n], u.verify.as_ref(), f);
-                if any && u.learn_dest {
-                    *lock(&u.dest) = Some(from);
-                }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        match self.0.recv() {
+            Ok((h, m)) => {
+                f(h, m);
                 Ok(None)
             }
+            Err(e) => read_error(&e).map_or(Ok(None), Err),
         }
+    }
+}
+
+impl Transport for TcpTransport {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        TcpTransport::send(self, header, msg)
+    }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        TcpTransport::recv(self, f)
+    }
+    fn finish(&self, max: Duration) -> Result<(), String> {
+        TcpTransport::finish(self, Instant::now() + max)
+    }
+}
+
+impl Transport for SerialTransport {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        SerialTransport::send(self, header, msg)
+    }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        SerialTransport::recv(self, f)
+    }
+    fn is_down(&self) -> bool {
+        SerialTransport::is_down(self)
+    }
+    fn finish(&self, max: Duration) -> Result<(), String> {
+        SerialTransport::finish(self, Instant::now() + max)
+    }
+}
+
+impl Transport for UdpTransport {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        let Some(dest) = *lock(&self.dest) else {
+            // udpin before the first datagram: nobody to talk to yet.
+            return Ok(());
+        };
+        let mut buf = [0u8; MAX_FRAME];
+        let n = encode(header, msg, &self.seq, self.sign.as_ref(), &mut buf).map_err(SendError::Failed)?;
+        self.sock.send_to(&buf[..n], dest).map(|_| ()).map_err(|e| SendError::Failed(e.to_string()))
+    }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        let mut buf = [0u8; 65536];
+        let (n, from) = match self.sock.recv_from(&mut buf) {
+            Ok(x) => x,
+            // ICMP port unreachable from an earlier send: not an error of this read.
+            Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => return Ok(None),
+            // A timeout without a datagram (or an interrupted read): nothing yet.
+            Err(e) if is_idle(&e) => return Ok(None),
+            Err(e) => return Err(e.to_string()),
+        };
+        let any = decode_datagram(&buf[..n], self.verify.as_ref(), f);
+        if any && self.learn_dest {
+            *lock(&self.dest) = Some(from);
+        }
+        Ok(None)
+    }
+    fn finish(&self, max: Duration) -> Result<(), String> {
+        drain_fd(self.sock.as_raw_fd(), Instant::now() + max).map_err(|n| format!("{n} bytes not sent"))
+    }
+}
+
+/// One end of an in-memory transport pair ([`MemoryTransport::pair`]), for tests: what one end
+/// sends, the other receives, as MAVLink 2 frames through the same encoder and datagram decoder
+/// as UDP. [`MemoryTransport::set_down`] unplugs an end, as a serial port goes away: its sends
+/// fail with [`SendError::PortDown`] and its reader sees [`PortChange::Lost`], then
+/// [`PortChange::Back`] once plugged again.
+pub struct MemoryTransport {
+    inbox: std::sync::Arc<MemoryQueue>,
+    outbox: std::sync::Arc<MemoryQueue>,
+    seq: AtomicU8,
+    down: AtomicBool,
+    /// The state last reported by `recv` (so that each change is reported once).
+    reported_down: AtomicBool,
+}
+
+#[derive(Default)]
+struct MemoryQueue {
+    frames: Mutex<std::collections::VecDeque<Vec<u8>>>,
+    ready: std::sync::Condvar,
+}
+
+/// How long [`MemoryTransport::recv`] waits for a message, as a serial port's read timeout.
+const MEMORY_READ_TIMEOUT: Duration = Duration::from_millis(100);
+
+impl MemoryTransport {
+    /// Two connected ends.
+    pub fn pair() -> (MemoryTransport, MemoryTransport) {
+        let (a, b) = (std::sync::Arc::new(MemoryQueue::default()), std::sync::Arc::new(MemoryQueue::default()));
+        let end = |inbox, outbox| MemoryTransport {
+            inbox,
+            outbox,
+            seq: AtomicU8::new(0),
+            down: AtomicBool::new(false),
+            reported_down: AtomicBool::new(false),
+        };
+        (end(a.clone(), b.clone()), end(b, a))
+    }
+
+    /// Unplugs (`true`) or plugs back (`false`) this end.
+    pub fn set_down(&self, down: bool) {
+        self.down.store(down, Ordering::SeqCst);
+        self.inbox.ready.notify_all();
+    }
+}
+
+impl Transport for MemoryTransport {
+    fn send(&self, header: &MavHeader, msg: &MavMessage) -> Result<(), SendError> {
+        if self.down.load(Ordering::SeqCst) {
+            return Err(SendError::PortDown);
+        }
+        let mut buf = [0u8; MAX_FRAME];
+        let n = encode(header, msg, &self.seq, None, &mut buf).map_err(SendError::Failed)?;
+        lock(&self.outbox.frames).push_back(buf[..n].to_vec());
+        self.outbox.ready.notify_all();
+        Ok(())
+    }
+    fn recv(&self, f: &mut dyn FnMut(MavHeader, MavMessage)) -> Result<Option<PortChange>, String> {
+        let down = self.down.load(Ordering::SeqCst);
+        if down != self.reported_down.swap(down, Ordering::SeqCst) {
+            return Ok(Some(if down { PortChange::Lost("unplugged".into()) } else { PortChange::Back }));
+        }
+        let mut q = lock(&self.inbox.frames);
+        if down {
+            // Nothing arrives on a port that is gone.
+            q.clear();
+            drop(q);
+            std::thread::sleep(MEMORY_READ_TIMEOUT);
+            return Ok(None);
+        }
+        if q.is_empty() {
+            q = self
+                .inbox
+                .ready
+                .wait_timeout(q, MEMORY_READ_TIMEOUT)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+        let frames: Vec<Vec<u8>> = q.drain(..).collect();
+        drop(q);
+        for frame in frames {
+            decode_datagram(&frame, None, f);
+        }
+        Ok(None)
+    }
+    fn is_down(&self) -> bool {
+        self.down.load(Ordering::SeqCst)
     }
 }
 
@@ -673,9 +799,9 @@ mod tests {
     use super::*;
     use crate::link::messages;
 
-    fn pair(signing: Option<Signing>) -> (Transport, UdpSocket) {
+    fn pair(signing: Option<Signing>) -> (Box<dyn Transport>, UdpSocket) {
         let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let t = Transport::open(&format!("udpout:{}", peer.local_addr().unwrap()), signing).unwrap();
+        let t = open(&format!("udpout:{}", peer.local_addr().unwrap()), signing).unwrap();
         peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
         (t, peer)
     }
@@ -775,7 +901,7 @@ mod tests {
             return;
         };
         let a = dir.path().join("a.pty");
-        let t = Transport::open(&format!("serial:{}:115200", a.display()), None).unwrap();
+        let t = open(&format!("serial:{}:115200", a.display()), None).unwrap();
         assert!(!t.is_down());
         t.send(&header(), &messages::heartbeat()).unwrap();
         peer_reads_heartbeat(&dir.path().join("b.pty"), 1);
@@ -833,9 +959,9 @@ mod tests {
     }
 
     /// A TCP pair: the transport (`tcpout:`) and the peer's end of the connection.
-    fn tcp_pair() -> (Transport, std::net::TcpStream) {
+    fn tcp_pair() -> (Box<dyn Transport>, std::net::TcpStream) {
         let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        let t = Transport::open(&format!("tcpout:{}", listener.local_addr().unwrap()), None).unwrap();
+        let t = open(&format!("tcpout:{}", listener.local_addr().unwrap()), None).unwrap();
         let (peer, _) = listener.accept().unwrap();
         peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
         (t, peer)
@@ -889,6 +1015,37 @@ mod tests {
     }
 
     #[test]
+    fn the_memory_pair_carries_messages_both_ways_and_an_unplugged_end_says_so() {
+        let (a, b) = MemoryTransport::pair();
+        a.send(&header(), &messages::heartbeat()).unwrap();
+        a.send(&header(), &messages::statustext(mavlink::dialects::common::MavSeverity::MAV_SEVERITY_INFO, "hi"))
+            .unwrap();
+        let mut got = Vec::new();
+        assert_eq!(b.recv(&mut |h, m| got.push((h, m))).unwrap(), None);
+        assert_eq!(got.len(), 2);
+        assert!(matches!(got[0].1, MavMessage::HEARTBEAT(_)) && got[0].0.component_id == 191);
+        assert_eq!((got[0].0.sequence, got[1].0.sequence), (0, 1), "the transport numbers its frames");
+        b.send(&header(), &messages::heartbeat()).unwrap();
+        let mut back = 0;
+        a.recv(&mut |_, _| back += 1).unwrap();
+        assert_eq!(back, 1);
+        // Nothing waiting: the read times out, which is not an error.
+        let t = Instant::now();
+        assert_eq!(a.recv(&mut |_, _| panic!("nothing was sent")).unwrap(), None);
+        assert!(t.elapsed() >= MEMORY_READ_TIMEOUT / 2);
+
+        a.set_down(true);
+        assert!(a.is_down());
+        assert_eq!(a.send(&header(), &messages::heartbeat()), Err(SendError::PortDown));
+        assert_eq!(a.recv(&mut |_, _| {}).unwrap(), Some(PortChange::Lost("unplugged".into())));
+        b.send(&header(), &messages::heartbeat()).unwrap();
+        assert_eq!(a.recv(&mut |_, _| panic!("a port that is gone receives nothing")).unwrap(), None);
+        a.set_down(false);
+        assert_eq!(a.recv(&mut |_, _| {}).unwrap(), Some(PortChange::Back));
+        assert!(a.send(&header(), &messages::heartbeat()).is_ok());
+    }
+
+    #[test]
     fn udp_finish_returns_at_once() {
         let (t, _peer) = pair(None);
         t.send(&header(), &messages::heartbeat()).unwrap();
@@ -899,8 +1056,8 @@ mod tests {
 
     #[test]
     fn bad_addresses_are_clear_errors() {
-        assert!(Transport::open("ttyACM0", None).err().unwrap().to_string().contains("PROTOCOL"));
-        assert!(Transport::open("serial:/dev/ttyACM0", None).err().unwrap().to_string().contains("serial:PORT:BAUD"));
-        assert!(Transport::open("carrier-pigeon:1", None).err().unwrap().to_string().contains("unknown protocol"));
+        assert!(open("ttyACM0", None).err().unwrap().to_string().contains("PROTOCOL"));
+        assert!(open("serial:/dev/ttyACM0", None).err().unwrap().to_string().contains("serial:PORT:BAUD"));
+        assert!(open("carrier-pigeon:1", None).err().unwrap().to_string().contains("unknown protocol"));
     }
 }
