@@ -1,10 +1,12 @@
 //! `follower fly [--config F] [--source S] [--pace P] [--link L] [--engage] [--model M]`: the
 //! flight loop.
 //!
-//! One synchronous loop: a frame from the source (V4L2 camera, or Y4M from a file or stdin),
-//! held until its time when the source is paced ([`Pace`]), the core's [`Pipeline::step`]
-//! (unchanged from replay), the proposal to the link (which sends the frame's setpoint at
-//! once, after the failsafe), and the step to the flight recorder.
+//! One synchronous loop, the one `follower replay` runs too ([`crate::run`]): a frame from the
+//! source (V4L2 camera, or Y4M from a file or stdin), held until its time when the source is
+//! paced ([`Pace`]), the core's [`Pipeline::step`], the proposal to the link (which sends the
+//! frame's setpoint at once, after the failsafe), and the step to the flight recorder. What is
+//! the flight's own is its edges ([`FlyEdges`]: pacing, the link's ATTITUDE, the link and the
+//! recorder, a lost camera, the signal); `run_cli` opens them in the order below.
 //! Everything that must keep going when the loop is stuck in a read (HEARTBEAT, the >= 10 Hz
 //! zero keepalive, zero within 2 frame periods of a stall) lives in the link's sender thread.
 //!
@@ -42,9 +44,11 @@
 
 use crate::camera::{self, SourceSpec};
 use crate::failsafe::LostLeaderAction;
+use crate::frame::FrameRef;
 use crate::link::{self, Link, LinkOptions, Proposal};
 use crate::pipeline::Pipeline;
 use crate::recorder::{FlightMeta, FramesKind, Recorder, RecorderStats};
+use crate::run::Ended;
 use crate::source::SourceError;
 use anyhow::{bail, Context};
 use mavlink::dialects::common::MavSeverity;
@@ -238,304 +242,408 @@ impl std::fmt::Display for FlySummary {
     }
 }
 
-/// `follower fly`.
-pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
-    // 1. Configuration, all of it, before anything opens.
-    let (cfg, origin) = args.shared.resolve()?;
-    crate::replay::log_origin(&origin);
-    let config_path = match &origin {
-        crate::config::ConfigOrigin::File(p) => Some(p.clone()),
-        crate::config::ConfigOrigin::Defaults => None,
-    };
-    let root = cfg.base_dir.clone();
-    crate::affinity::check_allowed(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
-    let raw = cfg.raw.clone();
-    let mut source = raw.source.validate()?;
-    if let Some(s) = &args.source {
-        source.spec = SourceSpec::parse(s).map_err(|e| anyhow::anyhow!("--source: {e}"))?;
-    }
-    let pace = match (args.pace, Pace::default_for(&source.spec)) {
-        (Some(_), None) => bail!("--pace: a camera is live and cannot be paced; --pace is for a y4m: source"),
-        (Some(p), Some(_)) => Some(p),
-        (None, d) => d,
-    };
-    let mut link_params = raw.link.validate(&root)?;
-    if let Some(l) = &args.link {
-        if l.trim().is_empty() {
-            bail!("--link: give a MAVLink address, e.g. serial:/dev/ttyACM0:921600");
+/// The flight's edges of the one run loop ([`crate::run`]): the systemd pulse and the signal
+/// at every turn, pacing, the link's fresh ATTITUDE, each step to the link and the recorder,
+/// and a camera that is lost and comes back.
+struct FlyEdges<'a> {
+    link: &'a Link,
+    recorder: &'a Mutex<Option<Recorder>>,
+    frames_kind: Option<FramesKind>,
+    /// The model input size (w, h), for the recorder's model-input frames.
+    model_size: (usize, usize),
+    pacer: Option<Pacer>,
+    term: &'a AtomicBool,
+    pulse: &'a LoopPulse,
+    sd_watchdog: crate::sdnotify::Watchdog,
+    /// `link.attitude_derotation`, `link.attitude_max_age_s`.
+    derotate: bool,
+    attitude_max_age_s: f64,
+    /// Whether the last frame had a fresh ATTITUDE (logged on every change).
+    attitude_fresh: Option<bool>,
+    camera_lost: bool,
+    camera_losses: u64,
+    dropped_frames: u64,
+    last_corrupt_log: Option<Instant>,
+}
+
+impl FlyEdges<'_> {
+    fn record_event(&self, kind: &'static str, frame: Option<u64>, text: String) {
+        if let Some(r) = crate::civil::lock(self.recorder).as_ref() {
+            r.event(kind, frame, text);
         }
-        link_params.address = l.trim().to_string();
     }
-    let failsafe = raw.failsafe.validate()?;
-    let mut recorder_params = raw.recorder.validate(&root)?;
-    if let Some(d) = std::env::var_os("FOLLOWER_RECORDER_DIR").filter(|d| !d.is_empty()) {
-        recorder_params.dir = PathBuf::from(d);
-    }
-    if failsafe.lost_leader_action == LostLeaderAction::Land && !args.engage {
-        bail!(
-            "config: failsafe.lost_leader_action = \"land\" changes the flight mode, which this binary \
-             does only with --engage; pass --engage, or choose \"hover\" or \"stop_streaming\""
-        );
+}
+
+impl crate::run::Edges for FlyEdges<'_> {
+    fn turn(&mut self) -> bool {
+        self.pulse.beat();
+        self.sd_watchdog.tick();
+        self.term.load(Ordering::SeqCst)
     }
 
-    // 2. Signals: the first SIGINT/SIGTERM sets a flag (the loop and the watchdog look at it);
-    //    a second one, while the first is being handled, exits at once (code 1).
+    fn arrived(&mut self, frame: &FrameRef<'_>) {
+        if self.camera_lost {
+            self.camera_lost = false;
+            tracing::info!("camera back");
+            self.link.status_text(MavSeverity::MAV_SEVERITY_INFO, "camera back");
+            self.record_event("camera", Some(frame.index()), "back".into());
+        }
+    }
+
+    fn pace(&mut self, t_s: f64) {
+        let Some(p) = self.pacer.as_mut() else { return };
+        // Held until its time; a paced wait is a healthy loop (systemd's watchdog), and a signal
+        // cuts it short.
+        let due = p.due(t_s, Instant::now());
+        loop {
+            let left = due.saturating_duration_since(Instant::now());
+            if left.is_zero() || self.term.load(Ordering::SeqCst) {
+                break;
+            }
+            std::thread::sleep(left.min(Duration::from_millis(20)));
+            self.pulse.beat();
+            self.sd_watchdog.tick();
+        }
+    }
+
+    fn attitude(&mut self, frame: &FrameRef<'_>) -> Option<[f64; 2]> {
+        if !self.derotate {
+            return None;
+        }
+        // De-rotation uses only a fresh ATTITUDE (`link.attitude_max_age_s`): an old one would
+        // tilt the fix by an attitude the follower no longer has. Without one the fix stays in
+        // the body frame for this frame.
+        let attitude = self.link.attitude().map(|a| [a.roll, a.pitch]);
+        if self.attitude_fresh != Some(attitude.is_some()) {
+            if attitude.is_some() {
+                tracing::info!(frame = frame.index(), "ATTITUDE fresh: de-rotating the camera measurement");
+                self.record_event("attitude", Some(frame.index()), "fresh: de-rotating".into());
+            } else {
+                tracing::warn!(
+                    frame = frame.index(),
+                    max_age_s = self.attitude_max_age_s,
+                    "no fresh ATTITUDE: the camera measurement is not de-rotated"
+                );
+                self.record_event("attitude", Some(frame.index()), "stale or missing: not de-rotating".into());
+            }
+            self.attitude_fresh = Some(attitude.is_some());
+        }
+        attitude
+    }
+
+    fn stepped(&mut self, pipeline: &Pipeline, frame: &FrameRef<'_>) -> anyhow::Result<()> {
+        let rec = pipeline.record();
+        self.link.propose(Proposal::from(rec));
+        if let Some(r) = crate::civil::lock(self.recorder).as_mut() {
+            let (iw, ih) = self.model_size;
+            match self.frames_kind {
+                Some(FramesKind::Camera) => r.step(frame.luma(), frame.width(), frame.height(), rec),
+                _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
+            };
+        }
+        Ok(())
+    }
+
+    fn source_error(&mut self, e: SourceError, _frames: u64) -> Option<anyhow::Error> {
+        match e {
+            SourceError::Disconnected(why) => {
+                if !self.camera_lost {
+                    self.camera_lost = true;
+                    self.camera_losses += 1;
+                    self.link.frames_stalled();
+                    tracing::error!("camera lost: {why}; zero velocity, reopening");
+                    self.link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera lost: zero velocity");
+                    self.record_event("camera", None, format!("lost: {why}"));
+                }
+                None
+            }
+            other if other.is_recoverable() => {
+                self.dropped_frames += 1;
+                if self.last_corrupt_log.is_none_or(|t| t.elapsed() > Duration::from_secs(5)) {
+                    tracing::warn!(dropped = self.dropped_frames, "frame dropped: {other}");
+                    self.last_corrupt_log = Some(Instant::now());
+                }
+                None
+            }
+            fatal => {
+                self.link.frames_stalled();
+                tracing::error!("the frame source failed: {fatal}");
+                self.link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera failed: zero velocity");
+                self.record_event("camera", None, format!("failed: {fatal}"));
+                Some(anyhow::Error::new(fatal))
+            }
+        }
+    }
+}
+
+/// Everything `follower fly` runs with, resolved and validated before anything opens.
+struct FlyPlan {
+    cfg: crate::config::Config,
+    /// The config file, if any (copied into the flight folder).
+    config_path: Option<PathBuf>,
+    source: crate::camera::SourceParams,
+    pace: Option<Pace>,
+    link: link::LinkParams,
+    failsafe: crate::failsafe::FailsafeParams,
+    recorder: crate::recorder::RecorderParams,
+}
+
+impl FlyPlan {
+    /// Step 1: the config, all of it, with the flags applied.
+    fn resolve(args: &FlyArgs) -> anyhow::Result<FlyPlan> {
+        let (cfg, origin) = args.shared.resolve()?;
+        crate::replay::log_origin(&origin);
+        let config_path = match &origin {
+            crate::config::ConfigOrigin::File(p) => Some(p.clone()),
+            crate::config::ConfigOrigin::Defaults => None,
+        };
+        crate::affinity::check_allowed(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+        let raw = &cfg.raw;
+        let mut source = raw.source.validate()?;
+        if let Some(s) = &args.source {
+            source.spec = SourceSpec::parse(s).map_err(|e| anyhow::anyhow!("--source: {e}"))?;
+        }
+        let pace = match (args.pace, Pace::default_for(&source.spec)) {
+            (Some(_), None) => bail!("--pace: a camera is live and cannot be paced; --pace is for a y4m: source"),
+            (Some(p), Some(_)) => Some(p),
+            (None, d) => d,
+        };
+        let mut link = raw.link.validate(&cfg.base_dir)?;
+        if let Some(l) = &args.link {
+            if l.trim().is_empty() {
+                bail!("--link: give a MAVLink address, e.g. serial:/dev/ttyACM0:921600");
+            }
+            link.address = l.trim().to_string();
+        }
+        let failsafe = raw.failsafe.validate()?;
+        let mut recorder = raw.recorder.validate(&cfg.base_dir)?;
+        if let Some(d) = std::env::var_os("FOLLOWER_RECORDER_DIR").filter(|d| !d.is_empty()) {
+            recorder.dir = PathBuf::from(d);
+        }
+        if failsafe.lost_leader_action == LostLeaderAction::Land && !args.engage {
+            bail!(
+                "config: failsafe.lost_leader_action = \"land\" changes the flight mode, which this binary \
+                 does only with --engage; pass --engage, or choose \"hover\" or \"stop_streaming\""
+            );
+        }
+        Ok(FlyPlan { cfg, config_path, source, pace, link, failsafe, recorder })
+    }
+}
+
+/// Step 2, signals: the first SIGINT/SIGTERM sets the flag (the loop and the watchdog look at
+/// it); a second one, while the first is being handled, exits at once (code 1).
+fn install_signals() -> anyhow::Result<Arc<AtomicBool>> {
     let term = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register_conditional_shutdown(sig, 1, term.clone())
             .context("cannot install the signal handlers")?;
         signal_hook::flag::register(sig, term.clone()).context("cannot install the signal handlers")?;
     }
+    Ok(term)
+}
 
-    // 3. The core.
-    let mut pipeline = Pipeline::from_config(&cfg)?;
-    let (iw, ih) = pipeline.input_size();
-    let max_speed = cfg.control.max_speed_mps;
+/// Where the link's events go until the recorder is there (it starts after the link).
+type EventSlot = Arc<std::sync::OnceLock<crate::recorder::EventRecorder>>;
 
-    // 4. The source.
-    let source_name = match &source.spec {
-        SourceSpec::V4l(p) => format!("v4l:{}", p.display()),
-        SourceSpec::Y4mFile(p) => format!("y4m:{}", p.display()),
-        SourceSpec::Y4mStdin => "y4m:-".to_string(),
-    };
-    let mut src = camera::open_source(&source.spec, &source.capture, Some(term.clone()))
-        .map_err(|e| anyhow::anyhow!("cannot open the frame source {source_name}: {e}"))?;
-    let fps = src.frame_rate_hz().filter(|f| f.is_finite() && *f > 0.0).unwrap_or(source.capture.fps as f64);
-    let fs_settings = failsafe.settings(fps);
-    tracing::info!(
-        source = %src.describe(),
-        pace = pace.map_or("live", Pace::name),
-        model = %cfg.inference.model.display(),
-        frame_timeout_s = fs_settings.frame_timeout_s,
-        "flying"
-    );
-    let mut pacer = (pace == Some(Pace::Realtime)).then(Pacer::default);
-
-    // 5. The link (before the recorder, so that a link that does not open leaves no empty
-    //    flight folder behind; its first events wait for the recorder).
-    let sink: Arc<std::sync::OnceLock<crate::recorder::EventRecorder>> = Arc::new(std::sync::OnceLock::new());
+/// Step 5, the link (before the recorder, so that a link that does not open leaves no empty
+/// flight folder behind; its first events and its journal wait for the recorder).
+fn open_link(plan: &FlyPlan, opts: LinkOptions) -> anyhow::Result<(Link, EventSlot)> {
+    let slot: EventSlot = Arc::new(std::sync::OnceLock::new());
     let events: link::EventSink = {
-        let sink = sink.clone();
+        let slot = slot.clone();
         Arc::new(move |e: link::LinkEvent| {
-            if let Some(r) = sink.get() {
+            if let Some(r) = slot.get() {
                 r.link_event(&e);
             }
         })
     };
-    // Journaled when recorded (`link_inputs.jsonl`, `setpoints.jsonl`): held until the
-    // recorder is there.
-    let open = if recorder_params.enabled { Link::open_journaled } else { Link::open };
-    let mut link = open(
-        &link_params,
-        LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: max_speed },
-        Some(events),
-    )?;
+    // Journaled when recorded (`link_inputs.jsonl`, `setpoints.jsonl`).
+    let open = if plan.recorder.enabled { Link::open_journaled } else { Link::open };
+    Ok((open(&plan.link, opts, Some(events))?, slot))
+}
 
-    // 6. The recorder.
-    let config_text = config_path.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
-    let meta = FlightMeta {
-        source: source_name.clone(),
-        link: link_params.address.clone(),
-        config_file: config_path.as_ref().map(|p| p.display().to_string()),
-        model: cfg.inference.model.display().to_string(),
-        engage: args.engage,
-        fps,
-        follower_version: env!("CARGO_PKG_VERSION").to_string(),
-    };
-    let recorder = match Recorder::start(&recorder_params, &meta, config_text.as_deref()) {
+/// Step 6, the recorder: the flight folder, and the link's events and journal into it.
+fn start_recorder(plan: &FlyPlan, meta: &FlightMeta, link: &Link, slot: &EventSlot) -> Option<Recorder> {
+    let config_text = plan.config_path.as_ref().and_then(|p| std::fs::read_to_string(p).ok());
+    let recorder = match Recorder::start(&plan.recorder, meta, config_text.as_deref()) {
         Ok(r) => r,
         Err(e) => {
-            tracing::warn!(dir = %recorder_params.dir.display(), error = %e, "flight recorder off: cannot create its folder");
+            tracing::warn!(dir = %plan.recorder.dir.display(), error = %e, "flight recorder off: cannot create its folder");
             None
         }
     };
-    let folder = recorder.as_ref().map(|r| r.folder().to_path_buf());
-    let frames_kind = recorder.as_ref().map(Recorder::frames_kind);
-    if let Some(r) = &recorder {
-        let _ = sink.set(r.events());
-        link.attach_journal(r.link_journal());
-    } else {
-        link.close_journal();
+    match &recorder {
+        Some(r) => {
+            let _ = slot.set(r.events());
+            link.attach_journal(r.link_journal());
+        }
+        None => link.close_journal(),
     }
-    let recorder = Arc::new(Mutex::new(recorder));
+    recorder
+}
 
-    // 7. The watchdog for signals that arrive while the loop is blocked in a read. It also keeps
-    //    systemd's watchdog fed while the loop is blocked in a read for longer than half of
-    //    `WatchdogSec=` (a camera read may take up to `source.read_timeout_s`), but only while
-    //    the loop's last turn is within what a healthy turn can take: the longest camera read,
-    //    plus a margin; a Y4M read has no such bound (a paused simulator), so there only the
-    //    turns themselves count.
-    let finishing = Arc::new(AtomicBool::new(false));
-    let pulse = Arc::new(LoopPulse::new());
-    let turn_bound = match &source.spec {
-        SourceSpec::V4l(_) => source.capture.read_timeout,
-        _ => Duration::ZERO,
-    } + Duration::from_millis(500);
-    {
-        let (term, finishing, recorder, stopper) = (term.clone(), finishing.clone(), recorder.clone(), link.stopper());
-        let pulse = pulse.clone();
-        let mut sd_watchdog = crate::sdnotify::Watchdog::from_env();
-        std::thread::Builder::new()
-            .name("signal-watchdog".into())
-            .spawn(move || loop {
-                std::thread::sleep(Duration::from_millis(20));
-                if sd_watchdog.enabled() && pulse.alive_within(turn_bound) {
-                    sd_watchdog.tick();
-                }
-                if !term.load(Ordering::SeqCst) {
-                    continue;
-                }
-                // Give the loop a moment to notice; once it is finishing, let it finish.
-                let t = Instant::now();
-                while t.elapsed() < Duration::from_millis(300) && !finishing.load(Ordering::SeqCst) {
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-                if finishing.load(Ordering::SeqCst) {
-                    return;
-                }
-                tracing::info!("signal while waiting for a frame: stopping from the watchdog");
-                let _ = crate::sdnotify::stopping();
-                stopper.stop(link::STOP_WAIT);
-                let r = crate::civil::lock(&recorder).take();
-                if let Some(r) = r {
-                    r.event("shutdown", None, "signal: zero velocity sent, recorder flushed");
-                    let _ = r.finish(Duration::from_secs(3));
-                }
-                let _ = std::io::stdout().flush();
-                std::process::exit(0);
-            })
-            .context("cannot start the signal watchdog")?;
-    }
+/// Step 7, the watchdog for signals that arrive while the loop is blocked in a read. It also
+/// keeps systemd's watchdog fed while the loop is blocked in a read for longer than half of
+/// `WatchdogSec=` (a camera read may take up to `source.read_timeout_s`), but only while the
+/// loop's last turn is within `turn_bound`, what a healthy turn can take.
+fn spawn_signal_watchdog(
+    term: Arc<AtomicBool>,
+    finishing: Arc<AtomicBool>,
+    recorder: Arc<Mutex<Option<Recorder>>>,
+    stopper: link::LinkStopper,
+    pulse: Arc<LoopPulse>,
+    turn_bound: Duration,
+) -> anyhow::Result<()> {
+    let mut sd_watchdog = crate::sdnotify::Watchdog::from_env();
+    std::thread::Builder::new()
+        .name("signal-watchdog".into())
+        .spawn(move || loop {
+            std::thread::sleep(Duration::from_millis(20));
+            if sd_watchdog.enabled() && pulse.alive_within(turn_bound) {
+                sd_watchdog.tick();
+            }
+            if !term.load(Ordering::SeqCst) {
+                continue;
+            }
+            // Give the loop a moment to notice; once it is finishing, let it finish.
+            let t = Instant::now();
+            while t.elapsed() < Duration::from_millis(300) && !finishing.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if finishing.load(Ordering::SeqCst) {
+                return;
+            }
+            tracing::info!("signal while waiting for a frame: stopping from the watchdog");
+            let _ = crate::sdnotify::stopping();
+            stopper.stop(link::STOP_WAIT);
+            let r = crate::civil::lock(&recorder).take();
+            if let Some(r) = r {
+                r.event("shutdown", None, "signal: zero velocity sent, recorder flushed");
+                let _ = r.finish(Duration::from_secs(3));
+            }
+            let _ = std::io::stdout().flush();
+            std::process::exit(0);
+        })
+        .context("cannot start the signal watchdog")?;
+    Ok(())
+}
 
-    // 8. Ready (systemd: the unit leaves "activating"), then the loop.
+/// Step 8, ready: systemd hears READY=1 (the unit leaves "activating"), and the flight core's
+/// thread goes to its CPUs (`inference.cpu_affinity`), now that the link's, the recorder's and
+/// the watchdog's threads exist: a thread inherits the mask of its creator, and those stay free
+/// to run anywhere.
+fn ready(plan: &FlyPlan) -> anyhow::Result<()> {
     match crate::sdnotify::ready() {
         Ok(true) => {
             tracing::info!("sd_notify: READY=1");
-            let _ = crate::sdnotify::status(&format!("flying: {source_name}, link {}", link_params.address));
+            let _ = crate::sdnotify::status(&format!("flying: {}, link {}", plan.source.spec, plan.link.address));
         }
         Ok(false) => {}
         Err(e) => tracing::warn!(error = %e, "sd_notify: READY=1 failed"),
     }
-    let mut sd_watchdog = crate::sdnotify::Watchdog::from_env();
-    // The flight core's thread to its CPUs (`inference.cpu_affinity`, checked at start), now
-    // that the link's, the recorder's and the watchdog's threads exist: a thread inherits the
-    // mask of its creator, and those stay free to run anywhere.
-    if !cfg.inference.cpu_affinity.is_empty() {
-        crate::affinity::pin_current_thread(&cfg.inference.cpu_affinity).map_err(|e| anyhow::anyhow!("config: {e}"))?;
-        tracing::info!(cpus = %crate::affinity::format_cpus(&cfg.inference.cpu_affinity), "pipeline thread pinned");
+    let cpus = &plan.cfg.inference.cpu_affinity;
+    if !cpus.is_empty() {
+        crate::affinity::pin_current_thread(cpus).map_err(|e| anyhow::anyhow!("config: {e}"))?;
+        tracing::info!(cpus = %crate::affinity::format_cpus(cpus), "pipeline thread pinned");
     }
-    let mut s = FlySummary::default();
-    // Stage timings, measured here around the core (which reads no clock): summary and events.
-    let mut stage_clock = crate::timing::StageClock::default();
-    let mut stage_stats = crate::timing::StageStats::default();
-    let mut camera_lost = false;
-    // With `link.attitude_derotation`, whether the last frame had a fresh ATTITUDE (logged on
-    // every change).
-    let derotate = link_params.attitude_derotation;
-    let mut attitude_fresh: Option<bool> = None;
-    let mut last_corrupt_log: Option<Instant> = None;
-    let mut exit = ExitCode::SUCCESS;
-    let record_event = |kind: &'static str, frame: Option<u64>, text: String| {
-        if let Some(r) = crate::civil::lock(&recorder).as_ref() {
-            r.event(kind, frame, text);
-        }
+    Ok(())
+}
+
+/// `follower fly`.
+pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
+    // 1-2. The config, all of it, before anything opens; then the signals.
+    let plan = FlyPlan::resolve(args)?;
+    let term = install_signals()?;
+
+    // 3. The core.
+    let mut pipeline = Pipeline::from_config(&plan.cfg)?;
+
+    // 4. The source; its frame rate sets the frame timeout.
+    let source_name = plan.source.spec.to_string();
+    let mut src = camera::open_source(&plan.source.spec, &plan.source.capture, Some(term.clone()))
+        .map_err(|e| anyhow::anyhow!("cannot open the frame source {source_name}: {e}"))?;
+    let fps = src.frame_rate_hz().filter(|f| f.is_finite() && *f > 0.0).unwrap_or(plan.source.capture.fps as f64);
+    let fs_settings = plan.failsafe.settings(fps);
+    tracing::info!(
+        source = %src.describe(),
+        pace = plan.pace.map_or("live", Pace::name),
+        model = %plan.cfg.inference.model.display(),
+        frame_timeout_s = fs_settings.frame_timeout_s,
+        "flying"
+    );
+
+    // 5-6. The link, then the recorder.
+    let opts =
+        LinkOptions { engage: args.engage, failsafe: fs_settings, max_speed_mps: plan.cfg.control.max_speed_mps };
+    let (mut link, slot) = open_link(&plan, opts)?;
+    let meta = FlightMeta {
+        source: source_name,
+        link: plan.link.address.clone(),
+        config_file: plan.config_path.as_ref().map(|p| p.display().to_string()),
+        model: plan.cfg.inference.model.display().to_string(),
+        engage: args.engage,
+        fps,
+        follower_version: env!("CARGO_PKG_VERSION").to_string(),
     };
-    loop {
-        pulse.beat();
-        sd_watchdog.tick();
-        if term.load(Ordering::SeqCst) {
-            s.ended_by = "signal".into();
-            break;
-        }
-        match src.next_frame() {
-            Ok(Some(frame)) => {
-                if let Some(p) = pacer.as_mut() {
-                    // Held until its time; a paced wait is a healthy loop (systemd's watchdog),
-                    // and a signal cuts it short.
-                    let due = p.due(frame.t_s(), Instant::now());
-                    loop {
-                        let left = due.saturating_duration_since(Instant::now());
-                        if left.is_zero() || term.load(Ordering::SeqCst) {
-                            break;
-                        }
-                        std::thread::sleep(left.min(Duration::from_millis(20)));
-                        pulse.beat();
-                        sd_watchdog.tick();
-                    }
-                }
-                if camera_lost {
-                    camera_lost = false;
-                    tracing::info!("camera back");
-                    link.status_text(MavSeverity::MAV_SEVERITY_INFO, "camera back");
-                    record_event("camera", Some(frame.index()), "back".into());
-                }
-                let (fw, fh) = (frame.width(), frame.height());
-                // De-rotation uses only a fresh ATTITUDE (`link.attitude_max_age_s`): an old one
-                // would tilt the fix by an attitude the follower no longer has. Without one the
-                // fix stays in the body frame for this frame.
-                let attitude = if derotate { link.attitude().map(|a| [a.roll, a.pitch]) } else { None };
-                if derotate && attitude_fresh != Some(attitude.is_some()) {
-                    if attitude.is_some() {
-                        tracing::info!(frame = frame.index(), "ATTITUDE fresh: de-rotating the camera measurement");
-                        record_event("attitude", Some(frame.index()), "fresh: de-rotating".into());
-                    } else {
-                        tracing::warn!(
-                            frame = frame.index(),
-                            max_age_s = link_params.attitude_max_age_s,
-                            "no fresh ATTITUDE: the camera measurement is not de-rotated"
-                        );
-                        record_event("attitude", Some(frame.index()), "stale or missing: not de-rotating".into());
-                    }
-                    attitude_fresh = Some(attitude.is_some());
-                }
-                pipeline.step_marked(frame.with_attitude(attitude), &mut stage_clock);
-                stage_stats.add(&stage_clock.times());
-                let rec = pipeline.record();
-                link.propose(Proposal::from(rec));
-                s.frames += 1;
-                s.detections += rec.detected as u64;
-                s.commands += rec.commanding() as u64;
-                if let Some(r) = crate::civil::lock(&recorder).as_mut() {
-                    match frames_kind {
-                        Some(FramesKind::Camera) => r.step(frame.luma(), fw, fh, rec),
-                        _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
-                    };
-                }
-            }
-            Ok(None) => {
-                s.ended_by = if term.load(Ordering::SeqCst) { "signal".into() } else { "end of input".into() };
-                break;
-            }
-            Err(e) if e.is_recoverable() => match e {
-                SourceError::Disconnected(why) => {
-                    if !camera_lost {
-                        camera_lost = true;
-                        s.camera_losses += 1;
-                        link.frames_stalled();
-                        tracing::error!("camera lost: {why}; zero velocity, reopening");
-                        link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera lost: zero velocity");
-                        record_event("camera", None, format!("lost: {why}"));
-                    }
-                }
-                other => {
-                    s.dropped_frames += 1;
-                    if last_corrupt_log.is_none_or(|t| t.elapsed() > Duration::from_secs(5)) {
-                        tracing::warn!(dropped = s.dropped_frames, "frame dropped: {other}");
-                        last_corrupt_log = Some(Instant::now());
-                    }
-                }
-            },
-            Err(e) => {
-                link.frames_stalled();
-                tracing::error!("the frame source failed: {e}");
-                link.status_text(MavSeverity::MAV_SEVERITY_CRITICAL, "camera failed: zero velocity");
-                record_event("camera", None, format!("failed: {e}"));
-                s.ended_by = format!("source error: {e}");
-                exit = ExitCode::FAILURE;
-                break;
-            }
-        }
-    }
+    let recorder = start_recorder(&plan, &meta, &link, &slot);
+    let folder = recorder.as_ref().map(|r| r.folder().to_path_buf());
+    let frames_kind = recorder.as_ref().map(Recorder::frames_kind);
+    let recorder = Arc::new(Mutex::new(recorder));
+
+    // 7. The signal watchdog. A Y4M read has no bound on its time (a paused simulator), so
+    //    there only the loop's turns themselves feed systemd's watchdog.
+    let finishing = Arc::new(AtomicBool::new(false));
+    let pulse = Arc::new(LoopPulse::new());
+    let turn_bound = match &plan.source.spec {
+        SourceSpec::V4l(_) => plan.source.capture.read_timeout,
+        _ => Duration::ZERO,
+    } + Duration::from_millis(500);
+    spawn_signal_watchdog(
+        term.clone(),
+        finishing.clone(),
+        recorder.clone(),
+        link.stopper(),
+        pulse.clone(),
+        turn_bound,
+    )?;
+
+    // 8. Ready, then the loop: the one `follower replay` runs too.
+    ready(&plan)?;
+    let mut edges = FlyEdges {
+        link: &link,
+        recorder: &recorder,
+        frames_kind,
+        model_size: pipeline.input_size(),
+        pacer: (plan.pace == Some(Pace::Realtime)).then(Pacer::default),
+        term: &term,
+        pulse: &pulse,
+        sd_watchdog: crate::sdnotify::Watchdog::from_env(),
+        derotate: plan.link.attitude_derotation,
+        attitude_max_age_s: plan.link.attitude_max_age_s,
+        attitude_fresh: None,
+        camera_lost: false,
+        camera_losses: 0,
+        dropped_frames: 0,
+        last_corrupt_log: None,
+    };
+    let out = crate::run::run(&mut pipeline, src.as_mut(), &mut edges);
+    let r = &out.summary;
+    let mut s = FlySummary {
+        frames: r.frames,
+        detections: r.detections,
+        commands: r.commands,
+        dropped_frames: edges.dropped_frames,
+        camera_losses: edges.camera_losses,
+        stages: r.stages,
+        ..FlySummary::default()
+    };
+    let exit = if out.error.is_some() { ExitCode::FAILURE } else { ExitCode::SUCCESS };
+    s.ended_by = match (&out.error, r.ended) {
+        (Some(e), _) => format!("source error: {e}"),
+        (None, Ended::Stopped) => "signal".into(),
+        (None, _) if term.load(Ordering::SeqCst) => "signal".into(),
+        (None, _) => "end of input".into(),
+    };
 
     // 9. Zero, flush, summary.
     finishing.store(true, Ordering::SeqCst);
@@ -544,10 +652,9 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
     }
     link.shutdown();
     s.link = link.stats();
-    s.stages = stage_stats.stats();
     let r = crate::civil::lock(&recorder).take();
     if let Some(r) = r {
-        if stage_stats.steps() > 0 {
+        if s.frames > 0 {
             r.event("stage_times", None, format!("{:#}", crate::timing::StageTable(&s.stages)));
         }
         r.event("shutdown", None, format!("{}: zero velocity sent", s.ended_by));

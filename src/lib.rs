@@ -37,6 +37,7 @@ pub mod overlay;
 pub mod pipeline;
 pub mod range;
 pub mod replay;
+pub mod run;
 pub mod segment;
 pub mod source;
 pub mod telemetry;

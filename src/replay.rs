@@ -24,10 +24,9 @@ use clap::Args;
 
 use crate::overlay::OverlayWriter;
 use crate::pipeline::{Pipeline, StepRecord};
-use crate::source::{self, FrameSource, SourceError};
+use crate::source::{self, FrameSource};
 use crate::telemetry::TelemetryWriter;
 pub use crate::timing::StageStat;
-use crate::timing::{StageClock, StageStats};
 
 /// What a replay did.
 #[derive(Debug, Clone, Default)]
@@ -99,51 +98,47 @@ impl<W: Write> ReplaySink for FileSinks<W> {
     }
 }
 
-/// Runs every frame of `src` through `pipeline`. Stops at the end of the source or at the first
-/// source error (reported in the outcome); the sink is finished (flushed) either way.
+/// The replay's edges of the one run loop ([`crate::run`]): the recorded attitude (the
+/// default), every record to the sink, a progress bar, and the first source error ends it.
+struct ReplayEdges<'a> {
+    sink: &'a mut dyn ReplaySink,
+    progress: Option<&'a indicatif::ProgressBar>,
+}
+
+impl crate::run::Edges for ReplayEdges<'_> {
+    fn stepped(&mut self, pipeline: &Pipeline, _frame: &crate::frame::FrameRef<'_>) -> anyhow::Result<()> {
+        self.sink.frame(pipeline, pipeline.record())?;
+        if let Some(p) = self.progress {
+            p.inc(1);
+        }
+        Ok(())
+    }
+    fn finish(&mut self) -> anyhow::Result<()> {
+        self.sink.finish()
+    }
+}
+
+/// Runs every frame of `src` through `pipeline`, in the loop `follower fly` runs
+/// ([`crate::run::run`]). Stops at the end of the source or at the first source error
+/// (reported in the outcome); the sink is finished (flushed) either way.
 pub fn run(
     pipeline: &mut Pipeline,
     src: &mut dyn FrameSource,
     sink: &mut dyn ReplaySink,
     progress: Option<&indicatif::ProgressBar>,
 ) -> ReplayOutcome {
-    let mut s = ReplaySummary::default();
-    let mut clock = StageClock::default();
-    let mut times = StageStats::default();
-    let mut error = None;
-    loop {
-        let frame = match src.next_frame() {
-            Ok(Some(f)) => f,
-            Ok(None) => break,
-            Err(e) => {
-                error = Some(source_error(e, s.frames));
-                break;
-            }
-        };
-        let rec = pipeline.step_marked(frame, &mut clock);
-        s.frames += 1;
-        s.detections += rec.detected as u64;
-        s.refused += rec.refusal.is_some() as u64;
-        s.commands += rec.commanding() as u64;
-        times.add(&clock.times());
-        let rec = rec.clone();
-        if let Err(e) = sink.frame(pipeline, &rec) {
-            error = Some(e);
-            break;
-        }
-        if let Some(p) = progress {
-            p.inc(1);
-        }
+    let out = crate::run::run(pipeline, src, &mut ReplayEdges { sink, progress });
+    let r = out.summary;
+    ReplayOutcome {
+        summary: ReplaySummary {
+            frames: r.frames,
+            detections: r.detections,
+            refused: r.refused,
+            commands: r.commands,
+            stages: r.stages,
+        },
+        error: out.error,
     }
-    if let Err(e) = sink.finish() {
-        error.get_or_insert(e);
-    }
-    s.stages = times.stats();
-    ReplayOutcome { summary: s, error }
-}
-
-fn source_error(e: SourceError, frames: u64) -> anyhow::Error {
-    anyhow::anyhow!("the video ended early after {frames} frames: {e}")
 }
 
 #[derive(Debug, Clone, Args)]

@@ -86,6 +86,17 @@ pub enum SourceSpec {
     Y4mStdin,
 }
 
+impl std::fmt::Display for SourceSpec {
+    /// As written in the config and on the command line: `v4l:/dev/video0`, `y4m:PATH`, `y4m:-`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SourceSpec::V4l(p) => write!(f, "v4l:{}", p.display()),
+            SourceSpec::Y4mFile(p) => write!(f, "y4m:{}", p.display()),
+            SourceSpec::Y4mStdin => f.write_str("y4m:-"),
+        }
+    }
+}
+
 impl SourceSpec {
     /// Parses `v4l:DEVICE`, `y4m:PATH` or `y4m:-`.
     pub fn parse(s: &str) -> Result<SourceSpec, String> {

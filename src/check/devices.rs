@@ -76,7 +76,7 @@ pub(super) fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
             match r {
                 Ok(Ok(d)) => Line::new("camera", Status::Pass, d),
                 Ok(Err(e)) => Line::new("camera", Status::Fail, e),
-                Err(e) => Line::new("camera", Status::Fail, format!("{}: {e}", source_name(spec))),
+                Err(e) => Line::new("camera", Status::Fail, format!("{spec}: {e}")),
             }
         }
     }

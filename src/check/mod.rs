@@ -258,19 +258,11 @@ fn check_config(args: &CheckArgs) -> Result<(Checked, String), String> {
     }
     let detail = format!(
         "{origin}: valid (source {}, link {}, model {})",
-        source_name(&source.spec),
+        source.spec,
         link.address,
         cfg.inference.model.display()
     );
     Ok((Checked { cfg, source, link, recorder }, detail))
-}
-
-fn source_name(s: &SourceSpec) -> String {
-    match s {
-        SourceSpec::V4l(p) => format!("v4l:{}", p.display()),
-        SourceSpec::Y4mFile(p) => format!("y4m:{}", p.display()),
-        SourceSpec::Y4mStdin => "y4m:-".into(),
-    }
 }
 
 #[cfg(test)]
