@@ -1,6 +1,7 @@
 //! The module graph of `src/` (issue 14.5): the command line is the top, and no module below it
 //! depends on it. Reads the sources (every `crate::NAME` path), so a `use crate::cli` added to a
-//! subcommand fails here. And `config` is the loader at the top: the core modules own their
+//! subcommand fails here. No module takes part in an import cycle. And `config` is the loader at
+//! the top: the core modules own their
 //! parameter structs, and none of them (nor any edge) depends on `config`; only the subcommands
 //! do. Unit tests (`#[cfg(test)] mod tests`) may build a config for their defaults.
 
@@ -29,6 +30,17 @@ fn graph() -> BTreeMap<String, BTreeSet<String>> {
         let deps = g.entry(module.clone()).or_default();
         for (i, _) in text.match_indices("crate::") {
             let rest = &text[i + "crate::".len()..];
+            // `crate::{a::X, b}` names each of a and b.
+            if let Some(group) = rest.strip_prefix('{') {
+                let group = &group[..group.find('}').unwrap_or(group.len())];
+                for part in group.split(',') {
+                    let name: String = part.trim().chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+                    if !name.is_empty() && name != module {
+                        deps.insert(name);
+                    }
+                }
+                continue;
+            }
             let name: String = rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
             // Doc links and comments name modules too; count only code lines.
             let line_start = text[..i].rfind('\n').map_or(0, |k| k + 1);
@@ -80,4 +92,41 @@ fn the_config_loader_is_at_the_top_and_no_core_module_or_edge_depends_on_it() {
     for core in ["segment", "measure", "localise", "track", "control", "pipeline", "failsafe", "link", "recorder"] {
         assert!(!reaches(&g, core, "config"), "{core} reaches config");
     }
+}
+
+/// Issue 14: no import cycle at all among the top-level modules of `src/` (their own code).
+#[test]
+fn the_module_graph_has_no_cycle() {
+    let g = graph();
+    // Depth-first search with colours: reaching a module that is still open closes a cycle.
+    fn visit<'a>(
+        g: &'a BTreeMap<String, BTreeSet<String>>,
+        m: &'a str,
+        open: &mut Vec<&'a str>,
+        done: &mut BTreeSet<&'a str>,
+    ) -> Option<Vec<String>> {
+        if let Some(k) = open.iter().position(|x| *x == m) {
+            return Some(open[k..].iter().map(|s| s.to_string()).chain([m.to_string()]).collect());
+        }
+        if done.contains(m) {
+            return None;
+        }
+        open.push(m);
+        for d in g.get(m).into_iter().flatten() {
+            if g.contains_key(d) {
+                if let Some(c) = visit(g, d, open, done) {
+                    return Some(c);
+                }
+            }
+        }
+        open.pop();
+        done.insert(m);
+        None
+    }
+    let mut done = BTreeSet::new();
+    for m in g.keys() {
+        let cycle = visit(&g, m, &mut vec![], &mut done);
+        assert!(cycle.is_none(), "import cycle: {}", cycle.unwrap().join(" -> "));
+    }
+    assert!(g.len() > 20, "the graph reads every module: {:?}", g.keys());
 }
