@@ -136,3 +136,138 @@ pub fn run(pipeline: &mut Pipeline, src: &mut dyn FrameSource, edges: &mut dyn E
     s.stages = times.stats();
     RunOutcome { summary: s, error }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::segment::{SegmentError, Segmenter};
+    use crate::source::Y4mSource;
+    use std::path::Path;
+
+    /// heatmap = luma / 255 (the inference edge; ONNX Runtime is tested on its own).
+    struct Identity(usize, usize);
+    impl Segmenter for Identity {
+        fn input_size(&self) -> (usize, usize) {
+            (self.0, self.1)
+        }
+        fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {
+            heatmap.copy_from_slice(input);
+            Ok(())
+        }
+    }
+
+    fn pipeline() -> Pipeline {
+        let cfg = Config::defaults(Path::new("/"));
+        let (w, h) = (cfg.inference.input_width, cfg.inference.input_height);
+        Pipeline::with_segmenter(&cfg, Box::new(Identity(w, h))).unwrap()
+    }
+
+    /// A mono 96x72 Y4M stream of `n` frames at 24 fps, a bright disc (the leader) on the odd
+    /// ones; cut `cut` bytes short.
+    fn clip(n: usize, cut: usize) -> Vec<u8> {
+        let (w, h) = (96usize, 72usize);
+        let mut out = b"YUV4MPEG2 W96 H72 F24:1 Ip A1:1 Cmono\n".to_vec();
+        for k in 0..n {
+            out.extend_from_slice(b"FRAME\n");
+            out.extend((0..w * h).map(|i| {
+                let (x, y) = ((i % w) as f64 - 48.0, (i / w) as f64 - 36.0);
+                if k % 2 == 1 && x * x + y * y < 30.0 {
+                    240
+                } else {
+                    30
+                }
+            }));
+        }
+        out.truncate(out.len() - cut);
+        out
+    }
+
+    /// Records what the loop asked of it.
+    #[derive(Default)]
+    struct Log {
+        calls: Vec<String>,
+        stop_after: Option<usize>,
+        fail_at: Option<u64>,
+        attitudes: Vec<Option<[f64; 2]>>,
+    }
+
+    impl Edges for Log {
+        fn turn(&mut self) -> bool {
+            self.calls.push("turn".into());
+            self.stop_after.is_some_and(|n| self.calls.iter().filter(|c| c.starts_with("stepped")).count() >= n)
+        }
+        fn arrived(&mut self, frame: &FrameRef<'_>) {
+            self.calls.push(format!("arrived {}", frame.index()));
+        }
+        fn pace(&mut self, t_s: f64) {
+            self.calls.push(format!("pace {t_s:.4}"));
+        }
+        fn attitude(&mut self, frame: &FrameRef<'_>) -> Option<[f64; 2]> {
+            Some([0.01 * frame.index() as f64, -0.02])
+        }
+        fn stepped(&mut self, pipeline: &Pipeline, frame: &FrameRef<'_>) -> anyhow::Result<()> {
+            let rec = pipeline.record();
+            assert_eq!(rec.frame, frame.index(), "the record is the frame's");
+            self.attitudes.push(frame.attitude_rad());
+            self.calls.push(format!("stepped {} {}", frame.index(), rec.detected));
+            if self.fail_at == Some(frame.index()) {
+                anyhow::bail!("the disk is full");
+            }
+            Ok(())
+        }
+        fn finish(&mut self) -> anyhow::Result<()> {
+            self.calls.push("finish".into());
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn every_frame_is_paced_given_its_attitude_stepped_and_the_edges_finished() {
+        let mut src = Y4mSource::new(std::io::Cursor::new(clip(4, 0)), "clip".into()).unwrap();
+        let mut log = Log::default();
+        let out = run(&mut pipeline(), &mut src, &mut log);
+        assert!(out.error.is_none());
+        let s = out.summary;
+        assert_eq!((s.frames, s.ended), (4, Ended::EndOfInput));
+        assert_eq!(s.detections, 2, "the leader is on frames 1 and 3");
+        assert!(s.stages.iter().all(|st| st.median_us >= 0.0) && s.stages[6].median_us > 0.0, "{:?}", s.stages);
+        assert_eq!(
+            log.calls[..5],
+            ["turn", "arrived 0", "pace 0.0000", "stepped 0 false", "turn"].map(String::from),
+            "{:?}",
+            log.calls
+        );
+        assert_eq!(log.calls.last().map(String::as_str), Some("finish"));
+        assert!(log.calls.contains(&"pace 0.1250".to_string()), "frame 3 at 3/24 s: {:?}", log.calls);
+        assert_eq!(log.attitudes[3], Some([0.03, -0.02]), "the edges' attitude reaches the core");
+    }
+
+    #[test]
+    fn the_edges_stop_the_run_before_the_next_frame_is_read() {
+        let mut src = Y4mSource::new(std::io::Cursor::new(clip(6, 0)), "clip".into()).unwrap();
+        let mut log = Log { stop_after: Some(2), ..Default::default() };
+        let out = run(&mut pipeline(), &mut src, &mut log);
+        assert!(out.error.is_none());
+        assert_eq!((out.summary.frames, out.summary.ended), (2, Ended::Stopped));
+        assert_eq!(log.calls.iter().rev().take(2).collect::<Vec<_>>(), ["finish", "turn"]);
+    }
+
+    #[test]
+    fn a_truncated_source_and_a_failing_sink_end_the_run_with_their_error_and_still_finish() {
+        let mut src = Y4mSource::new(std::io::Cursor::new(clip(5, 100)), "clip".into()).unwrap();
+        let mut log = Log::default();
+        let out = run(&mut pipeline(), &mut src, &mut log);
+        let e = out.error.expect("a truncated video is an error").to_string();
+        assert!(e.contains("ended early after 4 frames") && e.contains("truncated"), "{e}");
+        assert_eq!((out.summary.frames, out.summary.ended), (4, Ended::Error));
+        assert_eq!(log.calls.last().map(String::as_str), Some("finish"));
+
+        let mut src = Y4mSource::new(std::io::Cursor::new(clip(5, 0)), "clip".into()).unwrap();
+        let mut log = Log { fail_at: Some(1), ..Default::default() };
+        let out = run(&mut pipeline(), &mut src, &mut log);
+        assert_eq!(out.error.map(|e| e.to_string()).as_deref(), Some("the disk is full"));
+        assert_eq!((out.summary.frames, out.summary.ended), (2, Ended::Error));
+        assert_eq!(log.calls.last().map(String::as_str), Some("finish"));
+    }
+}
