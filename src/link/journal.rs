@@ -327,7 +327,10 @@ pub enum ReplayError {
          does not run the core that flew (another model or config?)"
     )]
     Diverged { frame: u64, replayed: String, flown: String },
-    #[error("the flight proposed frame {flown} next, the replay is at frame {replayed}")]
+    #[error(
+        "the flight proposed frame {flown} next, but the replay's next frame is {replayed}: frames.y4m lacks \
+         frame {flown} (the recorder dropped it), so the link cannot be re-run exactly past it"
+    )]
     FrameOrder { flown: u64, replayed: u64 },
     #[error("cannot write the setpoints: {0}")]
     Write(#[from] std::io::Error),
@@ -654,6 +657,20 @@ mod tests {
         let (_, failed) = replay(&journal(&inputs)).unwrap();
         assert_eq!(failed.len(), lines.len() - 1);
         assert_eq!(failed[..], lines[..lines.len() - 1]);
+    }
+
+    #[test]
+    fn a_frame_the_recorder_dropped_is_named() {
+        let text = journal(&[(0, LinkInput::Propose(proposal(0))), (40, LinkInput::Propose(proposal(1)))]);
+        let (params, opts) = crate::link::supervisor::tests::test_link(false);
+        let mut r = LinkReplay::new(&params, opts, &text, vec![]).unwrap();
+        // frames.y4m lacks frame 0: the replay's first frame is 1.
+        match r.propose(proposal(1)) {
+            Err(e @ ReplayError::FrameOrder { flown: 0, replayed: 1 }) => {
+                assert!(e.to_string().contains("recorder dropped it"), "{e}")
+            }
+            other => panic!("{:?}", other.err()),
+        }
     }
 
     #[test]
