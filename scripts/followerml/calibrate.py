@@ -111,6 +111,32 @@ def procedural_gain(onnx_path: Path | str, n_frames: int = PROCEDURAL_FRAMES, mi
                     threshold=threshold, seed=seed, airframe="procedural")
 
 
+#: The seed of the held-out airframe variants: a stream calibration never draws.
+VARIANT_SEED = PROCEDURAL_SEED + 11
+
+
+def variant_gain(onnx_path: Path | str, n_frames: int = 300, min_mask_px: int = 6,
+                 threshold: float = THRESHOLD, seed: int = VARIANT_SEED) -> dict:
+    """Issue 15.8: the gain on renders the calibration never saw, of airframe variants
+    (render.random_airframe: other arm and propeller sizes and shades), over photographs at the
+    calibration's poses, and the same on the calibrated airframe from the same seed; each over
+    the gain stored in the file (1.0 is a gain that carries over). An evaluation: never stored."""
+    from . import rangefit
+
+    heatmap_of, (w, h) = _heatmap_fn(onnx_path)
+    stored = read_gain(onnx_path) or 1.0
+    out: dict = {"model": str(onnx_path), "stored_gain": stored, "seed": seed, "threshold": threshold}
+    for name, variant in (("calibrated_airframe", False), ("airframe_variants", True)):
+        fr = rangefit.render_frames(n_frames, w, h, seed, variant=variant, extent=0.7, indoor_frac=0.0)
+        gains, eligible = _frame_gains(heatmap_of, zip(fr.frames, fr.cover), min_mask_px, threshold)
+        g = np.asarray(gains) / stored
+        out[name] = {"frames": len(gains), "eligible": eligible,
+                     "over_stored_median": float(np.median(g)) if len(g) else None,
+                     "over_stored_p25": float(np.percentile(g, 25)) if len(g) else None,
+                     "over_stored_p75": float(np.percentile(g, 75)) if len(g) else None}
+    return out
+
+
 def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int = 6,
                    threshold: float = THRESHOLD) -> dict:
     """The median gain over the 4 greenscreen test banks at the model's input size, with the
@@ -161,9 +187,22 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-pairs", type=int, default=200, help="greenscreen test pairs per fold block")
     p.add_argument("--n-frames", type=int, default=PROCEDURAL_FRAMES, help="procedural frames")
     p.add_argument("--write", action="store_true", help="store the gains in the file's metadata")
+    p.add_argument("--variants", type=Path, metavar="JSON",
+                   help="instead: the stored gain on airframe variants calibration never saw, into JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.variants:
+        import json
+
+        r = variant_gain(args.onnx)
+        for k in ("calibrated_airframe", "airframe_variants"):
+            print(f"{args.onnx}: {k}: blob area over the stored gain, median {r[k]['over_stored_median']:.3f} "
+                  f"(p25 {r[k]['over_stored_p25']:.3f}, p75 {r[k]['over_stored_p75']:.3f}, {r[k]['frames']} frames)")
+        doc = json.loads(args.variants.read_text()) if args.variants.is_file() else {}
+        doc[Path(args.onnx).name] = r
+        args.variants.write_text(json.dumps(doc, indent=1) + "\n")
+        return 0
     todo = []
     if args.airframe in ("procedural", "both"):
         todo.append(("procedural airframe", METADATA_KEY, lambda: procedural_gain(args.onnx, args.n_frames)))

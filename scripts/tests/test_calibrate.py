@@ -98,3 +98,22 @@ def test_both_keys_round_trip(tmp_path: Path) -> None:
     calibrate.write_gain(p, 0.95)
     assert calibrate.read_gain(p) == pytest.approx(0.95)
     assert calibrate.read_gain(p, calibrate.GREENSCREEN_KEY) == pytest.approx(0.6)
+
+
+def test_the_committed_variant_figures_are_what_the_models_give() -> None:
+    """Issue 15.8: the blob area gain measured on airframe variants the calibration never saw
+    (benches/range/blob_area_gain_variants.json, `followerml calibrate MODEL --variants JSON`) is
+    re-measured here, deterministically, for the shipped Siamese model. The figure says how far the
+    gain carries over: 0.61 of it on the variants against 1.10 on the calibrated airframe."""
+    import json
+
+    repo = Path(__file__).resolve().parents[2]
+    model = repo / "models" / "follower_siamese_96x72.onnx"
+    committed = json.loads((repo / "benches" / "range" / "blob_area_gain_variants.json").read_text())
+    want = committed[model.name]
+    got = calibrate.variant_gain(model)
+    assert got["stored_gain"] == pytest.approx(want["stored_gain"]), "the model file changed: re-measure"
+    for k in ("calibrated_airframe", "airframe_variants"):
+        assert got[k]["frames"] == want[k]["frames"], k
+        assert got[k]["over_stored_median"] == pytest.approx(want[k]["over_stored_median"], abs=1e-6), k
+    assert got["airframe_variants"]["frames"] > 100 and got["calibrated_airframe"]["frames"] > 100
