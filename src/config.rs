@@ -220,6 +220,10 @@ pub struct RawMeasure {
     /// (in (0, threshold]; when absent, 0.5 or the threshold if that is lower). See
     /// [`crate::measure::BlobFeatures`].
     pub hysteresis_threshold: Option<f64>,
+    /// Thresholded pixels this many pixels apart (or closer) belong to one group: 0 is
+    /// 8-connected; 1 joins groups separated by a one-pixel gap (a leader whose arms, body and
+    /// propellers the threshold cuts apart). 0..=3 (default 0).
+    pub join_gap_px: u32,
 }
 
 /// `measure.hysteresis_threshold` when the file leaves it out (or the threshold, if lower).
@@ -233,6 +237,7 @@ impl Default for RawMeasure {
             max_area_frac: 0.5,
             blob: BlobMode::default().as_str().into(),
             hysteresis_threshold: None,
+            join_gap_px: 0,
         }
     }
 }
@@ -472,7 +477,9 @@ impl RawConfig {
                 format!("must be in (0, measure.threshold = {threshold}], got {hysteresis_threshold}"),
             ));
         }
+        let join_gap_px = crate::validate::int_in_range("measure.join_gap_px", m.join_gap_px, 0, 3)? as usize;
         let measure = MeasureConfig {
+            join_gap_px,
             threshold: threshold as f32,
             min_area_px: m.min_area_px as usize,
             max_area_frac,
@@ -680,6 +687,15 @@ mod tests {
         }
         let e = err("[measure]\nblob = 1\n");
         assert!(e.contains("blob"), "{e}");
+    }
+
+    #[test]
+    fn measure_join_gap_is_0_to_3_pixels() {
+        assert_eq!(parse("").unwrap().measure.join_gap_px, 0, "the default: 8-connected");
+        assert_eq!(parse("[measure]\njoin_gap_px = 1\n").unwrap().measure.join_gap_px, 1);
+        let e = err("[measure]\njoin_gap_px = 4\n");
+        assert!(e.contains("measure.join_gap_px") && e.contains("[0, 3]"), "{e}");
+        assert!(err("[measure]\njoin_gap_px = -1\n").contains("join_gap_px"));
     }
 
     #[test]

@@ -48,6 +48,9 @@ pub struct MeasureConfig {
     /// `measure.hysteresis_threshold`: h_low of the blob features' hysteresis blob, in
     /// (0, threshold].
     pub hysteresis_threshold: f32,
+    /// `measure.join_gap_px`: thresholded pixels up to this many pixels apart are one group
+    /// (0: 8-connected).
+    pub join_gap_px: usize,
 }
 
 /// Which thresholded pixels make the blob: config key `measure.blob`.
@@ -328,9 +331,9 @@ impl BlobFinder {
                 let b = blob(heatmap, self.w, self.h, cfg.threshold);
                 (b, b.pixels)
             }
-            BlobMode::Largest => (self.largest(heatmap, cfg.threshold), self.above_px),
+            BlobMode::Largest => (self.largest_joined(heatmap, cfg.threshold, cfg.join_gap_px), self.above_px),
             BlobMode::Track => {
-                let largest = self.largest(heatmap, cfg.threshold);
+                let largest = self.largest_joined(heatmap, cfg.threshold, cfg.join_gap_px);
                 let mut best: Option<(f64, u32)> = None;
                 for c in self.found.iter().filter(|c| c.pixels >= cfg.min_area_px) {
                     if let Some(v) = cost(c).filter(|v| !v.is_nan()) {
@@ -459,7 +462,14 @@ impl BlobFinder {
     ///
     /// Panics when `heatmap.len()` is not w * h.
     pub fn largest(&mut self, heatmap: &[f32], threshold: f32) -> Blob {
+        self.largest_joined(heatmap, threshold, 0)
+    }
+
+    /// [`BlobFinder::largest`] with groups instead of 8-connected components: pixels up to
+    /// `gap` pixels apart (Chebyshev distance `gap + 1`) join one group (`measure.join_gap_px`).
+    pub fn largest_joined(&mut self, heatmap: &[f32], threshold: f32, gap: usize) -> Blob {
         let (w, h) = (self.w, self.h);
+        let reach = gap + 1;
         assert_eq!(heatmap.len(), w * h, "heatmap size does not match the BlobFinder's {w}x{h}");
         let above = |k: usize| heatmap[k].min(1.0) >= threshold;
         self.labels.fill(0);
@@ -485,10 +495,10 @@ impl BlobFinder {
                 m += p;
                 sx += p * (i as f64 + 0.5);
                 sy += p * (j as f64 + 0.5);
-                // The 3x3 neighbourhood, clipped at the borders (no wrap from one row's end
-                // to the next row's start).
-                for jj in j.saturating_sub(1)..=(j + 1).min(h - 1) {
-                    for ii in i.saturating_sub(1)..=(i + 1).min(w - 1) {
+                // The (2 reach + 1)^2 neighbourhood (3x3: 8-connected), clipped at the borders
+                // (no wrap from one row's end to the next row's start).
+                for jj in j.saturating_sub(reach)..=(j + reach).min(h - 1) {
+                    for ii in i.saturating_sub(reach)..=(i + reach).min(w - 1) {
                         let r = jj * w + ii;
                         if self.labels[r] == 0 && above(r) {
                             self.labels[r] = id;
@@ -558,6 +568,7 @@ mod tests {
             max_area_frac: 0.5,
             blob: BlobMode::All,
             hysteresis_threshold: 0.5,
+            join_gap_px: 0,
         }
     }
 
@@ -710,6 +721,27 @@ mod tests {
         paint(&mut hm, w, &rect(1, 4, 3, 5), 1.0);
         let b = BlobFinder::new(w, h).largest(&hm, 0.85);
         assert_eq!(b.centroid_px, Some([8.5, 1.0]));
+    }
+
+    #[test]
+    fn a_join_gap_bridges_one_pixel_gaps_and_no_more() {
+        // A 3x3 body and two 2x2 propellers, one pixel of background between each and the body;
+        // a speck two pixels of background away from a propeller.
+        let (w, h) = (16, 8);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(5, 8, 2, 5), 1.0);
+        paint(&mut hm, w, &rect(2, 4, 2, 4), 1.0);
+        paint(&mut hm, w, &rect(9, 11, 3, 5), 1.0);
+        paint(&mut hm, w, &[(13, 3)], 1.0);
+        let mut f = BlobFinder::new(w, h);
+        assert_eq!(f.largest(&hm, 0.85).pixels, 9, "8-connected: the body alone");
+        assert_eq!(f.components(), 4);
+        let b = f.largest_joined(&hm, 0.85, 1);
+        assert_eq!((b.pixels, f.components()), (17, 2), "one-pixel gaps bridged, the speck two pixels off stays apart");
+        assert_eq!(f.largest_joined(&hm, 0.85, 2).pixels, 18, "a two-pixel gap bridged too");
+        // The measurement follows the config.
+        let c = MeasureConfig { join_gap_px: 1, ..cfg_largest() };
+        assert!(matches!(f.measure(&hm, &c), Measurement::Detected(b) if b.pixels == 17));
     }
 
     #[test]
