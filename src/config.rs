@@ -50,7 +50,7 @@ impl ConfigError {
 }
 
 // Validation: the checks are `crate::validate`'s, the same for every section.
-pub use crate::validate::{finite, finite3, in_range, non_negative, ordered, positive, Invalid};
+use crate::validate::{finite, finite3, in_range, non_negative, ordered, positive, Invalid};
 
 impl From<Invalid> for ConfigError {
     fn from(e: Invalid) -> Self {

@@ -555,13 +555,13 @@ impl Pipeline {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::Config;
     use std::path::Path;
 
     /// heatmap = luma / 255: a bright disc in the frame is the leader, exactly.
-    struct Identity(usize, usize);
+    pub(crate) struct Identity(pub(crate) usize, pub(crate) usize);
     impl Segmenter for Identity {
         fn input_size(&self) -> (usize, usize) {
             (self.0, self.1)
@@ -572,7 +572,8 @@ mod tests {
         }
     }
 
-    fn pipeline() -> Pipeline {
+    /// The core with the default config around [`Identity`].
+    pub(crate) fn pipeline() -> Pipeline {
         pipeline_with(Config::defaults(Path::new("/")))
     }
 

@@ -14,7 +14,6 @@
 //! a recorded flight) write the same telemetry, byte for byte. Stage timings are measured here,
 //! around the core, and go to the summary only.
 
-use std::fmt;
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -28,43 +27,8 @@ use crate::source::{self, FrameSource};
 use crate::telemetry::TelemetryWriter;
 pub use crate::timing::StageStat;
 
-/// What a replay did.
-#[derive(Debug, Clone, Default)]
-pub struct ReplaySummary {
-    pub frames: u64,
-    pub detections: u64,
-    pub refused: u64,
-    /// Frames with a non-zero velocity command.
-    pub commands: u64,
-    /// Per stage, in [`crate::pipeline::StageTimes::NAMES`] order.
-    pub stages: [StageStat; 7],
-}
-
-impl ReplaySummary {
-    pub fn detection_rate(&self) -> f64 {
-        if self.frames == 0 {
-            0.0
-        } else {
-            self.detections as f64 / self.frames as f64
-        }
-    }
-}
-
-impl fmt::Display for ReplaySummary {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "frames:           {}", self.frames)?;
-        writeln!(f, "detection rate:   {:.1} % ({} frames)", 100.0 * self.detection_rate(), self.detections)?;
-        writeln!(f, "refused frames:   {}", self.refused)?;
-        writeln!(f, "commands issued:  {} frames with a non-zero velocity", self.commands)?;
-        write!(f, "{}", crate::timing::StageTable(&self.stages))
-    }
-}
-
-/// The outcome: the summary always, and the error that ended the replay early, if any.
-pub struct ReplayOutcome {
-    pub summary: ReplaySummary,
-    pub error: Option<anyhow::Error>,
-}
+/// What a replay did, and how it ended: the one run loop's summary and outcome.
+pub use crate::run::{RunOutcome as ReplayOutcome, RunSummary as ReplaySummary};
 
 /// Where the per-frame results go.
 pub trait ReplaySink {
@@ -127,18 +91,7 @@ pub fn run(
     sink: &mut dyn ReplaySink,
     progress: Option<&indicatif::ProgressBar>,
 ) -> ReplayOutcome {
-    let out = crate::run::run(pipeline, src, &mut ReplayEdges { sink, progress });
-    let r = out.summary;
-    ReplayOutcome {
-        summary: ReplaySummary {
-            frames: r.frames,
-            detections: r.detections,
-            refused: r.refused,
-            commands: r.commands,
-            stages: r.stages,
-        },
-        error: out.error,
-    }
+    crate::run::run(pipeline, src, &mut ReplayEdges { sink, progress })
 }
 
 #[derive(Debug, Clone, Args)]

@@ -84,6 +84,28 @@ pub struct RunSummary {
     pub ended: Ended,
 }
 
+impl RunSummary {
+    /// Detections per frame through the core.
+    pub fn detection_rate(&self) -> f64 {
+        if self.frames == 0 {
+            0.0
+        } else {
+            self.detections as f64 / self.frames as f64
+        }
+    }
+}
+
+impl std::fmt::Display for RunSummary {
+    /// As `follower replay` prints it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "frames:           {}", self.frames)?;
+        writeln!(f, "detection rate:   {:.1} % ({} frames)", 100.0 * self.detection_rate(), self.detections)?;
+        writeln!(f, "refused frames:   {}", self.refused)?;
+        writeln!(f, "commands issued:  {} frames with a non-zero velocity", self.commands)?;
+        write!(f, "{}", crate::timing::StageTable(&self.stages))
+    }
+}
+
 /// The summary always, and the error that ended the run, if any.
 pub struct RunOutcome {
     pub summary: RunSummary,
@@ -140,28 +162,9 @@ pub fn run(pipeline: &mut Pipeline, src: &mut dyn FrameSource, edges: &mut dyn E
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Config;
-    use crate::segment::{SegmentError, Segmenter};
+    // The core around an identity "model" (the inference edge; ONNX Runtime is tested on its own).
+    use crate::pipeline::tests::pipeline;
     use crate::source::Y4mSource;
-    use std::path::Path;
-
-    /// heatmap = luma / 255 (the inference edge; ONNX Runtime is tested on its own).
-    struct Identity(usize, usize);
-    impl Segmenter for Identity {
-        fn input_size(&self) -> (usize, usize) {
-            (self.0, self.1)
-        }
-        fn segment(&mut self, input: &[f32], heatmap: &mut [f32]) -> Result<(), SegmentError> {
-            heatmap.copy_from_slice(input);
-            Ok(())
-        }
-    }
-
-    fn pipeline() -> Pipeline {
-        let cfg = Config::defaults(Path::new("/"));
-        let (w, h) = (cfg.inference.input_width, cfg.inference.input_height);
-        Pipeline::with_segmenter(&cfg, Box::new(Identity(w, h))).unwrap()
-    }
 
     /// A mono 96x72 Y4M stream of `n` frames at 24 fps, a bright disc (the leader) on the odd
     /// ones; cut `cut` bytes short.

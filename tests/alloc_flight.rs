@@ -201,8 +201,29 @@ fn autopilot(sock: UdpSocket, seen: Arc<Seen>, stop: Arc<AtomicBool>) {
     }
 }
 
+/// The counter counts another thread's allocations, and not the exempt thread's: otherwise a
+/// window of 0 would prove nothing.
+fn the_counter_sees_every_thread_but_the_exempt_one() {
+    ARMED.store(true, Ordering::SeqCst);
+    let seen = std::thread::spawn(|| {
+        let before = COUNT.load(Ordering::SeqCst);
+        std::hint::black_box(vec![1u8; 1000]);
+        let counted = COUNT.load(Ordering::SeqCst) - before;
+        EXEMPT.with(|e| e.set(true));
+        let before = COUNT.load(Ordering::SeqCst);
+        std::hint::black_box(vec![1u8; 1000]);
+        (counted, COUNT.load(Ordering::SeqCst) - before)
+    })
+    .join()
+    .unwrap();
+    ARMED.store(false, Ordering::SeqCst);
+    assert!(seen.0 >= 1, "a spawned thread's allocation was not counted");
+    assert_eq!(seen.1, 0, "the exempt thread's allocation was counted");
+}
+
 fn main() {
     TRACE.store(std::env::var("ALLOC_TRACE").as_deref() == Ok("1"), Ordering::Relaxed);
+    the_counter_sees_every_thread_but_the_exempt_one();
     let d = tempfile::tempdir().unwrap();
     let model = common::write(d.path(), "id.onnx", &common::onnx::elementwise("Identity", W as i64, H as i64));
     let cfg = common::config_with_model(&model);

@@ -26,7 +26,12 @@ fn graph() -> BTreeMap<String, BTreeSet<String>> {
     for (module, path) in files {
         let text = std::fs::read_to_string(&path).unwrap();
         // The module's own code, not its unit tests.
-        let text = text.split("#[cfg(test)]\nmod tests").next().unwrap_or("").to_string();
+        let end = ["#[cfg(test)]\nmod tests", "#[cfg(test)]\npub(crate) mod tests"]
+            .iter()
+            .filter_map(|m| text.find(m))
+            .min()
+            .unwrap_or(text.len());
+        let text = text[..end].to_string();
         let deps = g.entry(module.clone()).or_default();
         for (i, _) in text.match_indices("crate::") {
             let rest = &text[i + "crate::".len()..];

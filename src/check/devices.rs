@@ -3,13 +3,14 @@
 
 use super::*;
 
-/// `/dev/video*` present now, for the reason of a missing camera.
-pub(super) fn video_devices() -> String {
+/// The `/dev` nodes whose names start with one of `prefixes`, sorted, or "none": what is present
+/// now, for the reason of a missing device.
+fn dev_nodes(prefixes: &[&str]) -> String {
     let mut v: Vec<String> = std::fs::read_dir("/dev")
         .map(|rd| {
             rd.flatten()
                 .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.starts_with("video"))
+                .filter(|n| prefixes.iter().any(|p| n.starts_with(p)))
                 .map(|n| format!("/dev/{n}"))
                 .collect()
         })
@@ -20,6 +21,11 @@ pub(super) fn video_devices() -> String {
     } else {
         v.join(", ")
     }
+}
+
+/// `/dev/video*` present now.
+pub(super) fn video_devices() -> String {
+    dev_nodes(&["video"])
 }
 
 pub(super) fn check_camera(spec: &SourceSpec, req: &CaptureRequest) -> Line {
@@ -97,21 +103,7 @@ pub fn parse_serial(address: &str) -> Option<Result<(String, u32), String>> {
 pub(super) fn serial_ports() -> String {
     // USB CDC (Pixhawk), USB-serial adapters, and the SoC UARTs (Exynos ttySAC, PL011 ttyAMA);
     // not the legacy PC ports ttyS*, which exist on every x86 machine.
-    let mut v: Vec<String> = std::fs::read_dir("/dev")
-        .map(|rd| {
-            rd.flatten()
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| ["ttyACM", "ttyUSB", "ttyAMA", "ttySAC"].iter().any(|p| n.starts_with(p)))
-                .map(|n| format!("/dev/{n}"))
-                .collect()
-        })
-        .unwrap_or_default();
-    v.sort();
-    if v.is_empty() {
-        "none".into()
-    } else {
-        v.join(", ")
-    }
+    dev_nodes(&["ttyACM", "ttyUSB", "ttyAMA", "ttySAC"])
 }
 
 pub(super) fn check_serial(address: &str) -> Line {

@@ -9,15 +9,6 @@ pub(super) struct Heard {
     other_heartbeats: u64,
 }
 
-/// The link's own transport for `params` (the same as `follower fly` opens, signing included).
-pub(super) fn connect(params: &LinkParams) -> std::io::Result<Box<dyn Transport>> {
-    if let Some(Err(e)) = parse_serial(&params.address) {
-        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, e));
-    }
-    let signing = params.signing.as_ref().map(|k| Signing { key: k.key, link_id: params.signing_link_id });
-    transport::open(&params.address, signing)
-}
-
 pub(super) fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
     let address = params.address.clone();
     let (tx, rx) = mpsc::channel::<Result<String, String>>();
@@ -27,7 +18,8 @@ pub(super) fn check_heartbeat(params: &LinkParams, timeout: Duration) -> Line {
     {
         let (params, stop, heard) = (params.clone(), stop.clone(), heard.clone());
         let spawned = std::thread::Builder::new().name("check-heartbeat".into()).spawn(move || {
-            let conn = match connect(&params) {
+            // The link's own transport (the same as `follower fly` opens, signing included).
+            let conn = match params.open_transport() {
                 Ok(c) => Arc::<dyn Transport>::from(c),
                 Err(e) => {
                     let _ = tx.send(Err(format!("cannot open {}: {e}", params.address)));

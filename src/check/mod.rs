@@ -34,7 +34,7 @@ use mavlink::dialects::common::MavMessage;
 
 use crate::camera::{CaptureRequest, SourceSpec, V4lCamera};
 use crate::config::Config;
-use crate::link::transport::{self, Signing, Transport};
+use crate::link::transport::Transport;
 use crate::link::{autopilot, messages, LinkParams};
 use crate::recorder::{FramesKind, RecorderParams};
 use crate::segment::{self, GainSource, Segmenter};

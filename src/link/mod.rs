@@ -232,9 +232,7 @@ impl Link {
         journaled: bool,
     ) -> Result<Link, LinkError> {
         let address = params.address.clone();
-        let signing =
-            params.signing.as_ref().map(|k| transport::Signing { key: k.key, link_id: params.signing_link_id });
-        let tr = transport::open(&address, signing).map_err(|error| LinkError::Open {
+        let tr = params.open_transport().map_err(|error| LinkError::Open {
             hint: if address.starts_with("serial:") {
                 " (is the autopilot plugged in, and the port and baud rate right? \
                  `--link udpout:127.0.0.1:14540` talks to a simulator)"

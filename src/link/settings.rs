@@ -165,6 +165,16 @@ pub fn load_signing_key(path: &Path) -> Result<[u8; 32], String> {
     ))
 }
 
+impl LinkParams {
+    /// Opens the transport these parameters name, signing included: the one `follower fly`
+    /// and `follower check` talk over.
+    pub fn open_transport(&self) -> std::io::Result<Box<dyn super::transport::Transport>> {
+        let signing =
+            self.signing.as_ref().map(|k| super::transport::Signing { key: k.key, link_id: self.signing_link_id });
+        super::transport::open(&self.address, signing)
+    }
+}
+
 impl LinkConfig {
     /// Checks every field, loads the signing key; relative paths resolve against `root`. The
     /// error names the key.

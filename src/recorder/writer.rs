@@ -298,39 +298,11 @@ mod tests {
         let lf = || LineFile::new(full.try_clone().unwrap());
         let dir = tempfile::tempdir().unwrap();
         let (tx, rx) = sync_channel(16);
-        let shared = Arc::new(Shared::default());
-        let w = WriterState {
-            rx,
-            files: Files {
-                y4m: lf(),
-                telemetry: lf(),
-                events: lf(),
-                link_inputs: None,
-                setpoints: None,
-                y4m_header: None,
-            },
-            shared: shared.clone(),
-            budget: u64::MAX,
-            fps: 20.0,
-            flush_interval: Duration::from_millis(10),
-            folder: dir.path().to_path_buf(),
-            meta: serde_json::json!({}),
-            stats: RecorderStats::default(),
-            frame_line: String::new(),
-            link_line: String::new(),
-        };
+        let w = test_writer(rx, lf(), lf(), lf(), dir.path(), Duration::from_millis(10));
+        let shared = w.shared.clone();
         let h = std::thread::spawn(move || w.run());
         for k in 0..5 {
-            tx.send(Item::Step {
-                frame: vec![0; 96 * 72],
-                width: 96,
-                height: 72,
-                t_s: k as f64,
-                index: k,
-                attitude: None,
-                telemetry: b"{}\n".to_vec(),
-            })
-            .unwrap();
+            tx.send(step_item(k)).unwrap();
             std::thread::sleep(Duration::from_millis(20));
         }
         tx.send(Item::Stop).unwrap();
@@ -350,26 +322,31 @@ mod tests {
             (real("frames.y4m"), LineFile::new(full))
         };
         let (_tx, rx) = sync_channel(1);
-        Some(WriterState {
+        Some(test_writer(rx, y4m, telemetry, real("events.jsonl"), dir, Duration::from_secs(1)))
+    }
+
+    /// A writer on these files (no link journal), without a space cap, at 20 fps.
+    fn test_writer(
+        rx: Receiver<Item>,
+        y4m: LineFile,
+        telemetry: LineFile,
+        events: LineFile,
+        folder: &Path,
+        flush_interval: Duration,
+    ) -> WriterState {
+        WriterState {
             rx,
-            files: Files {
-                y4m,
-                telemetry,
-                events: real("events.jsonl"),
-                link_inputs: None,
-                setpoints: None,
-                y4m_header: None,
-            },
+            files: Files { y4m, telemetry, events, link_inputs: None, setpoints: None, y4m_header: None },
             shared: Arc::new(Shared::default()),
             budget: u64::MAX,
             fps: 20.0,
-            flush_interval: Duration::from_secs(1),
-            folder: dir.to_path_buf(),
+            flush_interval,
+            folder: folder.to_path_buf(),
             meta: serde_json::json!({}),
             stats: RecorderStats::default(),
             frame_line: String::new(),
             link_line: String::new(),
-        })
+        }
     }
 
     fn step_item(k: u64) -> Item {
