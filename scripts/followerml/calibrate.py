@@ -137,6 +137,46 @@ def variant_gain(onnx_path: Path | str, n_frames: int = 300, min_mask_px: int = 
     return out
 
 
+VARIANTS_HEADING = "## Blob area gain on airframes calibration never saw"
+
+
+def card_section_variants(r: dict, source: str) -> str:
+    """The model card's section on :func:`variant_gain`'s figures (``source``: the JSON file)."""
+    def line(name: str, what: str) -> str:
+        e = r[name]
+        if e["over_stored_median"] is None:
+            return f"- {what}: no frame with a blob of {r['threshold']:.2f} or more ({e['eligible']} renders)"
+        return (f"- {what}: median {e['over_stored_median']:.3f} (p25 {e['over_stored_p25']:.3f}, "
+                f"p75 {e['over_stored_p75']:.3f}) over {e['frames']} of {e['eligible']} renders")
+
+    return (f"{VARIANTS_HEADING}\n\n"
+            f"Blob pixels at h_m = {r['threshold']:.2f} over the true silhouette's, divided by the stored gain "
+            f"{r['stored_gain']:.3f} (1.0: the gain carries over), on renders from seed {r['seed']}, a stream "
+            f"calibration never draws (issue 15.8; `followerml calibrate MODEL --variants {source}`, figures "
+            f"in `{source}`):\n\n"
+            + line("calibrated_airframe", "the calibrated airframe") + "\n"
+            + line("airframe_variants", "airframe variants (other arm and propeller sizes and shades)") + "\n\n"
+            "Range from area alone is off by the square root of that ratio on an airframe calibration never "
+            "saw: calibrate on the airframe you fly.\n")
+
+
+def update_card_variants(onnx_path: Path | str, r: dict, source: Path | str) -> Path | None:
+    """Puts :func:`card_section_variants` into the model's card (``<stem>.md`` next to it),
+    replacing an earlier one, before the range fit's section; None when there is no card."""
+    import re
+
+    card = Path(onnx_path).with_suffix(".md")
+    if not card.is_file():
+        return None
+    text = re.sub(re.escape(VARIANTS_HEADING) + r"\n.*?(?=\n## |\nExported |\Z)", "", card.read_text(), flags=re.S)
+    text = re.sub(r"\n{3,}", "\n\n", text)
+    section = card_section_variants(r, str(source))
+    at = min((i for i in (text.find("\n## Fitted range model"), text.find("\nExported ")) if i >= 0), default=-1)
+    text = (text.rstrip("\n") + "\n\n" + section) if at < 0 else (text[:at].rstrip("\n") + "\n\n" + section + text[at:])
+    card.write_text(text)
+    return card
+
+
 def blob_area_gain(onnx_path: Path | str, n_pairs: int = 200, min_mask_px: int = 6,
                    threshold: float = THRESHOLD) -> dict:
     """The median gain over the 4 greenscreen test banks at the model's input size, with the
@@ -202,6 +242,8 @@ def run(args: argparse.Namespace) -> int:
         doc = json.loads(args.variants.read_text()) if args.variants.is_file() else {}
         doc[Path(args.onnx).name] = r
         args.variants.write_text(json.dumps(doc, indent=1) + "\n")
+        if card := update_card_variants(args.onnx, r, args.variants):
+            print(f"model card: {card}")
         return 0
     todo = []
     if args.airframe in ("procedural", "both"):

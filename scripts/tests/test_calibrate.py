@@ -117,3 +117,26 @@ def test_the_committed_variant_figures_are_what_the_models_give() -> None:
         assert got[k]["frames"] == want[k]["frames"], k
         assert got[k]["over_stored_median"] == pytest.approx(want[k]["over_stored_median"], abs=1e-6), k
     assert got["airframe_variants"]["frames"] > 100 and got["calibrated_airframe"]["frames"] > 100
+
+
+def test_the_variant_figures_go_into_the_card_once_before_the_range_fit(tmp_path: Path) -> None:
+    """Issue 15.8: `calibrate --variants` puts its figures in the model card; run again, it
+    replaces its section rather than adding a second, and keeps the card's other sections."""
+    card = tmp_path / "m.md"
+    card.write_text("# m\n\n## Evaluation\nfigures\n\n## Fitted range model\n\nformula\n\nExported 2026-12-15.\n")
+    r = {"stored_gain": 0.9712, "seed": 7, "threshold": 0.85,
+         "calibrated_airframe": {"frames": 249, "eligible": 300, "over_stored_median": 1.0994,
+                                 "over_stored_p25": 0.72, "over_stored_p75": 1.41},
+         "airframe_variants": {"frames": 0, "eligible": 300, "over_stored_median": None,
+                               "over_stored_p25": None, "over_stored_p75": None}}
+    assert calibrate.update_card_variants(tmp_path / "m.onnx", r, "v.json") == card
+    once = card.read_text()
+    assert "median 1.099 (p25 0.720, p75 1.410) over 249 of 300 renders" in once
+    assert "no frame with a blob of 0.85 or more (300 renders)" in once
+    assert once.index(calibrate.VARIANTS_HEADING) < once.index("## Fitted range model") < once.index("Exported")
+    r["airframe_variants"] = dict(r["calibrated_airframe"], over_stored_median=0.6089)
+    calibrate.update_card_variants(tmp_path / "m.onnx", r, "v.json")
+    twice = card.read_text()
+    assert twice.count(calibrate.VARIANTS_HEADING) == 1 and "median 0.609" in twice
+    assert "## Evaluation\nfigures" in twice and "formula" in twice
+    assert calibrate.update_card_variants(tmp_path / "none.onnx", r, "v.json") is None
