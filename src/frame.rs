@@ -175,22 +175,58 @@ impl AreaResizer {
             return;
         }
         self.prepare(w, h);
+        let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
+        let passes = Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src, w, out_w: self.out_w, norm, out };
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { passes.run_avx2() };
+            return;
+        }
+        passes.run();
+    }
+}
+
+/// The two passes of one resize, apart from the resizer so that they can be compiled twice:
+/// for the build's baseline CPU and, on x86-64, with AVX2 chosen at run time (the release build
+/// targets plain x86-64, SSE2, where the vertical pass took 88 us at 640x480). No FMA: each
+/// product and sum is rounded as in the baseline build, so both give the same bits.
+struct Passes<'a> {
+    x: &'a AxisMap,
+    y: &'a AxisMap,
+    rows: &'a mut [f32],
+    src: &'a [u8],
+    w: usize,
+    out_w: usize,
+    norm: f32,
+    out: &'a mut [f32],
+}
+
+impl Passes<'_> {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(self) {
+        self.run();
+    }
+
+    #[inline(always)]
+    fn run(self) {
+        let Passes { x, y, rows, src, w, out_w, norm, out } = self;
         // Vertical pass first: whole source rows, contiguous, which the compiler vectorises;
         // it leaves out_h rows of src_w sums. Then the horizontal pass on those few rows.
-        for (oy, &(start, first, n)) in self.y.spans.iter().enumerate() {
-            let acc = &mut self.rows[oy * w..(oy + 1) * w];
+        for (oy, &(start, first, n)) in y.spans.iter().enumerate() {
+            let acc = &mut rows[oy * w..(oy + 1) * w];
             acc.fill(0.0);
-            for (k, &wt) in self.y.taps[start..start + n].iter().enumerate() {
+            for (k, &wt) in y.taps[start..start + n].iter().enumerate() {
                 let r = &src[(first + k) * w..(first + k + 1) * w];
                 for (a, &p) in acc.iter_mut().zip(r) {
                     *a += wt * p as f32;
                 }
             }
         }
-        let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
-        for (row, dst) in self.rows.chunks_exact(w).zip(out.chunks_exact_mut(self.out_w)) {
-            for (d, &(start, first, n)) in dst.iter_mut().zip(&self.x.spans) {
-                let taps = &self.x.taps[start..start + n];
+        for (row, dst) in rows.chunks_exact(w).zip(out.chunks_exact_mut(out_w)) {
+            for (d, &(start, first, n)) in dst.iter_mut().zip(&x.spans) {
+                let taps = &x.taps[start..start + n];
                 let px = &row[first..first + n];
                 let mut acc = 0.0f32;
                 for (wt, &v) in taps.iter().zip(px) {
@@ -226,6 +262,32 @@ mod tests {
         assert!(matches!(FrameRef::new(&[0; 5], 2, 3, 0.0, 0), Err(FrameError::Length { need: 6, .. })));
         assert!(matches!(FrameRef::new(&[], 0, 3, 0.0, 0), Err(FrameError::Empty { .. })));
         assert!(matches!(FrameRef::new(&[0; 6], 2, 3, f64::NAN, 0), Err(FrameError::Timestamp(_))));
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_passes_give_the_baseline_bits() {
+        if !std::is_x86_feature_detected!("avx2") {
+            return; // nothing to compare on this CPU: the baseline passes are the only ones
+        }
+        let (w, h, ow, oh) = (640, 480, 96, 72);
+        let luma: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
+        let (x, y) = (AxisMap::new(w, ow), AxisMap::new(h, oh));
+        let norm = (1.0 / (x.scale * y.scale * 255.0)) as f32;
+        let run = |avx2: bool| {
+            let (mut rows, mut out) = (vec![0.0; oh * w], vec![0.0; ow * oh]);
+            let passes = Passes { x: &x, y: &y, rows: &mut rows, src: &luma, w, out_w: ow, norm, out: &mut out };
+            if avx2 {
+                // SAFETY: AVX2 is present, checked above.
+                unsafe { passes.run_avx2() }
+            } else {
+                passes.run()
+            }
+            out
+        };
+        let (base, avx2) = (run(false), run(true));
+        assert!(base.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "the AVX2 build rounds differently");
+        assert!(base.iter().any(|&v| v > 0.1), "a resize of a textured frame");
     }
 
     #[test]
