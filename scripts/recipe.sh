@@ -14,11 +14,18 @@
 #     0.1-0.2 between checkpoints 20 k passes apart (Siamese 0.05-0.23, baseline 0.20-0.30), the
 #     mark of a step too large; the baseline had already run to 802 k passes at the full rate;
 #   - a fresh 20 000-pair bank (camera looks, indoor scenes, hard negatives) every 500 000
-#     passes, or every 1/4 of a shorter run, seeds 100, 101, ...
+#     passes, or every 1/4 of a shorter run, seeds 100, 101, ...;
+#   - a near person's head and shoulders (clutter.Portrait) as a hard negative in 30 % of the
+#     scenes, from bank PORTRAITS_FROM_BANK on (default 0: every bank). Added mid-campaign
+#     (2026-12-21): at 2.14 M passes the Siamese checkpoint fired on the holder's hair and face
+#     in 51.5 % of the 167 labelled webcam frames (the far `Person` is a uniform silhouette with a
+#     head of a few pixels); scripts/campaign sets 5, the first bank its runs had not yet reached,
+#     so banks 0-4 keep their bits and the resumed runs stay exact.
 recipe_args() { # passes
   local passes=$1 every=500000
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 100 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
           --engine fast --lr 1e-3 --lr-final 1e-4 --lr-drop-at $(( passes * 7 / 100 )) --lr-drop 0.3 --w 0.5 --w-start balanced --ramp 4000
-          --warmup $(( passes / 50 )) --no-progress)
+          --warmup $(( passes / 50 )) --portrait-frac 0.3 --portraits-from-bank "${PORTRAITS_FROM_BANK:-0}"
+          --no-progress)
 }

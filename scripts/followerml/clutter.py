@@ -130,6 +130,56 @@ class Person:
 
 
 @dataclass
+class Portrait:
+    """A person close to the camera, head and shoulders (the one who holds or flies the leader):
+    a face, a dark hair cap over its top, a neck and a torso running off the bottom of the
+    image, each in its own gray, drifting a little between the two frames. The first long-trained
+    models fired on exactly this, the hair and the shaded face, in half of the labelled webcam
+    frames; the far `Person` is a uniform silhouette with a head of a few pixels."""
+
+    x: float  # head centre, px (320x240 work image)
+    y: float
+    vx: float  # px per frame
+    vy: float
+    head_r: float  # head half-width, px
+    face_gray: float
+    hair_gray: float
+    hair_frac: float  # share of the head's height the hair covers, from the top
+    torso_gray: float
+    tilt: float  # head tilt, radians
+
+    def draw(self, img: np.ndarray, k: int) -> None:
+        x, y, r = self.x + self.vx * k, self.y + self.vy * k, self.head_r
+        ry = r * 1.3
+        torso = np.zeros(img.shape, np.float32)
+        top = int(y + ry * 1.5)
+        cv2.ellipse(torso, (int(x), int(top + r * 3.2)), (max(1, int(r * 3.2)), max(1, int(r * 3.2))), 0, 180, 360,
+                    1.0, -1)
+        cv2.rectangle(torso, (int(x - r * 3.2), int(top + r * 3.2)), (int(x + r * 3.2), H + 10), 1.0, -1)
+        _blend(img, torso, self.torso_gray, 1.0)
+        neck = np.zeros(img.shape, np.float32)
+        cv2.rectangle(neck, (int(x - r * 0.45), int(y + ry * 0.6)), (int(x + r * 0.45), top + int(r * 0.8)), 1.0, -1)
+        _blend(img, neck, self.face_gray * 0.85, 1.0)
+        deg = math.degrees(self.tilt)
+        face = np.zeros(img.shape, np.float32)
+        cv2.ellipse(face, (int(x), int(y)), (max(1, int(r)), max(1, int(ry))), deg, 0, 360, 1.0, -1)
+        _blend(img, face, self.face_gray, 1.0)
+        # Hair: the head's ellipse above a line hair_frac of the way down, slightly larger.
+        hair = np.zeros(img.shape, np.float32)
+        cv2.ellipse(hair, (int(x), int(y)), (max(1, int(r * 1.08)), max(1, int(ry * 1.08))), deg, 0, 360, 1.0, -1)
+        cut = int(y - ry * 1.08 + 2 * ry * 1.08 * self.hair_frac)
+        hair[max(0, cut):] = 0.0
+        _blend(img, hair, self.hair_gray, 1.0)
+        # Eyes and mouth: small dark marks, the texture of a face.
+        marks = np.zeros(img.shape, np.float32)
+        for side in (-1, 1):
+            cv2.circle(marks, (int(x + side * r * 0.4), int(y)), max(1, int(r * 0.12)), 1.0, -1)
+        cv2.line(marks, (int(x - r * 0.3), int(y + ry * 0.5)), (int(x + r * 0.3), int(y + ry * 0.5)), 1.0,
+                 max(1, int(r * 0.08)))
+        _blend(img, marks, self.hair_gray, 1.0)
+
+
+@dataclass
 class StaticShape:
     """A dark static object (a box, a bag, a monitor, a chair back): identical in both frames."""
 
@@ -151,7 +201,7 @@ class StaticShape:
         _blend(img, layer, self.gray, 0.7)
 
 
-Item = Robot | Hand | Blob | Person | StaticShape
+Item = Robot | Hand | Blob | Person | Portrait | StaticShape
 
 
 def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
@@ -178,9 +228,22 @@ def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
     return items
 
 
-def hard_negatives(rng: np.random.Generator) -> list[Item]:
-    """People and dark static objects: what the first models fired on in real rooms."""
+def random_portrait(rng: np.random.Generator) -> Portrait:
+    """A near person anywhere across the image, head 25-110 px tall at 320x240 (10-33 px at 96x72)."""
+    r = float(rng.uniform(10, 42))
+    return Portrait(float(rng.uniform(-r, W + r)), float(rng.uniform(r, H * 0.75)),
+                    float(rng.normal(0, 2)), float(rng.normal(0, 1)), r,
+                    float(rng.uniform(0.25, 0.8)), float(rng.uniform(0.0, 0.25)), float(rng.uniform(0.25, 0.6)),
+                    float(rng.uniform(0.1, 0.8)), float(rng.normal(0, 0.15)))
+
+
+def hard_negatives(rng: np.random.Generator, portrait_frac: float = 0.0) -> list[Item]:
+    """People and dark static objects: what the first models fired on in real rooms. With
+    ``portrait_frac`` > 0, that share of scenes also has a near person (:class:`Portrait`); at 0
+    the generator draws exactly what it drew before portraits existed (banks keep their bits)."""
     items: list[Item] = []
+    if portrait_frac > 0 and rng.random() < portrait_frac:
+        items.append(random_portrait(rng))
     if rng.random() < 0.25:
         items.append(Person(float(rng.uniform(0, W)), float(rng.uniform(H * 0.6, H * 1.3)),
                             float(rng.normal(0, 2)), float(rng.uniform(80, 400)),

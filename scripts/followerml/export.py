@@ -192,7 +192,10 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
            f"{spec.get('frac_hand')} of the injections, people and dark static objects, exact "
            "procedural masks" if int(spec.get("version", 2)) >= 3 else "")
         + (f"; a fresh bank every {meta['bank_every']} passes (seeds {spec.get('seed')}, "
-           f"{int(spec.get('seed', 0)) + 1}, ...)" if meta.get("bank_every") else ""),
+           f"{int(spec.get('seed', 0)) + 1}, ...)" if meta.get("bank_every") else "")
+        + (f"; near people (head and shoulders, clutter.Portrait) as hard negatives in "
+           f"{meta['portrait_frac']} of the scenes of bank {meta.get('portraits_from_bank', 0)} and later"
+           if meta.get("portrait_frac") else ""),
         f"- trained on {meta.get('train_pairs')} pairs; device {meta.get('device')}, "
         f"torch {meta.get('torch')}",
         "",

@@ -67,9 +67,12 @@ class BankSpec:
     keying_version: int = keying.KEY_VERSION
     out_w: int = OUT_W  # output size, pixels: the model input (96x72, or 192x144 for the finer one)
     out_h: int = OUT_H
+    portrait_frac: float = 0.0  # scenes with a near person's head and shoulders (clutter.Portrait)
 
     def key(self) -> str:
         d = asdict(self)
+        if self.portrait_frac == 0.0:
+            del d["portrait_frac"]  # joined the spec after banks were cached: leave their key alone
         if (self.out_w, self.out_h) == (OUT_W, OUT_H):
             # The size joined the spec after the 96x72 banks were cached: leave their key alone.
             del d["out_w"], d["out_h"]
@@ -207,7 +210,7 @@ class PairMaker:
 
     def _scene(self, rng: np.random.Generator, d: int) -> list[np.ndarray]:
         bg = self._background(rng)
-        items = clutter.hard_negatives(rng) if self.spec.hard_negatives else []
+        items = clutter.hard_negatives(rng, self.spec.portrait_frac) if self.spec.hard_negatives else []
         items += clutter.random_clutter(rng, d)
         out = []
         for k in (0, d):

@@ -96,6 +96,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=parse_size, default=(96, 72),
                    help="model input WxH the bank is rendered at (default 96x72)")
     p.add_argument("--bank-seed", type=int, default=None, help="bank seed (default: --seed)")
+    p.add_argument("--portrait-frac", type=float, default=0.0,
+                   help="share of scenes with a near person's head and shoulders as a hard negative "
+                        "(clutter.Portrait; default 0)")
+    p.add_argument("--portraits-from-bank", type=int, default=0, metavar="K",
+                   help="banks K, K+1, ... get --portrait-frac; earlier ones none (default 0: every bank)")
     p.add_argument("--procedural-only", action="store_true",
                    help="bank from the procedural renderer only (no authors' data needed)")
     p.add_argument("--checkpoint-every", type=float, default=60.0, help="seconds")
@@ -139,7 +144,8 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
     w, h = getattr(args, "size", (inject.OUT_W, inject.OUT_H))
     if args.procedural_only:
         return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0, out_w=w, out_h=h)
-    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h)
+    portraits = getattr(args, "portrait_frac", 0.0) if index >= getattr(args, "portraits_from_bank", 0) else 0.0
+    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h, portrait_frac=portraits)
 
 
 def _lock_is_stale(lock: Path) -> bool:
@@ -425,6 +431,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         "passes_target": args.passes, "bank": first_bank, "train_pairs": int(len(train_idx)),
         "engine": args.engine, "warmup_passes": warmup_steps * passes_per_step,
         "bank_every": args.bank_every,
+        "portrait_frac": args.portrait_frac, "portraits_from_bank": args.portraits_from_bank,
         "device": str(device), "torch": torch.__version__,
         "input_size": [int(bank.frames.shape[-1]), int(bank.frames.shape[-2])],
     }

@@ -119,3 +119,45 @@ def test_parallel_build_is_the_same_bank() -> None:
     b = inject.build_bank(spec, progress=False, need_greenscreen=False, workers=2)
     assert np.array_equal(a.frames, b.frames) and np.array_equal(a.masks, b.masks)
     assert np.array_equal(a.offset, b.offset) and np.array_equal(a.gs_index, b.gs_index)
+
+
+def test_portraits_leave_the_banks_made_before_them_alone() -> None:
+    """Portraits joined mid-campaign: without them a bank's cache key and random stream are what
+    they were, so a resumed campaign reloads and rebuilds its earlier banks bit for bit."""
+    assert inject.BankSpec().key() == "d784d3e2bdb8"  # the key of the default bank before portraits
+    assert inject.BankSpec(seed=104).key() == "9a4f10ba75ed"  # the campaign's bank 4
+    assert inject.BankSpec(portrait_frac=0.3).key() != inject.BankSpec().key()
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    clutter.hard_negatives(a)
+    clutter.hard_negatives(b, 0.0)
+    assert a.random() == b.random(), "portrait_frac 0 must draw nothing more"
+    with_portraits = [clutter.hard_negatives(np.random.default_rng(s), 1.0) for s in range(20)]
+    assert all(isinstance(items[0], clutter.Portrait) for items in with_portraits)
+
+
+def test_a_portrait_has_dark_hair_over_a_lighter_face_and_moves() -> None:
+    p = clutter.Portrait(x=160, y=90, vx=3, vy=0, head_r=25, face_gray=0.6, hair_gray=0.05, hair_frac=0.4,
+                         torso_gray=0.3, tilt=0.0)
+    img0 = np.full((clutter.H, clutter.W), 0.9, np.float32)
+    img1 = img0.copy()
+    p.draw(img0, 0)
+    p.draw(img1, 1)
+    ry = 25 * 1.3
+    assert img0[int(90 - ry * 0.8), 160] < 0.1, "hair at the top of the head"
+    assert 0.5 < img0[int(90 + ry * 0.3), 160 - 12] < 0.7, "face below it"
+    assert img0[clutter.H - 1, 160] == pytest.approx(0.3, abs=0.02), "the torso runs off the bottom"
+    assert img0[5, 5] == pytest.approx(0.9), "the background elsewhere"
+    assert np.abs(img1 - img0).max() > 0.3, "it drifts between the two frames"
+
+
+def test_portraits_start_at_the_bank_the_recipe_names() -> None:
+    from followerml import train
+
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    train.add_args(parser)
+    args = parser.parse_args(["--portrait-frac", "0.3", "--portraits-from-bank", "5", "--out", "x",
+                              "--passes", "1000"])
+    assert [train.bank_spec(args, k).portrait_frac for k in (0, 4, 5, 9)] == [0.0, 0.0, 0.3, 0.3]
+    assert train.bank_spec(args, 4).key() == inject.BankSpec(seed=4).key()
