@@ -241,8 +241,18 @@ impl Passes<'_> {
 /// Converts a model-input image in [0, 1] back to 8-bit luma (rounded, clamped).
 pub fn to_luma8(input: &[f32], out: &mut [u8]) {
     for (o, &v) in out.iter_mut().zip(input) {
-        *o = (v * 255.0).round().clamp(0.0, 255.0) as u8;
+        *o = unit_to_luma8(v);
     }
+}
+
+/// `(v * 255).round().clamp(0, 255) as u8`, bit for bit (NaN gives 0), without `f32::round`:
+/// on the x86-64 baseline (no SSE4.1) that is a call to libm's `roundf` per pixel, which was
+/// most of the recorder's per-frame cost. Clamping first keeps the difference below exact.
+#[inline]
+pub fn unit_to_luma8(v: f32) -> u8 {
+    let x = (v * 255.0).clamp(0.0, 255.0);
+    let whole = x as u32;
+    (whole + u32::from(x - whole as f32 >= 0.5)) as u8
 }
 
 #[cfg(test)]
@@ -288,6 +298,23 @@ mod tests {
         let (base, avx2) = (run(false), run(true));
         assert!(base.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "the AVX2 build rounds differently");
         assert!(base.iter().any(|&v| v > 0.1), "a resize of a textured frame");
+    }
+
+    #[test]
+    fn unit_to_luma8_is_round_then_clamp() {
+        let reference = |v: f32| (v * 255.0).round().clamp(0.0, 255.0) as u8;
+        let mut values = vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, 1.0, -1.0, 2.0, f32::MAX];
+        for k in 0..=512u32 {
+            // Every half step, and the floats either side of it.
+            let half = k as f32 * 0.5 / 255.0;
+            values.extend([half, f32::from_bits(half.to_bits() + 1), f32::from_bits(half.to_bits().max(1) - 1)]);
+        }
+        // And a stride through every float bit pattern from -2 to 2.
+        let (lo, hi) = (0u32, 0x4000_0000u32);
+        values.extend((lo..hi).step_by(4099).flat_map(|b| [f32::from_bits(b), -f32::from_bits(b)]));
+        for v in values {
+            assert_eq!(unit_to_luma8(v), reference(v), "{v:e} ({:#x})", v.to_bits());
+        }
     }
 
     #[test]

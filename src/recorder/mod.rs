@@ -340,9 +340,7 @@ impl Recorder {
 
     /// Records one step whose frame is the model input (`[0, 1]` floats, rounded to 8 bits).
     pub fn step_model_input(&mut self, input: &[f32], width: usize, height: usize, record: &StepRecord) -> bool {
-        self.step_with(width, height, record, |buf| {
-            buf.extend(input.iter().map(|&v| (v * 255.0).round().clamp(0.0, 255.0) as u8))
-        })
+        self.step_with(width, height, record, |buf| buf.extend(input.iter().map(|&v| crate::frame::unit_to_luma8(v))))
     }
 
     fn step_with(&mut self, width: usize, height: usize, record: &StepRecord, fill: impl FnOnce(&mut Vec<u8>)) -> bool {
