@@ -224,6 +224,10 @@ pub struct RawMeasure {
     /// 8-connected; 1 joins groups separated by a one-pixel gap (a leader whose arms, body and
     /// propellers the threshold cuts apart). 0..=3 (default 0).
     pub join_gap_px: u32,
+    /// In "track" mode, while a track predicts the leader: thresholded groups up to this many
+    /// pixels from the chosen one join it while the joined blob covers at most 1.5 times the
+    /// pixels the leader should cover at the predicted position. 0..=3 (default 0: off).
+    pub track_join_gap_px: u32,
 }
 
 /// `measure.hysteresis_threshold` when the file leaves it out (or the threshold, if lower).
@@ -238,6 +242,7 @@ impl Default for RawMeasure {
             blob: BlobMode::default().as_str().into(),
             hysteresis_threshold: None,
             join_gap_px: 0,
+            track_join_gap_px: 0,
         }
     }
 }
@@ -478,8 +483,11 @@ impl RawConfig {
             ));
         }
         let join_gap_px = crate::validate::int_in_range("measure.join_gap_px", m.join_gap_px, 0, 3)? as usize;
+        let track_join_gap_px =
+            crate::validate::int_in_range("measure.track_join_gap_px", m.track_join_gap_px, 0, 3)? as usize;
         let measure = MeasureConfig {
             join_gap_px,
+            track_join_gap_px,
             threshold: threshold as f32,
             min_area_px: m.min_area_px as usize,
             max_area_frac,
@@ -696,6 +704,10 @@ mod tests {
         let e = err("[measure]\njoin_gap_px = 4\n");
         assert!(e.contains("measure.join_gap_px") && e.contains("[0, 3]"), "{e}");
         assert!(err("[measure]\njoin_gap_px = -1\n").contains("join_gap_px"));
+        assert_eq!(parse("").unwrap().measure.track_join_gap_px, 0, "the default: off");
+        assert_eq!(parse("[measure]\ntrack_join_gap_px = 2\n").unwrap().measure.track_join_gap_px, 2);
+        let e = err("[measure]\ntrack_join_gap_px = 4\n");
+        assert!(e.contains("measure.track_join_gap_px") && e.contains("[0, 3]"), "{e}");
     }
 
     #[test]

@@ -13,6 +13,12 @@
 //!   Siamese model, which fired on clutter, the median centroid error on the replay clip was
 //!   5.2 px with `"largest"` against 8.0 px with `"all"`; the shipped w = 0.5 model rarely
 //!   fires away from the leader, and all three modes give 3.4 px on the current clip;
+//! - joining pieces (`measure.join_gap_px`, `measure.track_join_gap_px`): the threshold often
+//!   cuts a leader into pieces, and the chosen one then reads too small, hence too far. The
+//!   first makes groups of pixels a few pixels apart everywhere; the second, in `"track"` mode
+//!   only, joins groups near the chosen blob while the joined blob covers at most
+//!   [`TRACK_JOIN_MAX_FRAC`] of the pixels the leader should cover at the track's predicted
+//!   position, so clutter beside a small, far leader is not joined to it;
 //! - centroid (eq. 7): the first moment of the thresholded heatmap,
 //!   c = sum(P_ij * (i + 0.5, j + 0.5)) / sum(P_ij) over the blob's pixels, in pixel
 //!   coordinates with pixel (i, j) covering [i, i+1) x [j, j+1) (the contract's geometry).
@@ -51,7 +57,16 @@ pub struct MeasureConfig {
     /// `measure.join_gap_px`: thresholded pixels up to this many pixels apart are one group
     /// (0: 8-connected).
     pub join_gap_px: usize,
+    /// `measure.track_join_gap_px`: in `"track"` mode, while the tracker predicts where the
+    /// leader is, groups up to this many pixels from the chosen one join it as long as the
+    /// joined blob stays within [`TRACK_JOIN_MAX_FRAC`] of the leader's expected pixels (0: off).
+    pub track_join_gap_px: usize,
 }
+
+/// How large, against the pixels the leader is expected to cover at the track's predicted
+/// position, a blob may grow by `measure.track_join_gap_px`: pieces of the leader the
+/// threshold cut apart join, clutter that would swell it past its expected size does not.
+pub const TRACK_JOIN_MAX_FRAC: f64 = 1.5;
 
 /// Which thresholded pixels make the blob: config key `measure.blob`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -300,19 +315,23 @@ impl BlobFinder {
     ///
     /// Panics when `heatmap.len()` is not w * h.
     pub fn measure(&mut self, heatmap: &[f32], cfg: &MeasureConfig) -> Measurement {
-        self.measure_preferring(heatmap, cfg, |_| None)
+        self.measure_preferring(heatmap, cfg, None, |_| None)
     }
 
     /// Measures like [`BlobFinder::measure`]; in `"track"` mode, `cost` scores each component
     /// of at least `min_area_px` pixels (None: not acceptable, e.g. outside the track's gate)
     /// and the acceptable one of least cost is the blob, the largest when none is acceptable.
-    /// `"all"` and `"largest"` ignore `cost`.
+    /// Then, with `cfg.track_join_gap_px` > 0 and `expected_px` (the pixels the leader should
+    /// cover where the track predicts it), the groups near the blob join it while it stays at
+    /// most [`TRACK_JOIN_MAX_FRAC`] times that. `"all"` and `"largest"` ignore `cost` and
+    /// `expected_px`.
     ///
     /// Also computes the features of the chosen blob ([`BlobFinder::features`]).
     pub fn measure_preferring(
         &mut self,
         heatmap: &[f32],
         cfg: &MeasureConfig,
+        expected_px: Option<f64>,
         mut cost: impl FnMut(&Component) -> Option<f64>,
     ) -> Measurement {
         assert_eq!(
@@ -342,9 +361,18 @@ impl BlobFinder {
                         }
                     }
                 }
-                match best {
-                    Some((_, id)) if id != self.chosen => (self.select(heatmap, cfg.threshold, id), self.above_px),
-                    _ => (largest, self.above_px),
+                let b = match best {
+                    Some((_, id)) if id != self.chosen => self.select(heatmap, cfg.threshold, id),
+                    _ => largest,
+                };
+                let max_px = expected_px.filter(|n| n.is_finite() && *n > 0.0).map(|n| n * TRACK_JOIN_MAX_FRAC);
+                match max_px {
+                    Some(max_px)
+                        if cfg.track_join_gap_px > 0 && self.join_near_chosen(cfg.track_join_gap_px, max_px) =>
+                    {
+                        (self.select(heatmap, cfg.threshold, self.chosen), self.above_px)
+                    }
+                    _ => (b, self.above_px),
                 }
             }
         };
@@ -524,6 +552,74 @@ impl BlobFinder {
         self.select(heatmap, threshold, best)
     }
 
+    /// Joins into the chosen component every other one with a pixel within `gap` pixels of it
+    /// (Chebyshev distance `gap + 1`), in label order and again until none joins, skipping
+    /// those that would take it past `max_px` pixels; their pixels take the chosen label and
+    /// its entry in `found` the joined pixels, mass and box (the joined are left with 0 pixels).
+    /// Whether any joined. Nothing allocated.
+    fn join_near_chosen(&mut self, gap: usize, max_px: f64) -> bool {
+        let chosen = self.chosen;
+        let Some(ci) = (chosen as usize).checked_sub(1).filter(|&i| self.found.get(i).is_some_and(|c| c.id == chosen))
+        else {
+            return false;
+        };
+        let (w, h, reach) = (self.w, self.h, gap + 1);
+        let mut any = false;
+        loop {
+            let mut joined = false;
+            for k in 0..self.found.len() {
+                let (c, into) = (self.found[k], self.found[ci]);
+                if c.id == chosen || c.pixels == 0 || (into.pixels + c.pixels) as f64 > max_px {
+                    continue;
+                }
+                let (a, b) = (c.bbox_px, into.bbox_px);
+                let apart = |lo0: usize, hi0: usize, lo1: usize, hi1: usize| {
+                    lo0.saturating_sub(hi1).max(lo1.saturating_sub(hi0))
+                };
+                if apart(a[0], a[2], b[0], b[2]) > reach || apart(a[1], a[3], b[1], b[3]) > reach {
+                    continue;
+                }
+                let labels = &self.labels;
+                let near = (a[1]..=a[3]).any(|j| {
+                    (a[0]..=a[2]).any(|i| {
+                        labels[j * w + i] == c.id
+                            && (j.saturating_sub(reach)..=(j + reach).min(h - 1)).any(|jj| {
+                                (i.saturating_sub(reach)..=(i + reach).min(w - 1))
+                                    .any(|ii| labels[jj * w + ii] == chosen)
+                            })
+                    })
+                });
+                if !near {
+                    continue;
+                }
+                for j in a[1]..=a[3] {
+                    for l in &mut self.labels[j * w + a[0]..=j * w + a[2]] {
+                        if *l == c.id {
+                            *l = chosen;
+                        }
+                    }
+                }
+                let m = into.mass + c.mass;
+                self.found[ci] = Component {
+                    id: chosen,
+                    pixels: into.pixels + c.pixels,
+                    mass: m,
+                    centroid_px: [
+                        (into.centroid_px[0] * into.mass + c.centroid_px[0] * c.mass) / m,
+                        (into.centroid_px[1] * into.mass + c.centroid_px[1] * c.mass) / m,
+                    ],
+                    bbox_px: [a[0].min(b[0]), a[1].min(b[1]), a[2].max(b[2]), a[3].max(b[3])],
+                };
+                self.found[k].pixels = 0;
+                joined = true;
+            }
+            if !joined {
+                return any;
+            }
+            any = true;
+        }
+    }
+
     /// Makes component `id` of the last labelling the chosen one and returns its blob, with
     /// the moments summed again in row-major order (so that a heatmap with one component
     /// gives exactly what "all" gives).
@@ -569,6 +665,7 @@ mod tests {
             blob: BlobMode::All,
             hysteresis_threshold: 0.5,
             join_gap_px: 0,
+            track_join_gap_px: 0,
         }
     }
 
@@ -844,7 +941,7 @@ mod tests {
         let mut f = BlobFinder::new(w, h);
         let mut offered = vec![];
         // Cost: distance of the centroid to (16, 6): the small component wins.
-        let m = f.measure_preferring(&hm, &c, |k| {
+        let m = f.measure_preferring(&hm, &c, None, |k| {
             offered.push(k.pixels);
             Some((k.centroid_px[0] - 16.0).hypot(k.centroid_px[1] - 6.0))
         });
@@ -857,27 +954,63 @@ mod tests {
         assert_eq!(comps.len(), 3);
         assert_eq!(comps[0].centroid_px, [3.0, 3.0]);
         // Nothing acceptable (all outside the gate): the largest, as in "largest" mode.
-        let m = f.measure_preferring(&hm, &c, |_| None);
+        let m = f.measure_preferring(&hm, &c, None, |_| None);
         assert_eq!(m, f.measure(&hm, &cfg_largest()));
         let Measurement::Detected(b) = m else { panic!("{m:?}") };
         assert_eq!(b.pixels, 36);
         // NaN costs are not acceptable either.
         let Measurement::Detected(b) =
-            f.measure_preferring(&hm, &c, |k| Some(if k.pixels == 16 { f64::NAN } else { 5.0 }))
+            f.measure_preferring(&hm, &c, None, |k| Some(if k.pixels == 16 { f64::NAN } else { 5.0 }))
         else {
             panic!()
         };
         assert_eq!(b.pixels, 36);
         // "largest" ignores the cost.
-        let Measurement::Detected(b) = f.measure_preferring(&hm, &cfg_largest(), |k| Some(-(k.pixels as f64))) else {
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &cfg_largest(), None, |k| Some(-(k.pixels as f64)))
+        else {
             panic!()
         };
         assert_eq!(b.pixels, 36);
         // The gates still apply to the chosen component as before.
         let tight = MeasureConfig { max_area_frac: 0.2, ..c.clone() };
         assert!(
-            matches!(f.measure_preferring(&hm, &tight, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16)
+            matches!(f.measure_preferring(&hm, &tight, None, |k| Some(k.pixels as f64)), Measurement::TooLarge(b) if b.pixels == 16)
         );
+    }
+
+    #[test]
+    fn track_join_takes_the_leaders_pieces_and_not_the_clutter_beside_them() {
+        let (w, h) = (40, 20);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(10, 15, 5, 10), 1.0); // body: 25 px, chosen by the cost
+        paint(&mut hm, w, &rect(6, 9, 6, 9), 1.0); // a propeller a 1 px gap left of it: 9 px
+        paint(&mut hm, w, &rect(16, 19, 6, 9), 1.0); // one a 1 px gap right of it: 9 px
+        paint(&mut hm, w, &rect(20, 30, 4, 12), 1.0); // clutter a 1 px gap right of that: 80 px
+        paint(&mut hm, w, &rect(0, 2, 17, 19), 1.0); // far away: 4 px
+        let near_body = |k: &Component| Some((k.centroid_px[0] - 12.5).hypot(k.centroid_px[1] - 7.5));
+        let c = MeasureConfig { blob: BlobMode::Track, track_join_gap_px: 1, ..cfg() };
+        let mut f = BlobFinder::new(w, h);
+        // The leader should cover about its three pieces (43 px): they join, the clutter
+        // would take the blob past 1.5 times that and does not.
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, Some(40.0), near_body) else { panic!() };
+        assert_eq!(b.pixels, 43);
+        let [cx, _] = b.centroid_px.unwrap();
+        assert!((cx - (12.5 * 25.0 + 7.5 * 9.0 + 17.5 * 9.0) / 43.0).abs() < 1e-9, "{cx}");
+        assert!(f.in_chosen(7 * w + 7) && f.in_chosen(7 * w + 17) && !f.in_chosen(7 * w + 28) && !f.in_chosen(17 * w));
+        assert_eq!(f.features().unwrap().bbox_w_px, 13, "the joined box: columns 6-18");
+        // A larger expected leader lets the clutter in too (chained through the right propeller).
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, Some(100.0), near_body) else { panic!() };
+        assert_eq!(b.pixels, 123);
+        // Off with a gap of 0, without a prediction or with a non-finite one.
+        let c2 = MeasureConfig { track_join_gap_px: 0, ..c.clone() };
+        for (cfg, expected) in [(&c2, Some(40.0)), (&c, None), (&c, Some(f64::NAN))] {
+            let Measurement::Detected(b) = f.measure_preferring(&hm, cfg, expected, near_body) else { panic!() };
+            assert_eq!(b.pixels, 25, "{expected:?}");
+        }
+        // "largest" ignores it.
+        let l = MeasureConfig { blob: BlobMode::Largest, ..c.clone() };
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &l, Some(1e3), near_body) else { panic!() };
+        assert_eq!(b.pixels, 80);
     }
 
     /// Measures `hm` with a finder in `c`'s mode and returns the blob and its features.
@@ -1030,10 +1163,14 @@ mod tests {
         paint(&mut hm, w, &rect(14, 18, 4, 7), 1.0); // 12 px, 4 x 3
         let c = MeasureConfig { blob: BlobMode::Track, ..cfg() };
         let mut f = BlobFinder::new(w, h);
-        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(k.centroid_px[0])) else { panic!() };
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, None, |k| Some(k.centroid_px[0])) else {
+            panic!()
+        };
         assert_eq!(b.pixels, 36, "the cost prefers the left one");
         assert_eq!(f.features().unwrap().bbox_w_px, 6);
-        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, |k| Some(-k.centroid_px[0])) else { panic!() };
+        let Measurement::Detected(b) = f.measure_preferring(&hm, &c, None, |k| Some(-k.centroid_px[0])) else {
+            panic!()
+        };
         assert_eq!(b.pixels, 12);
         let g = f.features().unwrap();
         assert_eq!((g.area_px, g.bbox_w_px, g.bbox_h_px, g.hysteresis_px), (12, 4, 3, 12));

@@ -487,7 +487,14 @@ impl Pipeline {
                 let l = locate(camera, track_cfg, max_range_m, cam_m, None, level.as_ref());
                 prediction.gated_distance_sq(&l.filter_m, &l.cov.ok()?)
             };
-            let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, cost);
+            // The pixels the leader should cover where the track predicts it (filter frame ->
+            // body -> camera): the cap on what `measure.track_join_gap_px` may join.
+            let expected_px = prediction.as_ref().and_then(|p| {
+                let body = level.as_ref().map_or(p.position_m, |r| r.transpose() * p.position_m);
+                let cam = camera.body_from_camera.transpose() * (body - camera.offset_body_m);
+                (cam.z > track_cfg.min_range_m).then(|| camera.leader_pixels(&cam, level.as_ref()))
+            });
+            let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, expected_px, cost);
             self.record.blob_features = self.blob_finder.features();
             match measured {
                 Measurement::NonFinite { index } => {

@@ -114,6 +114,28 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool, ideal: boo
     return "\n".join(lines)
 
 
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set SECTION.KEY=VALUE`` (VALUE a TOML value: 2, 0.5, "track", true) as a nested
+    table of the binary's config; raises ValueError naming a malformed one."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        path = key.strip().split(".")
+        if not sep or len(path) < 2 or not all(path):
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"--set {item!r}: {value.strip()!r} is not a TOML value ({e})") from None
+        node = out
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = v
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/bench_sim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(binmod.REPO / "out" / "bench_sim"))
@@ -125,7 +147,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-ideal", action="store_true", help="skip the ideal-perception runs")
     ap.add_argument("--quick", action="store_true", help="cap each scenario at 20 s (smoke run)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config value for every run of the binary, over config/follower.toml "
+                         "(repeatable; e.g. measure.track_join_gap_px=2)")
     a = ap.parse_args(argv)
+    try:
+        overrides = parse_set(a.set)
+    except ValueError as e:
+        print(f"bench_sim: {e}", file=sys.stderr)
+        return 2
     out = Path(a.out)
     exe = binmod.find_binary()
     if exe is None:
@@ -153,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [(label, "binary", path, sc) for label, path in models]
         if not a.no_ideal:
             runs.append(("ideal", "binary", ideal_model, ideal.ideal_scenario(sc)))
-        runs = [(label + ESTIMATORS[e][0], ctl, path, run_sc, ESTIMATORS[e][1])
+        runs = [(label + ESTIMATORS[e][0], ctl, path, run_sc, binmod.merge_config(ESTIMATORS[e][1] or {}, overrides))
                 for label, ctl, path, run_sc in runs for e in a.estimators]
         if not a.no_floor:
             runs.append(("floor", "oracle", None, sc, None))
@@ -191,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
 
     meta = {**provenance.record(["scripts/bench_sim", *(argv if argv is not None else sys.argv[1:])]),
             "binary": provenance.file_provenance(exe), "models": {m: provenance.file_provenance(p) for m, p in models},
-            "estimators": a.estimators, "commit": commit,
+            "estimators": a.estimators, "config_overrides": overrides, "commit": commit,
             "host": platform.node(), "quick": a.quick, "wall_s": round(time.monotonic() - t0, 1),
             "paper": PAPER, "goal": GOAL}
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
             "control law alone cost). "
             f"Paper: track {PAPER['track_error_mean_m'] * 100:.0f} cm, localisation "
             f"{PAPER['localization_error_mean_m'] * 100:.0f} cm; goal: {GOAL['track_error_mean_m'] * 100:.0f} cm, "
-            f"{GOAL['localization_error_mean_m'] * 100:.0f} cm.")
+            f"{GOAL['localization_error_mean_m'] * 100:.0f} cm."
+            + (f" Config over config/follower.toml for every run: {', '.join(a.set)}." if a.set else ""))
     (out / "bench.md").write_text(md + "\n\n" + note + "\n")
     print()
     print(md)

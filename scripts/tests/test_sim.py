@@ -624,3 +624,15 @@ def test_oracle_applies_the_binarys_control_law_and_gains() -> None:
     assert np.allclose(o.command(np.array([3.0, 0.0, 0.0]), False), 0.0)
     d = Oracle.from_config(np.zeros(3))  # the project config: the binary's defaults
     assert (d.gain_per_s, d.dead_zone_diameter_m, d.max_speed_mps) == (0.5, 0.16, 0.2)
+
+
+def test_bench_sim_set_takes_toml_values_into_config_tables() -> None:
+    """`scripts/bench_sim --set SECTION.KEY=VALUE`: config values for every run of the binary."""
+    from followersim.bench import parse_set
+
+    assert parse_set(["measure.track_join_gap_px=2", "measure.blob=\"largest\"", "track.gate_mahalanobis_sq = 9.5"]) == {
+        "measure": {"track_join_gap_px": 2, "blob": "largest"}, "track": {"gate_mahalanobis_sq": 9.5}}
+    assert parse_set([]) == {}
+    for bad in ("measure.blob=largest", "track_join_gap_px=2", "measure.=1", "measure.x"):
+        with pytest.raises(ValueError, match="--set"):
+            parse_set([bad])
