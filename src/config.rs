@@ -226,7 +226,7 @@ pub struct RawMeasure {
     pub join_gap_px: u32,
     /// In "track" mode, while a track predicts the leader: thresholded groups up to this many
     /// pixels from the chosen one join it while the joined blob covers at most 1.5 times the
-    /// pixels the leader should cover at the predicted position. 0..=3 (default 0: off).
+    /// pixels the leader should cover at the predicted position. 0..=3 (default 2).
     pub track_join_gap_px: u32,
 }
 
@@ -242,7 +242,7 @@ impl Default for RawMeasure {
             blob: BlobMode::default().as_str().into(),
             hysteresis_threshold: None,
             join_gap_px: 0,
-            track_join_gap_px: 0,
+            track_join_gap_px: 2,
         }
     }
 }
@@ -704,7 +704,8 @@ mod tests {
         let e = err("[measure]\njoin_gap_px = 4\n");
         assert!(e.contains("measure.join_gap_px") && e.contains("[0, 3]"), "{e}");
         assert!(err("[measure]\njoin_gap_px = -1\n").contains("join_gap_px"));
-        assert_eq!(parse("").unwrap().measure.track_join_gap_px, 0, "the default: off");
+        assert_eq!(parse("").unwrap().measure.track_join_gap_px, 2, "the default");
+        assert_eq!(parse("[measure]\ntrack_join_gap_px = 0\n").unwrap().measure.track_join_gap_px, 0, "off");
         assert_eq!(parse("[measure]\ntrack_join_gap_px = 2\n").unwrap().measure.track_join_gap_px, 2);
         let e = err("[measure]\ntrack_join_gap_px = 4\n");
         assert!(e.contains("measure.track_join_gap_px") && e.contains("[0, 3]"), "{e}");

@@ -56,7 +56,9 @@ fn replay_clip_against_truth() {
 /// over every raw fix, range error median 13 % and p90 36 % (29 % over the fixes the filter
 /// took), lateral error median 0.06 m and p90 0.18 m; and no command on the 12 frames after the
 /// absent leader is lost. Since fixes whose range disagrees with the track update it by their
-/// bearing (2026-12-18): 84 of 108, 13 % / 36 % (27 %), 0.06 / 0.18 m, no command. (With the
+/// bearing (2026-12-18): 84 of 108, 13 % / 36 % (27 %), 0.06 / 0.18 m, no command; since groups
+/// near the chosen blob join it (`measure.track_join_gap_px = 2`, 2026-12-21): 84 of 108,
+/// 13 % / 33 % (27 %), 0.06 / 0.19 m, no command. (With the
 /// model's fitted range model, `inference.range_model = "model"`, not the default: median 12 %
 /// but p90 45 %, and a clutter blob during the absence ranged inside the acquisition limit
 /// started a track: commands on 6 of the 12 frames.) Before those two changes: 75 of 108, 38 % / 47 %, 0.15 / 0.31 m, and

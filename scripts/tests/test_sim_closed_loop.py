@@ -18,8 +18,10 @@ Measured (track / localisation mean): exact segmentation 17.1 / 11.4 cm on two m
 Siamese model 30.3 / 43.0 cm (bench of 2026-12-17) and 33.6 / 41.1 cm (this 2-core AMD EPYC,
 2026-12-18, same binary behaviour and Python code: the closed loop amplifies the float
 differences of another CPU), and 27.4 / 43.9 cm since fixes whose range disagrees with the
-track update it by their bearing (2026-12-18, benches/sim/bench.md), so the bounds are 25 %
-above the larger of each.
+track update it by their bearing (2026-12-18), so the bounds are 25 % above the larger of each.
+Since groups near the chosen blob join it (``measure.track_join_gap_px = 2``, 2026-12-21,
+benches/sim/track_join/): exact segmentation 16.0 / 9.7 cm, whose bounds follow (1.25x); the
+shipped model 27.1 / 40.4 cm, inside its bounds.
 
 It also checks the lockstep itself: every frame got its setpoint stamped with the frame time,
 and the same run twice gives the same numbers.
@@ -48,7 +50,7 @@ from followersim.runner import run
 
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "ci_short.toml"
 # Regression bounds, metres (module docstring: 1.25 x the larger measured value).
-EXACT_TRACK_MAX_M, EXACT_LOC_MAX_M = 0.214, 0.143
+EXACT_TRACK_MAX_M, EXACT_LOC_MAX_M = 0.200, 0.122
 SHIPPED_TRACK_MAX_M, SHIPPED_LOC_MAX_M = 0.42, 0.54
 
 
