@@ -303,6 +303,27 @@ def one_line(r: dict) -> str:
             f"static share {r['static']['share']:.3f} (pixels {pct(r['static']['pixel_fraction'])})")
 
 
+def compare_sheet(models: list[Path], frames: np.ndarray, h_m: float = evaluate.H_M, scale: int = 3,
+                  threads: int | None = 1) -> np.ndarray:
+    """One row per frame (uint8 gray [N, H, W] at the models' input size): the frame, then for
+    each model the frame with its pixels at P >= h_m in red and its heatmap P = min(H, 1) in
+    gray, each upscaled ``scale`` times (nearest). BGR uint8: where each model fires, side by
+    side."""
+    heat = [np.clip(evaluate.heatmaps(m, frames, threads=threads), 0.0, 1.0) for m in models]
+    h, w = frames.shape[1:]
+    up = lambda img: cv2.resize(img, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)  # noqa: E731
+    rows = []
+    for k, f in enumerate(frames):
+        bgr = cv2.cvtColor(f, cv2.COLOR_GRAY2BGR)
+        tiles = [up(bgr)]
+        for p in heat:
+            over = bgr.copy()
+            over[p[k] >= h_m] = (0, 0, 255)
+            tiles += [up(over), up(cv2.cvtColor((p[k] * 255).astype(np.uint8), cv2.COLOR_GRAY2BGR))]
+        rows.append(np.hstack(tiles))
+    return np.vstack(rows)
+
+
 # ---------------------------------------------------------------------------------------------
 # command line
 
@@ -324,6 +345,13 @@ def add_args(p: argparse.ArgumentParser) -> None:
     pe.add_argument("--json", type=Path, default=None)
     pe.add_argument("--h-m", type=float, default=evaluate.H_M)
     pe.add_argument("--threads", type=int, default=1, help="onnxruntime threads (0: its default)")
+    pm = sub.add_parser("compare", help="where models fire on labelled frames, side by side, as one PNG "
+                                        "(default: frames where the first model has a far false positive)")
+    pm.add_argument("models", nargs="+", type=Path)
+    pm.add_argument("--frames", type=int, nargs="+", default=None, help="these frames instead")
+    pm.add_argument("--n", type=int, default=8, help="how many far-FP frames, evenly spread (default 8)")
+    pm.add_argument("--h-m", type=float, default=evaluate.H_M)
+    pm.add_argument("--out", type=Path, default=None, help="PNG (default out/label/compare.png)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -339,6 +367,27 @@ def run(args: argparse.Namespace) -> int:
         out = args.out or paths.OUT_DIR / "label" / (prefix if args.label_cmd == "check" else "")
         for p in write_sheets(idx, out, prefix, labels, args.per_sheet, args.scale, args.cols):
             print(f"wrote {p}")
+        return 0
+    if args.label_cmd == "compare":
+        from . import video
+
+        w, h = model_size(args.models[0])
+        cam = video.read_webcam_zip()
+        if args.frames:
+            idx = args.frames
+        else:
+            per = webcam_metrics(args.models[0], args.h_m)["per_frame"]
+            far = [int(i) for i, r in per.items() if r.get("far_fp")]
+            idx = far[:: max(1, len(far) // max(args.n, 1))][: args.n]
+            if not idx:
+                print(f"label compare: {args.models[0]} has no far false positive on the labelled frames")
+                return 0
+        frames = np.stack([cv2.resize(cam[i], (w, h), interpolation=cv2.INTER_LINEAR) for i in idx])
+        out = args.out or paths.OUT_DIR / "label" / "compare.png"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out), compare_sheet(args.models, frames, args.h_m))
+        print(f"wrote {out}: frames {idx}; columns: frame, then per model (" + ", ".join(str(m) for m in args.models)
+              + f"): pixels at P >= {args.h_m} in red, P")
         return 0
     results = []
     for m in args.models:

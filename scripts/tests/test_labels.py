@@ -153,3 +153,22 @@ def test_webcam_metrics_with_fake_models() -> None:
     # a model at another input size: frames resized to it, boxes scaled to it
     r = labels.webcam_metrics(Replay(fake_maps("centre", (192, 144))), size=(192, 144))
     assert r["input_size"] == [192, 144] and r["hit_rate"] == 1.0
+
+
+def test_compare_sheet_puts_each_models_firing_pixels_side_by_side() -> None:
+    """`followerml label compare`: frame, then per model its pixels at P >= h_m in red and P."""
+    frames = np.full((2, H, W), 128, np.uint8)
+    fires = np.zeros((2, H, W), np.float32)
+    fires[:, 5, 7] = 1.0
+    fires[1, 10, 20] = 0.5  # under h_m: gray in the heatmap column, not red
+    sheet = labels.compare_sheet([Replay(fires), Replay(np.zeros((2, H, W), np.float32))], frames, scale=2)
+    assert sheet.shape == (2 * H * 2, 5 * W * 2, 3)
+    red = (0, 0, 255)
+    tile = lambda row, col: sheet[row * 2 * H:(row + 1) * 2 * H, col * 2 * W:(col + 1) * 2 * W]  # noqa: E731
+    for row in (0, 1):
+        assert tuple(tile(row, 1)[5 * 2, 7 * 2]) == red, "model 1 fires at (7, 5)"
+        assert (tile(row, 1) == red).all(axis=2).sum() == 4, "one pixel, 2x2 when upscaled"
+        assert tuple(tile(row, 2)[5 * 2, 7 * 2]) == (255, 255, 255)
+        assert not (tile(row, 3) == red).all(axis=2).any(), "model 2 fires nowhere"
+        assert tuple(tile(row, 0)[0, 0]) == (128, 128, 128), "the frame itself first"
+    assert tuple(tile(1, 2)[20, 40]) == (127, 127, 127) and tuple(tile(1, 1)[20, 40]) == (128, 128, 128)
