@@ -256,6 +256,11 @@ impl CameraModel {
         self.body_from_camera * cam + self.offset_body_m
     }
 
+    /// Body frame -> camera frame (the inverse of [`Self::to_body`]).
+    pub fn to_camera(&self, body: &Vector3<f64>) -> Vector3<f64> {
+        self.body_from_camera.transpose() * (body - self.offset_body_m)
+    }
+
     /// Both frames at once (see [`Self::camera_point`]).
     pub fn fix(&self, centroid_px: [f64; 2], area_frac: f64, level: Option<&Matrix3<f64>>) -> Option<Fix> {
         let cam_m = self.camera_point(centroid_px, area_frac, level)?;
@@ -269,7 +274,7 @@ impl CameraModel {
 
     /// Projects a body-frame point into the image (pixels), if it is in front of the camera.
     pub fn project_body(&self, body: &Vector3<f64>) -> Option<[f64; 2]> {
-        let cam = self.body_from_camera.transpose() * (body - self.offset_body_m);
+        let cam = self.to_camera(body);
         (cam.z > 1e-6).then(|| self.project(&cam))
     }
 
@@ -298,6 +303,16 @@ mod tests {
     fn model() -> CameraModel {
         let c = Config::defaults(Path::new("/"));
         CameraModel::new(96, 72, &c.camera, &c.leader)
+    }
+
+    #[test]
+    fn to_camera_inverts_to_body_for_a_mounted_offset_camera() {
+        let mut m = model();
+        m.body_from_camera = mount_rotation(0.05, 20f64.to_radians(), -0.1);
+        m.offset_body_m = Vector3::new(0.1, -0.02, 0.05);
+        for cam in [Vector3::new(0.0, 0.0, 2.0), Vector3::new(0.3, -0.2, 1.5)] {
+            assert!((m.to_camera(&m.to_body(&cam)) - cam).norm() < 1e-12);
+        }
     }
 
     #[test]

@@ -491,7 +491,7 @@ impl Pipeline {
             // body -> camera): the cap on what `measure.track_join_gap_px` may join.
             let expected_px = prediction.as_ref().and_then(|p| {
                 let body = level.as_ref().map_or(p.position_m, |r| r.transpose() * p.position_m);
-                let cam = camera.body_from_camera.transpose() * (body - camera.offset_body_m);
+                let cam = camera.to_camera(&body);
                 (cam.z > track_cfg.min_range_m).then(|| camera.leader_pixels(&cam, level.as_ref()))
             });
             let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, expected_px, cost);
@@ -599,7 +599,7 @@ pub(crate) mod tests {
     fn frame_with_level_leader(p: &Pipeline, body: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> Vec<u8> {
         let cam = p.camera();
         let (w, h) = (cam.width, cam.height);
-        let c = cam.body_from_camera.transpose() * (body - cam.offset_body_m);
+        let c = cam.to_camera(body);
         let [u, v] = cam.project(&c);
         let r2 = cam.leader_pixels(&c, level) / std::f64::consts::PI;
         (0..w * h)
