@@ -361,19 +361,19 @@ impl BlobFinder {
                         }
                     }
                 }
-                let b = match best {
-                    Some((_, id)) if id != self.chosen => self.select(heatmap, cfg.threshold, id),
-                    _ => largest,
-                };
-                let max_px = expected_px.filter(|n| n.is_finite() && *n > 0.0).map(|n| n * TRACK_JOIN_MAX_FRAC);
-                match max_px {
-                    Some(max_px)
-                        if cfg.track_join_gap_px > 0 && self.join_near_chosen(cfg.track_join_gap_px, max_px) =>
-                    {
-                        (self.select(heatmap, cfg.threshold, self.chosen), self.above_px)
-                    }
-                    _ => (b, self.above_px),
+                // The blob's moments are summed once, after any join: `largest` holds them
+                // only while the largest component stays the blob as it is.
+                let mut changed = false;
+                if let Some((_, id)) = best.filter(|&(_, id)| id != self.chosen) {
+                    self.chosen = id;
+                    changed = true;
                 }
+                let max_px = expected_px.filter(|n| n.is_finite() && *n > 0.0).map(|n| n * TRACK_JOIN_MAX_FRAC);
+                if let Some(max_px) = max_px.filter(|_| cfg.track_join_gap_px > 0) {
+                    changed |= self.join_near_chosen(cfg.track_join_gap_px, max_px);
+                }
+                let b = if changed { self.select(heatmap, cfg.threshold, self.chosen) } else { largest };
+                (b, self.above_px)
             }
         };
         self.features = self.blob_features(heatmap, cfg, &b);

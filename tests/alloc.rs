@@ -197,18 +197,18 @@ fn blob_selection_allocates_nothing_in_either_mode() {
                 "intercept": 0.1, "coef": [0.7, 0.2, 0.1, 0.05, 0.3], "spread": {"base": 0.08, "per_sqrt_px": 0.5, "border": 0.3}}"#,
         ),
     );
-    // The last case joins groups too, everywhere and around the track (`measure.join_gap_px`,
-    // `measure.track_join_gap_px`).
-    for (mode, model, join) in [
-        (BlobMode::Largest, &model, 0),
-        (BlobMode::Track, &model, 0),
-        (BlobMode::All, &model, 0),
-        (BlobMode::Track, &fitted, 0),
-        (BlobMode::Track, &model, 2),
+    // (mode, model, measure.join_gap_px, measure.track_join_gap_px): the last case joins groups
+    // everywhere and around the track.
+    for (mode, model, join_gap, track_join_gap) in [
+        (BlobMode::Largest, &model, 0, 0),
+        (BlobMode::Track, &model, 0, 0),
+        (BlobMode::All, &model, 0, 0),
+        (BlobMode::Track, &fitted, 0, 0),
+        (BlobMode::Track, &model, 1, 2),
     ] {
         let mut cfg = common::config_with_model(model);
         cfg.measure.blob = mode;
-        (cfg.measure.join_gap_px, cfg.measure.track_join_gap_px) = (join / 2, join);
+        (cfg.measure.join_gap_px, cfg.measure.track_join_gap_px) = (join_gap, track_join_gap);
         // Not the default ("area"): fly the model's fit when it has one.
         cfg.inference.range_model = follower::range::RangeModelMode::Model;
         let mut pipe = Pipeline::from_config(&cfg).unwrap();
@@ -234,7 +234,7 @@ fn blob_selection_allocates_nothing_in_either_mode() {
         assert_eq!(
             n,
             0,
-            "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?}, join {join} ({})",
+            "Pipeline::step and its telemetry allocated {n} times with measure.blob = {mode:?}, joins {join_gap}/{track_join_gap} ({})",
             model.display()
         );
         assert_eq!(
