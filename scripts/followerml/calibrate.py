@@ -163,17 +163,14 @@ def card_section_variants(r: dict, source: str) -> str:
 def update_card_variants(onnx_path: Path | str, r: dict, source: Path | str) -> Path | None:
     """Puts :func:`card_section_variants` into the model's card (``<stem>.md`` next to it),
     replacing an earlier one, before the range fit's section; None when there is no card."""
-    import re
+    from .export import put_card_section
+    from .rangefit import CARD_HEADING
 
     card = Path(onnx_path).with_suffix(".md")
     if not card.is_file():
         return None
-    text = re.sub(re.escape(VARIANTS_HEADING) + r"\n.*?(?=\n## |\nExported |\Z)", "", card.read_text(), flags=re.S)
-    text = re.sub(r"\n{3,}", "\n\n", text)
-    section = card_section_variants(r, str(source))
-    at = min((i for i in (text.find("\n## Fitted range model"), text.find("\nExported ")) if i >= 0), default=-1)
-    text = (text.rstrip("\n") + "\n\n" + section) if at < 0 else (text[:at].rstrip("\n") + "\n\n" + section + text[at:])
-    card.write_text(text)
+    card.write_text(put_card_section(card.read_text(), VARIANTS_HEADING, card_section_variants(r, str(source)),
+                                     before=(CARD_HEADING,)))
     return card
 
 

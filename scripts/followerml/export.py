@@ -30,6 +30,20 @@ class ParityError(RuntimeError):
     pass
 
 
+def put_card_section(text: str, heading: str, section: str, before: tuple[str, ...] = ()) -> str:
+    """A model card's ``text`` with its section under ``heading`` (up to the next ``## ``
+    heading, the closing "Exported" line or the end) replaced by ``section``: placed before the
+    first of the ``before`` headings the card has, else before the "Exported" line, else at the
+    end. Run again, it replaces its own section rather than adding a second."""
+    import re
+
+    text = re.sub(re.escape(heading) + r"\n.*?(?=\n## |\nExported |\Z)", "", text, flags=re.S)
+    text = re.sub(r"\n{3,}", "\n\n", text)
+    ats = [text.find("\n" + h) for h in before] + [text.find("\nExported ")]
+    at = min((i for i in ats if i >= 0), default=-1)
+    return (text.rstrip("\n") + "\n\n" + section) if at < 0 else (text[:at].rstrip("\n") + "\n\n" + section + text[at:])
+
+
 def sha256(path: Path | str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

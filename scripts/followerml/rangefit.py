@@ -459,10 +459,13 @@ def read_model(onnx_path: Path, key: str = RANGE_MODEL_KEY) -> dict[str, Any] | 
     return None
 
 
+CARD_HEADING = "## Fitted range model"
+
+
 def card_section(report: dict[str, Any]) -> str:
     """The model card's "Fitted range model" section: each airframe's formula, where the
     binary reads it, and its scores on held-out frames beside the gain estimator's."""
-    lines = ["## Fitted range model", "",
+    lines = [CARD_HEADING, "",
              "Range from the blob's features (`followerml rangefit`, issue 13): ln n_sil, the leader's silhouette "
              "pixels, is linear in the features of the chosen blob, and sigma_ln its predicted spread; range "
              "Z = sqrt(a(q) fx fy / n_sil), relative spread sigma_ln / 2 (the binary's depth noise for that fix). "
@@ -498,18 +501,14 @@ def update_card(onnx_path: Path, report: dict[str, Any]) -> Path | None:
     earlier one, and its sha256 line to the file's new hash; None when there is no card."""
     import re
 
-    from .export import sha256
+    from .export import put_card_section, sha256
 
     card = Path(onnx_path).with_suffix(".md")
     if not card.is_file():
         return None
     text = card.read_text()
     text = re.sub(r"(- sha256: `)[0-9a-f]{64}(`)", lambda mt: mt.group(1) + sha256(Path(onnx_path)) + mt.group(2), text)
-    text = re.sub(r"## Fitted range model\n.*?(?=\n## |\nExported |\Z)", "", text, flags=re.S)
-    section = card_section(report)
-    at = text.find("\nExported ")
-    text = (text.rstrip("\n") + "\n\n" + section) if at < 0 else (text[:at].rstrip("\n") + "\n\n" + section + text[at:])
-    card.write_text(text)
+    card.write_text(put_card_section(text, CARD_HEADING, card_section(report)))
     return card
 
 
