@@ -246,8 +246,9 @@ pub fn to_luma8(input: &[f32], out: &mut [u8]) {
 }
 
 /// `(v * 255).round().clamp(0, 255) as u8`, bit for bit (NaN gives 0), without `f32::round`:
-/// on the x86-64 baseline (no SSE4.1) that is a call to libm's `roundf` per pixel, which was
-/// most of the recorder's per-frame cost. Clamping first keeps the difference below exact.
+/// on the x86-64 baseline (no SSE4.1) that is a call to libm's `roundf` per pixel (the
+/// recorder's step took 32-33 us with it, 25 us without, side by side). Clamping before
+/// rounding gives the same bytes, and the fraction `x - whole` is exact.
 #[inline]
 pub fn unit_to_luma8(v: f32) -> u8 {
     let x = (v * 255.0).clamp(0.0, 255.0);
