@@ -226,7 +226,9 @@ impl<'a> Looped<'a> {
                     let i = fr.index() + self.i_offset;
                     self.last_t = t;
                     self.last_i = i;
-                    let fr = FrameRef::new(fr.luma(), fr.width(), fr.height(), t, i).unwrap();
+                    let fr =
+                        FrameRef::new(fr.packed().expect("Y4M frames are packed luma"), fr.width(), fr.height(), t, i)
+                            .unwrap();
                     return f(fr);
                 }
                 Ok(None) => {
@@ -277,7 +279,8 @@ fn camera_frames(clip: &[u8], w: usize, h: usize) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
     while let Some(f) = src.next_frame().unwrap() {
         let img =
-            image::GrayImage::from_raw(f.width() as u32, f.height() as u32, f.luma().to_vec()).expect("a luma frame");
+            image::GrayImage::from_raw(f.width() as u32, f.height() as u32, f.packed_into(&mut Vec::new()).to_vec())
+                .expect("a luma frame");
         let big = image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Nearest);
         out.push(big.into_raw());
     }
@@ -438,15 +441,23 @@ impl CameraCase {
     /// One frame from its filled buffer to the recorder; with `keep`, its times are kept.
     fn frame(&mut self, keep: bool) {
         let (c0, t0) = (thread_cpu_s(), Instant::now());
-        // `V4lCamera::next_frame`: the buffer's `bytesused` bytes to luma, then the frame.
+        // `V4lCamera::next_frame`: the buffer's `bytesused` bytes as a frame (GREY and YUYV
+        // viewed in place, MJPEG decoded).
         let buf = &self.buffers[self.index as usize % self.buffers.len()];
-        self.converter
-            .convert(self.format, std::hint::black_box(buf), self.width, self.height, self.stride, &mut self.luma)
-            .expect("the buffer converts");
         let frame_no = self.index;
         self.index += 1;
-        let frame =
-            FrameRef::new(&self.luma, self.width, self.height, frame_no as f64 * self.period, frame_no).unwrap();
+        let frame = self
+            .converter
+            .frame(
+                self.format,
+                std::hint::black_box(buf),
+                self.width,
+                self.height,
+                self.stride,
+                frame_no as f64 * self.period,
+                frame_no,
+            )
+            .expect("the buffer converts");
         let t1 = Instant::now();
         // The fly loop's turn.
         let attitude = if self.derotate { self.link.attitude().map(|a| [a.roll, a.pitch]) } else { None };
@@ -462,7 +473,7 @@ impl CameraCase {
         if let Ok(mut r) = self.recorder.lock() {
             if let Some(r) = r.as_mut() {
                 recorded = Some(match self.frames_kind {
-                    Some(FramesKind::Camera) => r.step(frame.luma(), fw, fh, rec),
+                    Some(FramesKind::Camera) => r.step(frame.packed_into(&mut self.luma), fw, fh, rec),
                     _ => r.step_model_input(self.pipe.model_input(), iw, ih, rec),
                 });
             }

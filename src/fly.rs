@@ -264,6 +264,9 @@ struct FlyEdges<'a> {
     camera_losses: u64,
     dropped_frames: u64,
     last_corrupt_log: Option<Instant>,
+    /// Packed luma of a camera frame viewed in place (YUYV), for `recorder.frames = "camera"`;
+    /// sized once, reused.
+    camera_luma: Vec<u8>,
 }
 
 impl FlyEdges<'_> {
@@ -337,7 +340,9 @@ impl crate::run::Edges for FlyEdges<'_> {
         if let Some(r) = crate::civil::lock(self.recorder).as_mut() {
             let (iw, ih) = self.model_size;
             match self.frames_kind {
-                Some(FramesKind::Camera) => r.step(frame.luma(), frame.width(), frame.height(), rec),
+                Some(FramesKind::Camera) => {
+                    r.step(frame.packed_into(&mut self.camera_luma), frame.width(), frame.height(), rec)
+                }
                 _ => r.step_model_input(pipeline.model_input(), iw, ih, rec),
             };
         }
@@ -625,6 +630,7 @@ pub fn run_cli(args: &FlyArgs) -> anyhow::Result<ExitCode> {
         camera_losses: 0,
         dropped_frames: 0,
         last_corrupt_log: None,
+        camera_luma: Vec::new(),
     };
     let out = crate::run::run(&mut pipeline, src.as_mut(), &mut edges);
     let r = &out.summary;

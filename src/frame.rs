@@ -16,12 +16,19 @@
 //! built when the source size changes and reused for every frame after that (no allocation per
 //! frame). Same size is an exact copy (`v / 255`), which keeps the Rust/Python parity exact.
 
-/// A borrowed frame: `luma` is `width * height` bytes, row-major, no padding.
+/// A borrowed frame of 8-bit luma. Pixel (x, y) is `data[y * row_stride + x * pixel_step]`:
+/// packed luma (`FrameRef::new`: step 1, rows of `width` bytes), or a view of a camera's buffer
+/// as the driver filled it (`FrameRef::strided`: padded rows, or YUYV's Y bytes at step 2), so
+/// that the resize to the model input reads the driver's buffer once and no copy is made.
 #[derive(Debug, Clone, Copy)]
 pub struct FrameRef<'a> {
-    luma: &'a [u8],
+    data: &'a [u8],
     width: usize,
     height: usize,
+    /// Bytes from the start of one row to the start of the next (>= width * pixel_step).
+    row_stride: usize,
+    /// Bytes from one pixel to the next in a row: 1 (luma) or 2 (YUYV, Y0 U Y1 V).
+    pixel_step: usize,
     /// Source timestamp, seconds.
     t_s: f64,
     /// Frame number from the source (0-based, counts frames delivered).
@@ -37,12 +44,15 @@ pub enum FrameError {
     Empty { width: usize, height: usize },
     #[error("frame buffer holds {got} bytes, {width}x{height} needs {need}")]
     Length { width: usize, height: usize, need: usize, got: usize },
+    #[error("frame layout: pixel step {pixel_step} (1 or 2) with rows of {row_stride} bytes for width {width}")]
+    Layout { width: usize, row_stride: usize, pixel_step: usize },
     #[error("frame timestamp {0} is not finite")]
     Timestamp(f64),
 }
 
 impl<'a> FrameRef<'a> {
-    /// Checks that the buffer matches the size and that the timestamp is finite.
+    /// Packed luma, `width * height` bytes, row-major, no padding. Checks that the buffer
+    /// matches the size and that the timestamp is finite.
     pub fn new(luma: &'a [u8], width: usize, height: usize, t_s: f64, index: u64) -> Result<Self, FrameError> {
         if width == 0 || height == 0 {
             return Err(FrameError::Empty { width, height });
@@ -51,19 +61,88 @@ impl<'a> FrameRef<'a> {
         if luma.len() != need {
             return Err(FrameError::Length { width, height, need, got: luma.len() });
         }
+        Self::strided(luma, width, height, width, 1, t_s, index)
+    }
+
+    /// A view of luma inside a larger layout: rows `row_stride` bytes apart, pixels
+    /// `pixel_step` bytes apart within a row (1: GREY, 2: the Y bytes of YUYV). `data` must
+    /// hold every row's `width * pixel_step` bytes (the last row needs no padding after it).
+    pub fn strided(
+        data: &'a [u8],
+        width: usize,
+        height: usize,
+        row_stride: usize,
+        pixel_step: usize,
+        t_s: f64,
+        index: u64,
+    ) -> Result<Self, FrameError> {
+        if width == 0 || height == 0 {
+            return Err(FrameError::Empty { width, height });
+        }
+        let row = width.checked_mul(pixel_step).ok_or(FrameError::Empty { width, height })?;
+        if !(1..=2).contains(&pixel_step) || row_stride < row {
+            return Err(FrameError::Layout { width, row_stride, pixel_step });
+        }
+        let need = row_stride
+            .checked_mul(height - 1)
+            .and_then(|b| b.checked_add(row))
+            .ok_or(FrameError::Empty { width, height })?;
+        if data.len() < need {
+            return Err(FrameError::Length { width, height, need, got: data.len() });
+        }
         if !t_s.is_finite() {
             return Err(FrameError::Timestamp(t_s));
         }
-        Ok(Self { luma, width, height, t_s, index, attitude_rad: None })
+        Ok(Self { data, width, height, row_stride, pixel_step, t_s, index, attitude_rad: None })
     }
+
     /// The same frame with the follower's [roll, pitch] (rad, the autopilot's ATTITUDE
     /// convention) when it was taken; `None` for unknown. The core ignores a non-finite pair.
     pub fn with_attitude(self, attitude_rad: Option<[f64; 2]>) -> Self {
         Self { attitude_rad, ..self }
     }
-    pub fn luma(&self) -> &'a [u8] {
-        self.luma
+
+    /// The luma as packed bytes (`width * height`, row-major) when that is how it is laid out;
+    /// `None` for a strided view (see [`FrameRef::packed_into`]).
+    pub fn packed(&self) -> Option<&'a [u8]> {
+        (self.pixel_step == 1 && self.row_stride == self.width).then(|| &self.data[..self.width * self.height])
     }
+
+    /// The luma as packed bytes: the frame's own when packed, else copied into `scratch`
+    /// (resized once, then reused from frame to frame).
+    pub fn packed_into<'s>(&self, scratch: &'s mut Vec<u8>) -> &'s [u8]
+    where
+        'a: 's,
+    {
+        if let Some(p) = self.packed() {
+            return p;
+        }
+        scratch.resize(self.width * self.height, 0);
+        for (y, out) in scratch.chunks_exact_mut(self.width).enumerate() {
+            let row = self.row_bytes(y);
+            if self.pixel_step == 1 {
+                out.copy_from_slice(row);
+            } else {
+                for (o, pair) in out.iter_mut().zip(row.chunks_exact(2)) {
+                    *o = pair[0];
+                }
+            }
+        }
+        scratch
+    }
+
+    /// Pixel (x, y); panics outside the frame, as slice indexing does.
+    pub fn pixel(&self, x: usize, y: usize) -> u8 {
+        assert!(x < self.width && y < self.height, "pixel ({x}, {y}) outside {}x{}", self.width, self.height);
+        self.data[y * self.row_stride + x * self.pixel_step]
+    }
+
+    /// Row `y`'s `width * pixel_step` bytes (its pixels at every `pixel_step`-th byte).
+    fn row_bytes(&self, y: usize) -> &'a [u8] {
+        let start = y * self.row_stride;
+        &self.data[start..start + self.width * self.pixel_step]
+    }
+
     pub fn width(&self) -> usize {
         self.width
     }
@@ -166,17 +245,21 @@ impl AreaResizer {
     /// Resizes `frame` into `out` (`out_w * out_h` values, luma / 255).
     pub fn resize(&mut self, frame: &FrameRef<'_>, out: &mut [f32]) {
         assert_eq!(out.len(), self.out_w * self.out_h, "output buffer size");
-        let (w, h, src) = (frame.width(), frame.height(), frame.luma());
+        let (w, h) = (frame.width(), frame.height());
         if (w, h) == (self.out_w, self.out_h) {
             // Exact: the same f32 division Python does for `frame / 255`.
-            for (o, &p) in out.iter_mut().zip(src) {
-                *o = p as f32 / 255.0;
+            for (y, dst) in out.chunks_exact_mut(w).enumerate() {
+                let row = frame.row_bytes(y);
+                for (o, &p) in dst.iter_mut().zip(row.iter().step_by(frame.pixel_step)) {
+                    *o = p as f32 / 255.0;
+                }
             }
             return;
         }
         self.prepare(w, h);
         let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
-        let passes = Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src, w, out_w: self.out_w, norm, out };
+        let passes =
+            Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src: frame, w, out_w: self.out_w, norm, out };
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2, checked just above.
@@ -195,7 +278,7 @@ struct Passes<'a> {
     x: &'a AxisMap,
     y: &'a AxisMap,
     rows: &'a mut [f32],
-    src: &'a [u8],
+    src: &'a FrameRef<'a>,
     w: usize,
     out_w: usize,
     norm: f32,
@@ -206,11 +289,16 @@ impl Passes<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn run_avx2(self) {
-        self.run();
+        self.passes::<true>();
     }
 
-    #[inline(always)]
     fn run(self) {
+        self.passes::<false>();
+    }
+
+    /// With `AVX2` only where the CPU has it (see [`add_yuyv_row`]).
+    #[inline(always)]
+    fn passes<const AVX2: bool>(self) {
         let Passes { x, y, rows, src, w, out_w, norm, out } = self;
         // Vertical pass first: whole source rows, contiguous, which the compiler vectorises;
         // it leaves out_h rows of src_w sums. Then the horizontal pass on those few rows.
@@ -218,9 +306,13 @@ impl Passes<'_> {
             let acc = &mut rows[oy * w..(oy + 1) * w];
             acc.fill(0.0);
             for (k, &wt) in y.taps[start..start + n].iter().enumerate() {
-                let r = &src[(first + k) * w..(first + k + 1) * w];
-                for (a, &p) in acc.iter_mut().zip(r) {
-                    *a += wt * p as f32;
+                let r = src.row_bytes(first + k);
+                if src.pixel_step == 1 {
+                    for (a, &p) in acc.iter_mut().zip(r) {
+                        *a += wt * p as f32;
+                    }
+                } else {
+                    add_yuyv_row::<AVX2>(acc, r, wt);
                 }
             }
         }
@@ -235,6 +327,41 @@ impl Passes<'_> {
                 *d = acc * norm;
             }
         }
+    }
+}
+
+/// `acc[i] += wt * Y_i` over one YUYV row (`r` holds `2 * acc.len()` bytes, Y at the even
+/// ones), each product and sum rounded as in the packed rows' loop, so both give the same bits.
+/// The plain loop is what LLVM turns into de-interleaving loads on ARM (NEON `vld2`); on x86-64
+/// it became a byte gather about 100 us slower per 640x480 frame than the packed rows (the
+/// 16-bit form of the same loop was slower still), hence the AVX2 path, which widens each
+/// Y-chroma pair as one 16-bit lane and masks the chroma off.
+#[inline(always)]
+fn add_yuyv_row<const AVX2: bool>(acc: &mut [f32], r: &[u8], wt: f32) {
+    assert_eq!(r.len(), 2 * acc.len(), "a YUYV row");
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: AVX2 is only asked for from `Passes::run_avx2`, after the CPU check; the
+        // loads and stores stay inside `acc` and `r` (8 outputs from 16 bytes per block).
+        unsafe {
+            use std::arch::x86_64::*;
+            let blocks = acc.len() / 8;
+            let w = _mm256_set1_ps(wt);
+            let low_byte = _mm256_set1_epi32(0xFF);
+            for b in 0..blocks {
+                let pairs = _mm_loadu_si128(r.as_ptr().add(16 * b) as *const __m128i);
+                let y = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_cvtepu16_epi32(pairs), low_byte));
+                let a = acc.as_mut_ptr().add(8 * b);
+                _mm256_storeu_ps(a, _mm256_add_ps(_mm256_loadu_ps(a), _mm256_mul_ps(w, y)));
+            }
+            for i in blocks * 8..acc.len() {
+                acc[i] += wt * r[2 * i] as f32;
+            }
+        }
+        return;
+    }
+    for (a, p) in acc.iter_mut().zip(r.chunks_exact(2)) {
+        *a += wt * p[0] as f32;
     }
 }
 
@@ -285,9 +412,12 @@ mod tests {
         let luma: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
         let (x, y) = (AxisMap::new(w, ow), AxisMap::new(h, oh));
         let norm = (1.0 / (x.scale * y.scale * 255.0)) as f32;
-        let run = |avx2: bool| {
+        let frame = FrameRef::new(&luma, w, h, 0.0, 0).unwrap();
+        let yuyv: Vec<u8> = luma.iter().flat_map(|&p| [p, 77]).collect();
+        let yuyv_frame = FrameRef::strided(&yuyv, w, h, 2 * w, 2, 0.0, 0).unwrap();
+        let run = |avx2: bool, src: &FrameRef<'_>| {
             let (mut rows, mut out) = (vec![0.0; oh * w], vec![0.0; ow * oh]);
-            let passes = Passes { x: &x, y: &y, rows: &mut rows, src: &luma, w, out_w: ow, norm, out: &mut out };
+            let passes = Passes { x: &x, y: &y, rows: &mut rows, src, w, out_w: ow, norm, out: &mut out };
             if avx2 {
                 // SAFETY: AVX2 is present, checked above.
                 unsafe { passes.run_avx2() }
@@ -296,9 +426,67 @@ mod tests {
             }
             out
         };
-        let (base, avx2) = (run(false), run(true));
+        let (base, avx2) = (run(false, &frame), run(true, &frame));
         assert!(base.iter().zip(&avx2).all(|(a, b)| a.to_bits() == b.to_bits()), "the AVX2 build rounds differently");
+        let (base2, avx2_2) = (run(false, &yuyv_frame), run(true, &yuyv_frame));
+        assert!(base2.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()), "YUYV in place differs");
+        assert!(avx2_2.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()), "YUYV in place (AVX2) differs");
         assert!(base.iter().any(|&v| v > 0.1), "a resize of a textured frame");
+    }
+
+    /// `luma` laid out as a driver fills a buffer: GREY rows padded to `stride` bytes, or YUYV
+    /// (chroma bytes made up) with rows of `stride` bytes.
+    fn layout(luma: &[u8], w: usize, h: usize, step: usize, stride: usize) -> Vec<u8> {
+        let mut out = vec![0xA5u8; stride * (h - 1) + w * step];
+        for y in 0..h {
+            for x in 0..w {
+                out[y * stride + x * step] = luma[y * w + x];
+                if step == 2 {
+                    out[y * stride + x * step + 1] = (x * 7 + y) as u8;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_strided_view_resizes_to_the_bits_of_its_packed_luma() {
+        // 640x480 YUYV and padded GREY (down), 96x72 (the exact path), 50x30 (a remainder
+        // after the 16-pixel blocks) and 64x48 (up).
+        for (w, h) in [(640, 480), (96, 72), (50, 30), (64, 48)] {
+            let luma: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 11) as u8).collect();
+            let want = resize(w, h, &luma, 96, 72);
+            for (step, stride) in [(2, 2 * w), (2, 2 * w + 64), (1, w + 8)] {
+                let buf = layout(&luma, w, h, step, stride);
+                let f = FrameRef::strided(&buf, w, h, stride, step, 0.0, 0).unwrap();
+                assert!(f.packed().is_none());
+                assert_eq!(f.pixel(w - 1, h - 1), luma[w * h - 1]);
+                let mut scratch = Vec::new();
+                assert_eq!(f.packed_into(&mut scratch), &luma[..], "{w}x{h} step {step} stride {stride}");
+                let mut out = vec![0.0; 96 * 72];
+                AreaResizer::new(96, 72).resize(&f, &mut out);
+                assert!(
+                    out.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{w}x{h} step {step} stride {stride}: not the packed frame's bits"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_strided_view_checks_its_layout() {
+        let buf = [0u8; 100];
+        // 4x3 YUYV needs 2 rows of 10 bytes and a last row of 8.
+        assert!(FrameRef::strided(&buf[..28], 4, 3, 10, 2, 0.0, 0).is_ok());
+        assert!(matches!(FrameRef::strided(&buf[..27], 4, 3, 10, 2, 0.0, 0), Err(FrameError::Length { need: 28, .. })));
+        assert!(matches!(FrameRef::strided(&buf, 4, 3, 7, 2, 0.0, 0), Err(FrameError::Layout { .. })));
+        assert!(matches!(FrameRef::strided(&buf, 4, 3, 12, 3, 0.0, 0), Err(FrameError::Layout { .. })));
+        assert!(matches!(FrameRef::strided(&buf, 4, 3, 12, 0, 0.0, 0), Err(FrameError::Layout { .. })));
+        assert!(matches!(FrameRef::strided(&buf, 0, 3, 12, 1, 0.0, 0), Err(FrameError::Empty { .. })));
+        assert!(matches!(FrameRef::strided(&buf, 4, 3, 12, 1, f64::INFINITY, 0), Err(FrameError::Timestamp(_))));
+        assert!(matches!(FrameRef::strided(&buf, usize::MAX, 3, 12, 2, 0.0, 0), Err(FrameError::Empty { .. })));
+        let packed = FrameRef::new(&buf[..12], 4, 3, 0.0, 0).unwrap();
+        assert_eq!(packed.packed().map(<[u8]>::len), Some(12));
     }
 
     #[test]

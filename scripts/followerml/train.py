@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime
 import json
 import math
@@ -101,6 +102,12 @@ def add_args(p: argparse.ArgumentParser) -> None:
                         "(clutter.Portrait; default 0)")
     p.add_argument("--portraits-from-bank", type=int, default=0, metavar="K",
                    help="banks K, K+1, ... get --portrait-frac; earlier ones none (default 0: every bank)")
+    p.add_argument("--bank-set", action="append", default=[], metavar="FIELD=VALUE", type=parse_bank_set,
+                   help="override a field of every bank's inject.BankSpec, e.g. camera_looks=false or "
+                        "frac_indoor=0 (repeatable; for recipe A/B runs; the field joins the bank's cache key)")
+    p.add_argument("--bank-set-from-bank", type=int, default=0, metavar="K",
+                   help="--bank-set applies to banks K, K+1, ... only (default 0: every bank): a recipe "
+                        "change mid-run that leaves the banks already trained on as they were")
     p.add_argument("--procedural-only", action="store_true",
                    help="bank from the procedural renderer only (no authors' data needed)")
     p.add_argument("--checkpoint-every", type=float, default=60.0, help="seconds")
@@ -138,6 +145,27 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+_BANK_SET_FIELDS = {f.name: f.type for f in dataclasses.fields(inject.BankSpec)
+                    if f.name not in ("n_pairs", "seed", "out_w", "out_h", "version", "keying_version")}
+
+
+def parse_bank_set(text: str) -> tuple[str, bool | int | float]:
+    """'FIELD=VALUE' for --bank-set: a bool, int or float field of inject.BankSpec."""
+    name, sep, value = text.partition("=")
+    kind = _BANK_SET_FIELDS.get(name.strip())
+    if not sep or kind is None:
+        raise argparse.ArgumentTypeError(f"--bank-set {text!r}: FIELD=VALUE with FIELD one of {sorted(_BANK_SET_FIELDS)}")
+    v = value.strip().lower()
+    try:
+        if kind in (bool, "bool"):
+            if v not in ("true", "false", "1", "0"):
+                raise ValueError(v)
+            return name.strip(), v in ("true", "1")
+        return name.strip(), (int(v) if kind in (int, "int") else float(v))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--bank-set {text!r}: {value!r} is not a {kind}") from None
+
+
 def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
     """The spec of the run's ``index``-th bank (seed ``bank_seed + index``)."""
     seed = (args.seed if args.bank_seed is None else args.bank_seed) + index
@@ -145,7 +173,10 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
     if args.procedural_only:
         return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0, out_w=w, out_h=h)
     portraits = getattr(args, "portrait_frac", 0.0) if index >= getattr(args, "portraits_from_bank", 0) else 0.0
-    return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h, portrait_frac=portraits)
+    spec = inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h, portrait_frac=portraits)
+    if index < getattr(args, "bank_set_from_bank", 0):
+        return spec
+    return dataclasses.replace(spec, **dict(getattr(args, "bank_set", [])))
 
 
 def _lock_is_stale(lock: Path) -> bool:
@@ -432,6 +463,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         "engine": args.engine, "warmup_passes": warmup_steps * passes_per_step,
         "bank_every": args.bank_every,
         "portrait_frac": args.portrait_frac, "portraits_from_bank": args.portraits_from_bank,
+        "bank_set": dict(args.bank_set), "bank_set_from_bank": args.bank_set_from_bank,
         "device": str(device), "torch": torch.__version__,
         "input_size": [int(bank.frames.shape[-1]), int(bank.frames.shape[-2])],
     }

@@ -161,3 +161,25 @@ def test_portraits_start_at_the_bank_the_recipe_names() -> None:
                               "--passes", "1000"])
     assert [train.bank_spec(args, k).portrait_frac for k in (0, 4, 5, 9)] == [0.0, 0.0, 0.3, 0.3]
     assert train.bank_spec(args, 4).key() == inject.BankSpec(seed=4).key()
+
+
+def test_bank_set_overrides_spec_fields_and_refuses_unknown_ones() -> None:
+    from followerml import train
+
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    train.add_args(parser)
+    args = parser.parse_args(["--out", "x", "--passes", "1000", "--bank-set", "camera_looks=false",
+                              "--bank-set", "frac_indoor=0", "--bank-set", "frac_indoor=0.1"])
+    spec = train.bank_spec(args, 2)
+    assert (spec.camera_looks, spec.frac_indoor, spec.seed) == (False, 0.1, 2), "the last value of a field wins"
+    assert spec.key() != inject.BankSpec(seed=2).key(), "an override changes the cache key"
+    assert train.bank_spec(parser.parse_args(["--out", "x", "--passes", "1"]), 2).key() == inject.BankSpec(seed=2).key()
+    later = parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", "camera_looks=false",
+                               "--bank-set-from-bank", "8"])
+    assert [train.bank_spec(later, k).camera_looks for k in (0, 7, 8, 12)] == [True, True, False, False]
+    assert train.bank_spec(later, 7).key() == inject.BankSpec(seed=7).key(), "earlier banks keep their bits"
+    for bad in ("seed=3", "no_such_field=1", "camera_looks=maybe", "frac_indoor=lots", "camera_looks"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", bad])

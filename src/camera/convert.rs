@@ -17,6 +17,8 @@ use zune_core::colorspace::ColorSpace;
 use zune_core::options::DecoderOptions;
 use zune_jpeg::JpegDecoder;
 
+use crate::frame::FrameRef;
+
 /// The capture formats this binary asks for, in order of preference.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PixelFormat {
@@ -74,6 +76,10 @@ pub enum ConvertError {
     /// A corrupt or truncated JPEG.
     #[error("corrupt JPEG: {0}")]
     Corrupt(String),
+    /// A buffer that converted but does not make a frame (an empty size, a non-finite
+    /// timestamp).
+    #[error("not a frame: {0}")]
+    Frame(String),
 }
 
 fn row_layout(width: usize, height: usize, stride: usize, bpp: usize, len: usize) -> Result<usize, ConvertError> {
@@ -238,10 +244,12 @@ pub fn mjpeg_to_luma(
     Ok(())
 }
 
-/// Converts any of the three formats, keeping its scratch buffer from frame to frame.
+/// Converts any of the three formats, keeping its buffers from frame to frame.
 #[derive(Debug, Default)]
 pub struct LumaConverter {
     scratch: Vec<u8>,
+    /// Decoded MJPEG luma, for [`LumaConverter::frame`].
+    luma: Vec<u8>,
 }
 
 impl LumaConverter {
@@ -265,6 +273,35 @@ impl LumaConverter {
             PixelFormat::Yuyv => yuyv_to_luma(src, width, height, stride, out),
             PixelFormat::Mjpeg => mjpeg_to_luma(src, width, height, out, &mut self.scratch),
         }
+    }
+
+    /// `src` (the `bytesused` bytes of one buffer) as a frame. GREY and YUYV are viewed in
+    /// place ([`FrameRef::strided`]): the resize to the model input reads the driver's buffer
+    /// once, where a conversion to packed luma first took 86 us per 640x480 YUYV frame
+    /// (`benches/bench/bench.json` at 3cd60d7). MJPEG is decoded into the converter's buffer.
+    #[allow(clippy::too_many_arguments)]
+    pub fn frame<'a>(
+        &'a mut self,
+        format: PixelFormat,
+        src: &'a [u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        t_s: f64,
+        index: u64,
+    ) -> Result<FrameRef<'a>, ConvertError> {
+        let frame = match format {
+            PixelFormat::Grey | PixelFormat::Yuyv => {
+                let step = format.bytes_per_pixel();
+                let stride = row_layout(width, height, stride, step, src.len())?;
+                FrameRef::strided(src, width, height, stride, step, t_s, index)
+            }
+            PixelFormat::Mjpeg => {
+                mjpeg_to_luma(src, width, height, &mut self.luma, &mut self.scratch)?;
+                FrameRef::new(&self.luma, width, height, t_s, index)
+            }
+        };
+        frame.map_err(|e| ConvertError::Frame(e.to_string()))
     }
 }
 
@@ -305,6 +342,30 @@ mod tests {
         let want: Vec<u8> =
             (0..h).flat_map(|y| (0..w).map(move |x| (y, x))).map(|(y, x)| src[y * stride + 2 * x]).collect();
         assert_eq!(out, want);
+    }
+
+    #[test]
+    fn frames_view_grey_and_yuyv_in_place_and_decode_mjpeg() {
+        let (w, h, stride) = (100usize, 3usize, 208usize);
+        let src: Vec<u8> = (0..stride * h).map(|i| (i * 37 % 253) as u8).collect();
+        let mut packed = Vec::new();
+        yuyv_to_luma(&src, w, h, stride, &mut packed).unwrap();
+        let mut c = LumaConverter::new();
+        let f = c.frame(PixelFormat::Yuyv, &src, w, h, stride, 1.5, 7).unwrap();
+        assert_eq!((f.width(), f.height(), f.t_s(), f.index()), (w, h, 1.5, 7));
+        assert_eq!(f.packed_into(&mut Vec::new()), &packed[..]);
+        let grey: Vec<u8> = (0..12).collect();
+        let f = c.frame(PixelFormat::Grey, &grey, 4, 3, 0, 0.0, 0).unwrap();
+        assert_eq!(f.packed(), Some(&grey[..]));
+        assert!(matches!(
+            c.frame(PixelFormat::Yuyv, &src[..100], w, h, stride, 0.0, 0),
+            Err(ConvertError::Short { .. })
+        ));
+        assert!(matches!(c.frame(PixelFormat::Grey, &grey, 4, 3, 0, f64::NAN, 0), Err(ConvertError::Frame(_))));
+        assert!(matches!(
+            c.frame(PixelFormat::Mjpeg, b"\xFF\xD8junk\xFF\xD9", 4, 3, 0, 0.0, 0),
+            Err(ConvertError::Corrupt(_))
+        ));
     }
 
     #[test]

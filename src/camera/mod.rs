@@ -7,7 +7,8 @@
 //!   then uses whatever the driver answered (format, size, stride, rate);
 //! - reads each buffer's `bytesused` bytes, not the buffer length, and stamps the frame with
 //!   the buffer's V4L2 timestamp (the driver's monotonic clock), kept non-decreasing;
-//! - converts to luma ([`convert`]); a corrupt JPEG is dropped, counted, and reported as a
+//! - turns the buffer into a frame ([`convert`]): GREY and YUYV are viewed in place (no copy),
+//!   MJPEG is decoded to luma; a corrupt JPEG is dropped, counted, and reported as a
 //!   recoverable [`SourceError::Corrupt`];
 //! - when the device disappears (ENODEV, EIO, a wedged stream), it closes it, reports
 //!   [`SourceError::Disconnected`] (recoverable), and reopens it with exponential back-off on
@@ -243,8 +244,9 @@ pub struct V4lCamera {
     last_neg: Option<Negotiated>,
     next_try: Instant,
     backoff: Duration,
-    luma: Vec<u8>,
     converter: LumaConverter,
+    /// A capture error closes the stream at the next call (see `next_frame`).
+    close_pending: bool,
     index: u64,
     last_t: f64,
     t0: Instant,
@@ -338,8 +340,8 @@ impl V4lCamera {
             open: Some(open),
             next_try: Instant::now(),
             backoff: req.reopen_min,
-            luma: Vec::new(),
             converter: LumaConverter::new(),
+            close_pending: false,
             index: 0,
             last_t: f64::NEG_INFINITY,
             t0: Instant::now(),
@@ -362,12 +364,24 @@ impl V4lCamera {
         if let Some(o) = self.open.take() {
             close_stream(o);
         }
-        self.stats.disconnects += 1;
-        self.backoff = self.req.reopen_min;
-        self.next_try = Instant::now() + self.backoff;
-        tracing::warn!(device = %self.path.display(), "camera lost: {why}");
-        SourceError::Disconnected(format!("{}: {why}", self.path.display()))
+        lost(&mut self.stats, &mut self.backoff, &mut self.next_try, &self.req, &self.path, why)
     }
+}
+
+/// What [`V4lCamera::lose`] does besides closing the stream: count, back off, log, say why.
+fn lost(
+    stats: &mut CameraStats,
+    backoff: &mut Duration,
+    next_try: &mut Instant,
+    req: &CaptureRequest,
+    path: &Path,
+    why: String,
+) -> SourceError {
+    stats.disconnects += 1;
+    *backoff = req.reopen_min;
+    *next_try = Instant::now() + *backoff;
+    tracing::warn!(device = %path.display(), "camera lost: {why}");
+    SourceError::Disconnected(format!("{}: {why}", path.display()))
 }
 
 impl Drop for V4lCamera {
@@ -380,6 +394,11 @@ impl Drop for V4lCamera {
 
 impl FrameSource for V4lCamera {
     fn next_frame(&mut self) -> Result<Option<FrameRef<'_>>, SourceError> {
+        if std::mem::take(&mut self.close_pending) {
+            if let Some(o) = self.open.take() {
+                close_stream(o);
+            }
+        }
         if self.open.is_none() {
             let now = Instant::now();
             if now < self.next_try {
@@ -438,23 +457,19 @@ impl FrameSource for V4lCamera {
         let (buf, meta) = match result {
             Ok(x) => x,
             // Any capture error (ENODEV when unplugged, EIO, a timeout, EINTR at the very
-            // first frame) leaves the stream in an unknown state: close and reopen.
-            Err(e) if is_gone(&e) => return Err(self.lose(e.to_string())),
-            Err(e) => return Err(self.lose(format!("capture error: {e}"))),
+            // first frame) leaves the stream in an unknown state: close and reopen. The close
+            // waits for the next call: a frame returned from this one borrows the stream, so
+            // the borrow checker keeps it open on every path out of here.
+            Err(e) => {
+                let why = if is_gone(&e) { e.to_string() } else { format!("capture error: {e}") };
+                self.close_pending = true;
+                return Err(lost(&mut self.stats, &mut self.backoff, &mut self.next_try, &self.req, &self.path, why));
+            }
         };
         let used = (meta.bytesused as usize).min(buf.len());
         let bad_flag = meta.flags.contains(v4l::buffer::Flags::ERROR);
-        let converted = if bad_flag {
-            Err(ConvertError::Corrupt("driver flagged the buffer as erroneous".into()))
-        } else {
-            self.converter.convert(neg.format, &buf[..used], neg.width, neg.height, neg.stride, &mut self.luma)
-        };
         let frame_no = self.index;
         self.index += 1;
-        if let Err(e) = converted {
-            self.stats.dropped_corrupt += 1;
-            return Err(SourceError::Corrupt { frame: frame_no, detail: e.to_string(), recoverable: true });
-        }
         // The V4L2 timestamp (seconds); drivers without one get the time since open.
         let ts = meta.timestamp;
         let mut t = ts.sec as f64 + ts.usec as f64 * 1e-6;
@@ -464,14 +479,24 @@ impl FrameSource for V4lCamera {
         if t < self.last_t {
             t = self.last_t;
         }
-        self.last_t = t;
-        self.stats.frames += 1;
-        let f = FrameRef::new(&self.luma, neg.width, neg.height, t, frame_no).map_err(|e| SourceError::Corrupt {
-            frame: frame_no,
-            detail: e.to_string(),
-            recoverable: true,
-        })?;
-        Ok(Some(f))
+        // GREY and YUYV frames are views of the driver's buffer, which stays dequeued until
+        // the next call (the `v4l` stream re-queues it then).
+        let converted = if bad_flag {
+            Err(ConvertError::Corrupt("driver flagged the buffer as erroneous".into()))
+        } else {
+            self.converter.frame(neg.format, &buf[..used], neg.width, neg.height, neg.stride, t, frame_no)
+        };
+        match converted {
+            Ok(f) => {
+                self.last_t = t;
+                self.stats.frames += 1;
+                Ok(Some(f))
+            }
+            Err(e) => {
+                self.stats.dropped_corrupt += 1;
+                Err(SourceError::Corrupt { frame: frame_no, detail: e.to_string(), recoverable: true })
+            }
+        }
     }
 
     fn frame_rate_hz(&self) -> Option<f64> {
@@ -555,8 +580,8 @@ mod tests {
             last_neg: None,
             next_try: Instant::now(),
             backoff: req.reopen_min,
-            luma: Vec::new(),
             converter: LumaConverter::new(),
+            close_pending: false,
             index: 0,
             last_t: f64::NEG_INFINITY,
             t0: Instant::now(),

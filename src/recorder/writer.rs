@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::mpsc::{Receiver, TryRecvError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -109,21 +109,33 @@ pub(super) fn fps_ratio(fps: f64) -> (u64, u64) {
     ((fps * 1000.0).round() as u64, 1000)
 }
 
+/// How often the writer looks at its queue, at most: 5 ms holds 0-1 steps at 30 fps, against
+/// a queue of `queue_steps` (default 120) plus the link's 1024 lines.
+const POLL_INTERVAL: Duration = Duration::from_millis(5);
+
 impl WriterState {
     pub(super) fn run(mut self) -> RecorderStats {
         let mut last_flush = Instant::now();
-        loop {
-            let wait = self.flush_interval.saturating_sub(last_flush.elapsed());
-            match self.rx.recv_timeout(wait) {
-                Ok(Item::Stop) => break,
-                Ok(item) => self.write(item),
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
+        // The queue is polled, not waited on: a sender that finds the writer blocked in
+        // `recv` wakes it, and that futex wake cost the fly loop ~15 us per step (14.6 us
+        // median for a `try_send` to a blocked receiver against 0.2 us to a polling one, side by
+        // side on this machine); the flight thread pays none now, the writer wakes every
+        // POLL_INTERVAL.
+        'run: loop {
+            loop {
+                match self.rx.try_recv() {
+                    Ok(Item::Stop) => break 'run,
+                    Ok(item) => self.write(item),
+                    Err(TryRecvError::Empty) => break,
+                    Err(TryRecvError::Disconnected) => break 'run,
+                }
             }
             if last_flush.elapsed() >= self.flush_interval {
                 self.sync_all();
                 last_flush = Instant::now();
             }
+            let wait = self.flush_interval.saturating_sub(last_flush.elapsed());
+            std::thread::sleep(wait.clamp(Duration::from_millis(1), POLL_INTERVAL));
         }
         self.sync_all();
         self.stats.steps_dropped_queue_full = self.shared.steps_dropped.load(Ordering::Relaxed);

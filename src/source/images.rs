@@ -88,9 +88,9 @@ mod tests {
         assert_eq!(s.len_hint(), Some(3));
         let f = s.next_frame().unwrap().unwrap();
         assert_eq!((f.index(), f.t_s(), f.width(), f.height()), (0, 0.0, 8, 6));
-        assert!((f.luma()[0] as i32 - 200).abs() <= 2);
+        assert!((f.pixel(0, 0) as i32 - 200).abs() <= 2);
         let f = s.next_frame().unwrap().unwrap();
-        assert_eq!((f.index(), f.t_s(), f.luma()[9]), (1, 0.1, 11));
+        assert_eq!((f.index(), f.t_s(), f.packed().unwrap()[9]), (1, 0.1, 11));
         let e = s.next_frame().unwrap_err();
         assert!(e.to_string().contains("c.png"), "{e}");
     }

@@ -271,7 +271,7 @@ mod tests {
         let mut out = vec![];
         loop {
             match s.next_frame() {
-                Ok(Some(f)) => out.push((f.index(), f.t_s(), f.luma()[0])),
+                Ok(Some(f)) => out.push((f.index(), f.t_s(), f.pixel(0, 0))),
                 Ok(None) => return (out, None),
                 Err(e) => return (out, Some(e)),
             }
@@ -326,7 +326,7 @@ mod tests {
         let mut s = Y4mSource::new(std::io::Cursor::new(bytes), "test".into()).unwrap();
         let mut got = vec![];
         while let Some(f) = s.next_frame().unwrap() {
-            got.push((f.index(), f.t_s(), f.attitude_rad(), f.luma()[0]));
+            got.push((f.index(), f.t_s(), f.attitude_rad(), f.pixel(0, 0)));
         }
         assert_eq!(
             got,
