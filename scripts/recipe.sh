@@ -20,12 +20,22 @@
 #     (2026-12-21): at 2.14 M passes the Siamese checkpoint fired on the holder's hair and face
 #     in 51.5 % of the 167 labelled webcam frames (the far `Person` is a uniform silhouette with a
 #     head of a few pixels); scripts/campaign sets 5, the first bank its runs had not yet reached,
-#     so banks 0-4 keep their bits and the resumed runs stay exact.
+#     so banks 0-4 keep their bits and the resumed runs stay exact;
+#   - from bank PLAIN_FROM_BANK on (default 0: every bank), "plain" banks: no camera looks, no
+#     hard negatives (people, portraits, dark static objects), no procedural indoor scenes, no
+#     holding hand kept in the greenscreen cut-outs; exact masks stay. Measured on the 167
+#     labelled webcam frames (models/campaign/recipe_ab.json, 2026-12-21): 60 k-pass fine-tunes
+#     of the Siamese campaign checkpoint at 3.61 M passes, one variant each, gave far false
+#     positives (on the holder's head) in 56.9 % of the frames with the recipe as it was, 31.7 %
+#     plain, and 41.9-46.7 % with any one group of those additions put back; hit rate 89.8 %
+#     against 99.4 %. scripts/campaign sets 8, the bank neither run had reached.
 recipe_args() { # passes
   local passes=$1 every=500000
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 100 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
           --engine fast --lr 1e-3 --lr-final 1e-4 --lr-drop-at $(( passes * 7 / 100 )) --lr-drop 0.3 --w 0.5 --w-start balanced --ramp 4000
           --warmup $(( passes / 50 )) --portrait-frac 0.3 --portraits-from-bank "${PORTRAITS_FROM_BANK:-0}"
+          --bank-set camera_looks=false --bank-set hard_negatives=false --bank-set frac_indoor=0
+          --bank-set frac_hand=0 --bank-set portrait_frac=0 --bank-set-from-bank "${PLAIN_FROM_BANK:-0}"
           --no-progress)
 }
