@@ -390,11 +390,15 @@ def bench_step_exe() -> Path:
 
 
 def follower_binary() -> Path:
-    """``$FOLLOWER_BIN``; else ``$CARGO_TARGET_DIR/release/follower`` when that variable is set
-    (what scripts/bench just built); else followerml.flightbin's choice."""
+    """``$FOLLOWER_BIN``; else the release build scripts/bench just made
+    (``$CARGO_TARGET_DIR/release/follower``, or ``target/release/follower``); else
+    followerml.flightbin's choice. Not simply the newest build: a ``cargo test`` after the release
+    build leaves a newer debug binary, and the committed run of 2026-12-21 14:40 measured that
+    one's peak RSS (44.8 MB against the release build's 37.8)."""
     t = _target_dir()
-    if not os.environ.get("FOLLOWER_BIN") and t is not None and (t / "release" / "follower").is_file():
-        return t / "release" / "follower"
+    release = (t if t is not None else REPO / "target") / "release" / "follower"
+    if not os.environ.get("FOLLOWER_BIN") and release.is_file():
+        return release
     return common.find_binary()
 
 
