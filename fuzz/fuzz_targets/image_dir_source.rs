@@ -38,7 +38,7 @@ fuzz_target!(|data: &[u8]| {
     let Ok(mut src) = ImageDirSource::open(dir.path(), 10.0) else { return };
     for _ in 0..4 {
         match src.next_frame() {
-            Ok(Some(f)) => assert_eq!(f.luma().len(), f.width() * f.height()),
+            Ok(Some(f)) => assert_eq!(f.packed().map(<[u8]>::len), Some(f.width() * f.height())),
             Ok(None) => break,
             Err(e) => {
                 assert!(e.to_string().contains(".png") || e.to_string().contains(".jpg"), "{e}");

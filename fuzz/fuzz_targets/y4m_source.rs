@@ -16,7 +16,7 @@ fuzz_target!(|data: &[u8]| {
     for _ in 0..64 {
         match src.next_frame() {
             Ok(Some(f)) => {
-                assert_eq!(f.luma().len(), f.width() * f.height());
+                assert_eq!(f.packed().map(<[u8]>::len), Some(f.width() * f.height()));
                 assert!(f.t_s().is_finite() && f.t_s() >= last_t, "t {} after {last_t}", f.t_s());
                 last_t = f.t_s();
                 if let Some(a) = f.attitude_rad() {
