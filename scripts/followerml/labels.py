@@ -9,6 +9,8 @@ Commands (``python -m followerml label ...``):
   sheets  contact sheets of every N-th frame, upscaled, with a pixel grid and source-pixel ticks
   check   the same sheets of the labelled frames with their boxes drawn ("absent" written)
   eval    hit / miss / far-false-positive rates and the static-background share of ONNX models
+  flight  the flight binary's own pick on the whole clip (``follower replay``, its track and
+          gates, the project's config): on the labelled frames, the fix it used against the box
 
 Metric geometry (:func:`score`): frames are fed exactly as :func:`evaluate.webcam_strip` does
 (64x48 -> model input with cv2.INTER_LINEAR, /255), P = min(H, 1) >= h_m is split into
@@ -289,6 +291,64 @@ def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_
             "per_frame": {str(i): r for i, r in zip(idx, records)}}
 
 
+def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | None = None, fps: float = 30.0,
+                   over: dict | None = None) -> dict:
+    """The flight chain on the real clip: all 665 frames in order (64x48, the binary's own resize
+    to the model input) through ``follower replay`` with the project's config and ``model``, so
+    with its track mode, track join and gates. On each labelled frame the telemetry's fix is
+    scored: "hit" when the filter took a fix whose centroid lies in the box, "wrong" when it took
+    one outside, "miss" when it took none; "far" counts the frames whose taken fix lies more than
+    ``evaluate.FAR_PX`` from the box. Unlike :func:`webcam_metrics` (every blob, largest wins),
+    this is what the follower would steer by, the track included."""
+    import subprocess
+    import tempfile
+
+    from . import flightbin, video, y4m
+
+    exe = binary or flightbin.find_binary(required=True)
+    w, h = model_size(model)
+    cfg = flightbin.project_config({"inference": {"model": str(Path(model).resolve()), "input_width": w,
+                                                  "input_height": h}, **(over or {})})
+    cam = video.read_webcam_zip()
+    with tempfile.TemporaryDirectory(prefix="label_flight_") as tmp:
+        d = Path(tmp)
+        (d / "follower.toml").write_text(flightbin.dump_toml(cfg))
+        y4m.write_mono(d / "clip.y4m", np.ascontiguousarray(cam), fps)
+        res = subprocess.run([str(exe), "replay", str(d / "clip.y4m"), "--config", str(d / "follower.toml"),
+                              "--telemetry", str(d / "t.jsonl"), "--no-progress"], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"follower replay failed ({res.returncode}): {res.stderr[-2000:]}")
+        rows = {int(r["frame"]): r for r in map(json.loads, (d / "t.jsonl").read_text().splitlines()) if r}
+    labels = load_labels(labels_path)
+    sx, sy = w / SRC_W, h / SRC_H
+    counts = {"hit": 0, "wrong": 0, "miss": 0, "far": 0, "present": 0, "partial_hits": 0}
+    per_frame = {}
+    for i, lab in labels.items():
+        r = rows.get(i, {})
+        c = r.get("centroid_px")
+        used = bool(r.get("detected")) and r.get("rejected") is None and c is not None
+        if lab.box is None:
+            per_frame[str(i)] = {"outcome": "detect" if used else "clear"}
+            continue
+        counts["present"] += 1
+        x0, y0, x1, y1 = (lab.box[0] * sx, lab.box[1] * sy, lab.box[2] * sx, lab.box[3] * sy)
+        if not used:
+            outcome = "miss"
+        else:
+            cx, cy = c
+            outcome = "hit" if x0 <= cx <= x1 and y0 <= cy <= y1 else "wrong"
+            dist = float(np.hypot(max(x0 - cx, 0.0, cx - x1), max(y0 - cy, 0.0, cy - y1)))
+            counts["far"] += dist > evaluate.FAR_PX
+        counts[outcome] += 1
+        counts["partial_hits"] += outcome == "hit" and lab.partial
+        per_frame[str(i)] = {"outcome": outcome, "track": r.get("track")}
+    n = max(counts["present"], 1)
+    return {"model": str(model), "input_size": [w, h], "frames_replayed": len(rows), "labelled": len(labels),
+            **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
+            "miss_rate": counts["miss"] / n, "far_rate": counts["far"] / n,
+            "config": {"measure.blob": cfg.get("measure", {}).get("blob"), "fps": fps}, "per_frame": per_frame}
+
+
 def one_line(r: dict) -> str:
     def pct(v: float | None) -> str:
         return "n/a" if v is None else f"{100 * v:.1f}%"
@@ -345,6 +405,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
     pe.add_argument("--json", type=Path, default=None)
     pe.add_argument("--h-m", type=float, default=evaluate.H_M)
     pe.add_argument("--threads", type=int, default=1, help="onnxruntime threads (0: its default)")
+    pf = sub.add_parser("flight", help="the flight binary's pick (track, gates) on the whole clip, scored on "
+                                       "the labelled frames")
+    pf.add_argument("models", nargs="+", type=Path)
+    pf.add_argument("--json", type=Path, default=None)
     pm = sub.add_parser("compare", help="where models fire on labelled frames, side by side, as one PNG "
                                         "(default: frames where the first model has a far false positive)")
     pm.add_argument("models", nargs="+", type=Path)
@@ -388,6 +452,20 @@ def run(args: argparse.Namespace) -> int:
         cv2.imwrite(str(out), compare_sheet(args.models, frames, args.h_m))
         print(f"wrote {out}: frames {idx}; columns: frame, then per model (" + ", ".join(str(m) for m in args.models)
               + f"): pixels at P >= {args.h_m} in red, P")
+        return 0
+    if args.label_cmd == "flight":
+        flights = []
+        for m in args.models:
+            r = flight_metrics(m)
+            print(f"{Path(m).name}: flight pick on {r['present']} labelled frames: hit {100 * r['hit_rate']:.1f}% "
+                  f"({r['hit']}), wrong {r['wrong']} ({r['far']} far), no fix {r['miss']} "
+                  f"[{r['frames_replayed']} frames replayed, blob mode {r['config']['measure.blob']}]")
+            flights.append(r)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"labels": str(LABELS_PATH.relative_to(paths.REPO_ROOT)),
+                                             "models": flights}, indent=1) + "\n")
+            print(f"wrote {args.json}")
         return 0
     results = []
     for m in args.models:

@@ -172,3 +172,22 @@ def test_compare_sheet_puts_each_models_firing_pixels_side_by_side() -> None:
         assert not (tile(row, 3) == red).all(axis=2).any(), "model 2 fires nowhere"
         assert tuple(tile(row, 0)[0, 0]) == (128, 128, 128), "the frame itself first"
     assert tuple(tile(1, 2)[20, 40]) == (127, 127, 127) and tuple(tile(1, 1)[20, 40]) == (128, 128, 128)
+
+
+@needs_clip
+def test_the_flight_binary_keeps_the_shipped_models_track_on_the_real_clip() -> None:
+    """`followerml label flight`: all 665 webcam frames through `follower replay` (track mode, the
+    project's config); the fix it steers by lies in the hand-drawn box. Measured 167 of 167 with
+    the shipped Siamese model (2026-12-21): a model or a tracker change that loses the real
+    leader on more than 8 labelled frames fails here."""
+    from followerml import flightbin
+
+    exe, model = flightbin.find_binary(), paths.MODELS_DIR / "follower_siamese_96x72.onnx"
+    if exe is None or not model.is_file():
+        pytest.skip("needs the follower binary and the shipped model (scripts/setup.sh)")
+    r = labels.flight_metrics(model, binary=exe)
+    assert r["frames_replayed"] == 665 and r["present"] == r["labelled"] >= 150
+    assert r["hit"] + r["wrong"] + r["miss"] == r["present"]
+    assert r["hit_rate"] >= 0.95, f"hit {r['hit']} of {r['present']}, wrong {r['wrong']}, no fix {r['miss']}"
+    assert r["far"] <= 2, f"{r['far']} fixes far from the leader"
+    assert r["config"]["measure.blob"] == "track"
