@@ -114,8 +114,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=10, help="optimizer steps")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--init", type=Path, default=None,
-                   help="start from the weights of a trained run (final.pt or checkpoint.pt) "
-                        "with a fresh optimizer: a fine-tune, e.g. towards a larger --w")
+                   help="start from the weights of a trained run (final.pt or checkpoint.pt) or of an "
+                        "exported model (.onnx) with a fresh optimizer: a fine-tune, e.g. towards a larger --w")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     p.add_argument("--engine", choices=("fast", "reference"), default="fast",
                    help="fast: the CPU-friendly layout of the same network (model.train_forward); "
@@ -657,7 +657,23 @@ def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:
 
 
 def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
-    """A trained model and its metadata from a final.pt (or a checkpoint.pt)."""
+    """A trained model and its metadata from a final.pt (or a checkpoint.pt), or the weights of
+    an exported model (.onnx: its initializers carry the state dict's names; metadata empty),
+    so that a shipped model can be fine-tuned."""
+    if str(path).endswith(".onnx"):
+        import onnx
+        from onnx import numpy_helper
+
+        graph = onnx.load(str(path)).graph
+        model = FollowerNet()
+        want = model.state_dict()
+        got = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
+        if set(got) != set(want) or any(got[k].shape != want[k].shape for k in want):
+            raise SystemExit(f"{path}: its weights are not the Table I network's "
+                             f"(initializers {sorted(got)})")
+        model.load_state_dict(got)
+        model.eval()
+        return model, {}
     ck = torch.load(path, map_location="cpu", weights_only=False)
     model = FollowerNet()
     model.load_state_dict(ck["state_dict"] if "state_dict" in ck else ck["model"])

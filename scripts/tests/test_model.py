@@ -69,3 +69,32 @@ def test_train_forward_differs_from_a_different_net() -> None:
         b.deconv2.bias.fill_(0.2)
         a.deconv2.bias.fill_(0.2)
         assert (train_forward(b, x) - a(x)).abs().max() > 1e-3
+
+
+def test_an_exported_model_loads_back_for_a_fine_tune(tmp_path) -> None:
+    """`train --init M.onnx`: the shipped model's initializers are the state dict (same names and
+    shapes), so torch reproduces onnxruntime; a file that is not Table I is refused."""
+    import numpy as np
+    import onnxruntime as ort
+
+    from followerml import paths, train
+
+    onnx_path = paths.MODELS_DIR / "follower_siamese_96x72.onnx"
+    model, meta = train.load_final(onnx_path)
+    x = np.random.default_rng(0).random((1, 1, 72, 96), dtype=np.float32)
+    with torch.no_grad():
+        ours = model(torch.from_numpy(x)).numpy()
+    theirs = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(None, {"frame": x})[0]
+    assert np.abs(ours - theirs).max() < 1e-5 and meta == {}
+    assert float(np.abs(ours).max()) > 0.01, "a network that outputs something"
+
+    import onnx
+    from onnx import helper
+
+    g = helper.make_graph([helper.make_node("Identity", ["frame"], ["heatmap"])], "not_table_i",
+                          [helper.make_tensor_value_info("frame", onnx.TensorProto.FLOAT, [1, 1, 72, 96])],
+                          [helper.make_tensor_value_info("heatmap", onnx.TensorProto.FLOAT, [1, 1, 72, 96])])
+    bad = tmp_path / "identity.onnx"
+    onnx.save(helper.make_model(g), str(bad))
+    with pytest.raises(SystemExit, match="not the Table I network"):
+        train.load_final(bad)
