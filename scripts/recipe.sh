@@ -39,3 +39,19 @@ recipe_args() { # passes
           --bank-set frac_hand=0 --bank-set portrait_frac=0 --bank-set-from-bank "${PLAIN_FROM_BANK:-0}"
           --no-progress)
 }
+
+# recipe_continue_args PASSES sets RECIPE for training a trained model on (scripts/campaign's
+# campaign2: the shipped models, --init given by the caller): PASSES more image passes on plain
+# banks (exact masks on), fresh bank seeds 200, 201, ... (no bank any earlier run saw), a new bank
+# every 500 000 passes, w = 0.5 from the first step (the models were trained at it: no warm-up,
+# no ramp), Adam at 2e-4 (the rate of the A/B fine-tunes in models/campaign/recipe_ab.json)
+# decaying as a cosine to 2e-5, batch 32 pairs, one thread.
+recipe_continue_args() { # passes
+  local passes=$1 every=500000
+  [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
+  RECIPE=(--seed 0 --bank-seed 200 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
+          --engine fast --lr 2e-4 --lr-final 2e-5 --w 0.5 --w-start 0.5 --ramp 0 --warmup 0
+          --bank-set camera_looks=false --bank-set hard_negatives=false --bank-set frac_indoor=0
+          --bank-set frac_hand=0 --bank-set portrait_frac=0
+          --no-progress)
+}
