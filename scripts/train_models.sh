@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Regenerates the shipped models and their evaluation with one command, as the model cards
 # (models/*.md) record them. The recipe is scripts/recipe.sh's, the same for every run:
-#   1. the campaign (scripts/campaign): the Siamese model (w_s = 0.1) and the baseline
-#      (w_s = 0), same seed, same banks, same budget, CAMPAIGN_PASSES image passes each;
-#      resumable across sessions from models/campaign/ (see scripts/campaign);
+#   1. the campaign (scripts/campaign, CAMPAIGN=campaign2 by default): the Siamese model
+#      (w_s = 0.1) and the baseline (w_s = 0), same seed, same banks, same budget: the shipped
+#      models trained on to 10 M image passes in all; resumable across sessions from
+#      models/campaign2/ (see scripts/campaign);
 #   2. 4-fold cross-validation by raw greenscreen frame: w_s in {0, 0.1} on every fold, FOLD_PASSES each;
 #   3. pixel precision/recall on each run's held-out fold, compared at equal recall
 #      (models/eval.json, models/pr.png, TEST_PAIRS pairs per fold);
@@ -11,12 +12,13 @@
 #   5. export to ONNX (opset 17, onnxruntime parity check) with model cards, the golden frames
 #      for the Rust parity test, and the real-webcam strip (out/eval/webcam_strip.png; it shows
 #      the authors' footage, so it stays out of the repository).
-# On this 2-core machine a 10 M-pass campaign takes about 26 h per model pair: run it in pieces
+# On this 2-core machine the campaign takes about 26 h per model pair: run it in pieces
 # (scripts/campaign run / snapshot) and this script once it has finished.
 # The authors' footage is read from ../shared/data/quadcopterVision/ (see its README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-CAMPAIGN_PASSES=${CAMPAIGN_PASSES:-10000000}
+CAMPAIGN=${CAMPAIGN:-campaign2}
+export CAMPAIGN
 FOLD_PASSES=${FOLD_PASSES:-300000}
 TEST_PAIRS=${TEST_PAIRS:-2000}
 JOBS=${JOBS:-2}
@@ -24,8 +26,8 @@ source scripts/recipe.sh
 ml() { PYTHONPATH=scripts .venv/bin/python -m followerml "$@"; }
 mkdir -p out/runs
 
-PASSES=$CAMPAIGN_PASSES scripts/campaign run
-PASSES=$CAMPAIGN_PASSES scripts/campaign wait
+scripts/campaign run
+scripts/campaign wait
 
 recipe_args "$FOLD_PASSES"
 fold() { # w_s, fold
@@ -43,7 +45,7 @@ wait
 
 ml evaluate out/runs/fold*_ws* --json models/eval.json --plot models/pr.png --test-pairs "$TEST_PAIRS"
 for m in siamese baseline; do
-  ml export "out/runs/campaign_$m/final.pt" "models/follower_${m}_96x72.onnx" --eval models/eval.json
+  ml export "out/runs/${CAMPAIGN}_$m/final.pt" "models/follower_${m}_96x72.onnx" --eval models/eval.json
 done
 ml label eval models/follower_siamese_96x72.onnx models/follower_baseline_96x72.onnx --json models/webcam_eval.json
 ml fixtures --no-clip --golden-model models/follower_siamese_96x72.onnx

@@ -43,6 +43,7 @@ import json
 import math
 import os
 import random
+import re
 import sys
 import time
 from pathlib import Path
@@ -673,7 +674,11 @@ def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
                              f"(initializers {sorted(got)})")
         model.load_state_dict(got)
         model.eval()
-        return model, {}
+        # The passes behind it, from its model card ("N passes in all"), so that a fine-tune's
+        # card counts them; none when there is no card.
+        card = Path(path).with_suffix(".md")
+        m = re.search(r"(\d+) passes in all", card.read_text()) if card.is_file() else None
+        return model, ({"total_passes": int(m.group(1))} if m else {})
     ck = torch.load(path, map_location="cpu", weights_only=False)
     model = FollowerNet()
     model.load_state_dict(ck["state_dict"] if "state_dict" in ck else ck["model"])

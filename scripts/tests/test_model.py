@@ -85,7 +85,8 @@ def test_an_exported_model_loads_back_for_a_fine_tune(tmp_path) -> None:
     with torch.no_grad():
         ours = model(torch.from_numpy(x)).numpy()
     theirs = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"]).run(None, {"frame": x})[0]
-    assert np.abs(ours - theirs).max() < 1e-5 and meta == {}
+    assert np.abs(ours - theirs).max() < 1e-5
+    assert meta.get("total_passes", 0) >= 100_000, f"the passes behind it, from its model card: {meta}"
     assert float(np.abs(ours).max()) > 0.01, "a network that outputs something"
 
     import onnx
