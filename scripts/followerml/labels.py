@@ -461,20 +461,22 @@ def run(args: argparse.Namespace) -> int:
                   f"({r['hit']}), wrong {r['wrong']} ({r['far']} far), no fix {r['miss']} "
                   f"[{r['frames_replayed']} frames replayed, blob mode {r['config']['measure.blob']}]")
             flights.append(r)
-        if args.json:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps({"labels": str(LABELS_PATH.relative_to(paths.REPO_ROOT)),
-                                             "models": flights}, indent=1) + "\n")
-            print(f"wrote {args.json}")
+        _write_results(args.json, flights)
         return 0
     results = []
     for m in args.models:
         r = webcam_metrics(m, args.h_m, threads=args.threads or None)
         print(one_line(r))
         results.append(r)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"labels": str(LABELS_PATH.relative_to(paths.REPO_ROOT)),
-                                         "models": results}, indent=1) + "\n")
-        print(f"wrote {args.json}")
+    _write_results(args.json, results)
     return 0
+
+
+def _write_results(path: Path | None, models: list[dict]) -> None:
+    """The per-model results of `label eval` or `label flight` as one JSON file, if asked for."""
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"labels": str(LABELS_PATH.relative_to(paths.REPO_ROOT)), "models": models},
+                               indent=1) + "\n")
+    print(f"wrote {path}")
