@@ -279,7 +279,7 @@ fn camera_frames(clip: &[u8], w: usize, h: usize) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
     while let Some(f) = src.next_frame().unwrap() {
         let img =
-            image::GrayImage::from_raw(f.width() as u32, f.height() as u32, f.packed_into(&mut Vec::new()).to_vec())
+            image::GrayImage::from_raw(f.width() as u32, f.height() as u32, f.packed().expect("packed luma").to_vec())
                 .expect("a luma frame");
         let big = image::imageops::resize(&img, w as u32, h as u32, image::imageops::FilterType::Nearest);
         out.push(big.into_raw());

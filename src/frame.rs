@@ -54,10 +54,8 @@ impl<'a> FrameRef<'a> {
     /// Packed luma, `width * height` bytes, row-major, no padding. Checks that the buffer
     /// matches the size and that the timestamp is finite.
     pub fn new(luma: &'a [u8], width: usize, height: usize, t_s: f64, index: u64) -> Result<Self, FrameError> {
-        if width == 0 || height == 0 {
-            return Err(FrameError::Empty { width, height });
-        }
         let need = width.checked_mul(height).ok_or(FrameError::Empty { width, height })?;
+        // An empty size passes here (0 bytes for 0 pixels) and is refused by `strided`.
         if luma.len() != need {
             return Err(FrameError::Length { width, height, need, got: luma.len() });
         }
@@ -109,7 +107,7 @@ impl<'a> FrameRef<'a> {
     }
 
     /// The luma as packed bytes: the frame's own when packed, else copied into `scratch`
-    /// (resized once, then reused from frame to frame).
+    /// ([`FrameRef::copy_luma_into`]).
     pub fn packed_into<'s>(&self, scratch: &'s mut Vec<u8>) -> &'s [u8]
     where
         'a: 's,
@@ -117,18 +115,33 @@ impl<'a> FrameRef<'a> {
         if let Some(p) = self.packed() {
             return p;
         }
-        scratch.resize(self.width * self.height, 0);
-        for (y, out) in scratch.chunks_exact_mut(self.width).enumerate() {
+        self.copy_luma_into(scratch);
+        scratch
+    }
+
+    /// The luma copied into `out` as packed bytes (`out` is resized to `width * height`): the
+    /// camera conversions to packed luma (`crate::camera::convert`) are this on a view.
+    pub fn copy_luma_into(&self, out: &mut Vec<u8>) {
+        out.resize(self.width * self.height, 0);
+        for (y, dst) in out.chunks_exact_mut(self.width).enumerate() {
             let row = self.row_bytes(y);
             if self.pixel_step == 1 {
-                out.copy_from_slice(row);
-            } else {
-                for (o, pair) in out.iter_mut().zip(row.chunks_exact(2)) {
-                    *o = pair[0];
+                dst.copy_from_slice(row);
+                continue;
+            }
+            // Fixed-size blocks, so the compiler turns the even-byte gather into vector shuffles
+            // (AVX2 here, NEON on the drone): about half the time of the per-pixel loop at 640x480.
+            let mut luma = dst.chunks_exact_mut(32);
+            let mut pairs = row.chunks_exact(64);
+            for (d, p) in (&mut luma).zip(&mut pairs) {
+                for i in 0..32 {
+                    d[i] = p[2 * i];
                 }
             }
+            for (d, pair) in luma.into_remainder().iter_mut().zip(pairs.remainder().chunks_exact(2)) {
+                *d = pair[0];
+            }
         }
-        scratch
     }
 
     /// Pixel (x, y); panics outside the frame, as slice indexing does.
@@ -258,8 +271,7 @@ impl AreaResizer {
         }
         self.prepare(w, h);
         let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
-        let passes =
-            Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src: frame, w, out_w: self.out_w, norm, out };
+        let passes = Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src: frame, out_w: self.out_w, norm, out };
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2, checked just above.
@@ -279,7 +291,6 @@ struct Passes<'a> {
     y: &'a AxisMap,
     rows: &'a mut [f32],
     src: &'a FrameRef<'a>,
-    w: usize,
     out_w: usize,
     norm: f32,
     out: &'a mut [f32],
@@ -299,7 +310,8 @@ impl Passes<'_> {
     /// With `AVX2` only where the CPU has it (see [`add_yuyv_row`]).
     #[inline(always)]
     fn passes<const AVX2: bool>(self) {
-        let Passes { x, y, rows, src, w, out_w, norm, out } = self;
+        let Passes { x, y, rows, src, out_w, norm, out } = self;
+        let w = src.width();
         // Vertical pass first: whole source rows, contiguous, which the compiler vectorises;
         // it leaves out_h rows of src_w sums. Then the horizontal pass on those few rows.
         for (oy, &(start, first, n)) in y.spans.iter().enumerate() {
@@ -340,27 +352,28 @@ impl Passes<'_> {
 fn add_yuyv_row<const AVX2: bool>(acc: &mut [f32], r: &[u8], wt: f32) {
     assert_eq!(r.len(), 2 * acc.len(), "a YUYV row");
     #[cfg(target_arch = "x86_64")]
-    if AVX2 {
+    let done = if AVX2 {
         // SAFETY: AVX2 is only asked for from `Passes::run_avx2`, after the CPU check; the
         // loads and stores stay inside `acc` and `r` (8 outputs from 16 bytes per block).
         unsafe {
             use std::arch::x86_64::*;
-            let blocks = acc.len() / 8;
             let w = _mm256_set1_ps(wt);
             let low_byte = _mm256_set1_epi32(0xFF);
-            for b in 0..blocks {
+            for b in 0..acc.len() / 8 {
                 let pairs = _mm_loadu_si128(r.as_ptr().add(16 * b) as *const __m128i);
                 let y = _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_cvtepu16_epi32(pairs), low_byte));
                 let a = acc.as_mut_ptr().add(8 * b);
                 _mm256_storeu_ps(a, _mm256_add_ps(_mm256_loadu_ps(a), _mm256_mul_ps(w, y)));
             }
-            for i in blocks * 8..acc.len() {
-                acc[i] += wt * r[2 * i] as f32;
-            }
         }
-        return;
-    }
-    for (a, p) in acc.iter_mut().zip(r.chunks_exact(2)) {
+        acc.len() / 8 * 8
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    // The rest (all of it without AVX2).
+    for (a, p) in acc[done..].iter_mut().zip(r[2 * done..].chunks_exact(2)) {
         *a += wt * p[0] as f32;
     }
 }
@@ -417,7 +430,7 @@ mod tests {
         let yuyv_frame = FrameRef::strided(&yuyv, w, h, 2 * w, 2, 0.0, 0).unwrap();
         let run = |avx2: bool, src: &FrameRef<'_>| {
             let (mut rows, mut out) = (vec![0.0; oh * w], vec![0.0; ow * oh]);
-            let passes = Passes { x: &x, y: &y, rows: &mut rows, src, w, out_w: ow, norm, out: &mut out };
+            let passes = Passes { x: &x, y: &y, rows: &mut rows, src, out_w: ow, norm, out: &mut out };
             if avx2 {
                 // SAFETY: AVX2 is present, checked above.
                 unsafe { passes.run_avx2() }

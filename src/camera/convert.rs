@@ -101,11 +101,7 @@ pub fn grey_to_luma(
     stride: usize,
     out: &mut Vec<u8>,
 ) -> Result<(), ConvertError> {
-    let stride = row_layout(width, height, stride, 1, src.len())?;
-    out.resize(width * height, 0);
-    for (y, row) in out.chunks_exact_mut(width).enumerate() {
-        row.copy_from_slice(&src[y * stride..y * stride + width]);
-    }
+    view(PixelFormat::Grey, src, width, height, stride, 0.0, 0)?.copy_luma_into(out);
     Ok(())
 }
 
@@ -117,24 +113,24 @@ pub fn yuyv_to_luma(
     stride: usize,
     out: &mut Vec<u8>,
 ) -> Result<(), ConvertError> {
-    let stride = row_layout(width, height, stride, 2, src.len())?;
-    out.resize(width * height, 0);
-    for (y, row) in out.chunks_exact_mut(width).enumerate() {
-        let s = &src[y * stride..y * stride + 2 * width];
-        // Fixed-size blocks, so the compiler turns the even-byte gather into vector shuffles
-        // (AVX2 here, NEON on the drone): about half the time of the per-pixel loop at 640x480.
-        let mut luma = row.chunks_exact_mut(32);
-        let mut pairs = s.chunks_exact(64);
-        for (d, p) in (&mut luma).zip(&mut pairs) {
-            for i in 0..32 {
-                d[i] = p[2 * i];
-            }
-        }
-        for (d, pair) in luma.into_remainder().iter_mut().zip(pairs.remainder().chunks_exact(2)) {
-            *d = pair[0];
-        }
-    }
+    view(PixelFormat::Yuyv, src, width, height, stride, 0.0, 0)?.copy_luma_into(out);
     Ok(())
+}
+
+/// A GREY or YUYV buffer as a frame viewed in place: the driver's stride (0: packed) checked
+/// against the buffer's `bytesused` bytes.
+fn view(
+    format: PixelFormat,
+    src: &[u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+    t_s: f64,
+    index: u64,
+) -> Result<FrameRef<'_>, ConvertError> {
+    let step = format.bytes_per_pixel();
+    let stride = row_layout(width, height, stride, step, src.len())?;
+    FrameRef::strided(src, width, height, stride, step, t_s, index).map_err(|e| ConvertError::Frame(e.to_string()))
 }
 
 /// The standard Huffman tables (JPEG spec Annex K.3, the four tables in one DHT segment).
@@ -290,18 +286,13 @@ impl LumaConverter {
         t_s: f64,
         index: u64,
     ) -> Result<FrameRef<'a>, ConvertError> {
-        let frame = match format {
-            PixelFormat::Grey | PixelFormat::Yuyv => {
-                let step = format.bytes_per_pixel();
-                let stride = row_layout(width, height, stride, step, src.len())?;
-                FrameRef::strided(src, width, height, stride, step, t_s, index)
-            }
+        match format {
+            PixelFormat::Grey | PixelFormat::Yuyv => view(format, src, width, height, stride, t_s, index),
             PixelFormat::Mjpeg => {
                 mjpeg_to_luma(src, width, height, &mut self.luma, &mut self.scratch)?;
-                FrameRef::new(&self.luma, width, height, t_s, index)
+                FrameRef::new(&self.luma, width, height, t_s, index).map_err(|e| ConvertError::Frame(e.to_string()))
             }
-        };
-        frame.map_err(|e| ConvertError::Frame(e.to_string()))
+        }
     }
 }
 
