@@ -258,6 +258,14 @@ def model_size(model: torch.nn.Module | str | Path) -> tuple[int, int]:
     return DEFAULT_SIZE
 
 
+def scaled_box(label: Label, sx: float, sy: float) -> Box | None:
+    """A label's box in model-input pixels (x scaled by sx, y by sy); None for "absent"."""
+    if label.box is None:
+        return None
+    x0, y0, x1, y1 = label.box
+    return x0 * sx, y0 * sy, x1 * sx, y1 * sy
+
+
 def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_M,
                    size: tuple[int, int] | None = None, labels_path: Path = LABELS_PATH,
                    threads: int | None = None, min_area: int = MIN_AREA_PX,
@@ -280,9 +288,7 @@ def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_
     labels = load_labels(labels_path)
     sx, sy = w / SRC_W, h / SRC_H
     idx = list(labels)
-    boxes = [None if labels[i].box is None else
-             (labels[i].box[0] * sx, labels[i].box[1] * sy, labels[i].box[2] * sx, labels[i].box[3] * sy)
-             for i in idx]
+    boxes = [scaled_box(labels[i], sx, sy) for i in idx]
     records = score(p[idx], boxes, h_m, min_area, far_px)
     return {"model": str(model) if isinstance(model, (str, Path)) else type(model).__name__,
             "input_size": [w, h], "h_m": h_m, "min_area_px": min_area, "far_px": far_px,
@@ -291,8 +297,8 @@ def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_
             "per_frame": {str(i): r for i, r in zip(idx, records)}}
 
 
-def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | None = None, fps: float = 30.0,
-                   over: dict | None = None) -> dict:
+def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | None = None,
+                   fps: float = 30.0) -> dict:
     """The flight chain on the real clip: all 665 frames in order (64x48, the binary's own resize
     to the model input) through ``follower replay`` with the project's config and ``model``, so
     with its track mode, track join and gates. On each labelled frame the telemetry's fix is
@@ -308,7 +314,7 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
     exe = binary or flightbin.find_binary(required=True)
     w, h = model_size(model)
     cfg = flightbin.project_config({"inference": {"model": str(Path(model).resolve()), "input_width": w,
-                                                  "input_height": h}, **(over or {})})
+                                                  "input_height": h}})
     cam = video.read_webcam_zip()
     with tempfile.TemporaryDirectory(prefix="label_flight_") as tmp:
         d = Path(tmp)
@@ -331,7 +337,7 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
             per_frame[str(i)] = {"outcome": "detect" if used else "clear"}
             continue
         counts["present"] += 1
-        x0, y0, x1, y1 = (lab.box[0] * sx, lab.box[1] * sy, lab.box[2] * sx, lab.box[3] * sy)
+        x0, y0, x1, y1 = scaled_box(lab, sx, sy)
         if not used:
             outcome = "miss"
         else:

@@ -46,6 +46,7 @@ import random
 import re
 import sys
 import time
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -146,8 +147,8 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-_BANK_SET_FIELDS = {f.name: f.type for f in dataclasses.fields(inject.BankSpec)
-                    if f.name not in ("n_pairs", "seed", "out_w", "out_h", "version", "keying_version")}
+_BANK_SET_FIELDS = {name: kind for name, kind in typing.get_type_hints(inject.BankSpec).items()
+                    if name not in ("n_pairs", "seed", "out_w", "out_h", "version", "keying_version")}
 
 
 def parse_bank_set(text: str) -> tuple[str, bool | int | float]:
@@ -158,13 +159,13 @@ def parse_bank_set(text: str) -> tuple[str, bool | int | float]:
         raise argparse.ArgumentTypeError(f"--bank-set {text!r}: FIELD=VALUE with FIELD one of {sorted(_BANK_SET_FIELDS)}")
     v = value.strip().lower()
     try:
-        if kind in (bool, "bool"):
+        if kind is bool:
             if v not in ("true", "false", "1", "0"):
                 raise ValueError(v)
             return name.strip(), v in ("true", "1")
-        return name.strip(), (int(v) if kind in (int, "int") else float(v))
+        return name.strip(), kind(v)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--bank-set {text!r}: {value!r} is not a {kind}") from None
+        raise argparse.ArgumentTypeError(f"--bank-set {text!r}: {value!r} is not a {kind.__name__}") from None
 
 
 def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
@@ -659,8 +660,8 @@ def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:
 
 def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
     """A trained model and its metadata from a final.pt (or a checkpoint.pt), or the weights of
-    an exported model (.onnx: its initializers carry the state dict's names; metadata empty),
-    so that a shipped model can be fine-tuned."""
+    an exported model (.onnx: its initializers carry the state dict's names; metadata only the
+    passes its model card states), so that a shipped model can be fine-tuned."""
     if str(path).endswith(".onnx"):
         import onnx
         from onnx import numpy_helper

@@ -16,8 +16,8 @@ What is measured (each on ``tests/fixtures/replay_clip.y4m``, one thread unless 
   pymavlink and written to a UDP socket: the same work as (b), frame for frame;
 - (d) ``camera_step`` (issue 15), the whole per-frame path on a camera: 640x480 buffers made once
   from the clip (upscaled, nearest neighbour; YUYV with neutral chroma, and MJPEG from the
-  ``image`` crate's JPEG encoder at quality 80), each through the camera's ``LumaConverter::frame`` (YUYV viewed in place),
-  ``Pipeline::step`` (its AreaResizer to the model input first), ``Link::propose`` (encode +
+  ``image`` crate's JPEG encoder at quality 80), each through the camera's
+  ``LumaConverter::frame`` (YUYV viewed in place), ``Pipeline::step`` (its AreaResizer to the model input first), ``Link::propose`` (encode +
   UDP write) and ``Recorder::step_model_input`` (a real recorder, configured as ``follower fly``
   does, writing into a temporary folder). Also ``examples/bench_step.rs``, interleaved with (a)
   batch by batch; its docstring says what is in it and what is not (the V4L2 ioctls);

@@ -119,8 +119,8 @@ impl WriterState {
         // The queue is polled, not waited on: a sender that finds the writer blocked in
         // `recv` wakes it, and that futex wake cost the fly loop ~15 us per step (14.6 us
         // median for a `try_send` to a blocked receiver against 0.2 us to a polling one, side by
-        // side on this machine); the flight thread pays none now, the writer wakes every
-        // POLL_INTERVAL.
+        // side on this machine, in a throwaway probe not kept); the flight thread pays none
+        // now, the writer wakes every POLL_INTERVAL.
         'run: loop {
             loop {
                 match self.rx.try_recv() {
