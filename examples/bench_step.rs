@@ -312,6 +312,9 @@ struct CameraSamples {
     step: Vec<f64>,
     resize: Vec<f64>,
     segment: Vec<f64>,
+    /// Measure, and localise + track + control together, within the step (s).
+    measure: Vec<f64>,
+    localise_to_control: Vec<f64>,
     propose: Vec<f64>,
     record: Vec<f64>,
     /// Per round: this batch's CPU median over the round's inference batch's.
@@ -488,6 +491,9 @@ impl CameraCase {
             s.step.push((t2 - t1).as_secs_f64());
             s.resize.push(clock.times().resize * 1e-6);
             s.segment.push(clock.times().segment * 1e-6);
+            let t = clock.times();
+            s.measure.push(t.measure * 1e-6);
+            s.localise_to_control.push((t.localise + t.track + t.control) * 1e-6);
             s.propose.push((t3 - t2).as_secs_f64());
             s.record.push((t4 - t3).as_secs_f64());
             s.detections += rec.detected as u64;
@@ -534,6 +540,8 @@ impl CameraCase {
             "step_median_us": med(&s.step),
             "resize_within_step_median_us": med(&s.resize),
             "segment_within_step_median_us": med(&s.segment),
+            "measure_within_step_median_us": med(&s.measure),
+            "localise_to_control_within_step_median_us": med(&s.localise_to_control),
             "propose_median_us": med(&s.propose),
             "record_median_us": med(&s.record),
             "record_p99_us": pct(&s.record, 0.99) * 1e6,

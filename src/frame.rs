@@ -221,6 +221,72 @@ impl AxisMap {
         }
         Self { spans, taps, scale }
     }
+
+    /// The taps as whole multiples of `1 / q`, for the smallest `q` up to 16 that makes every
+    /// tap whole (640 -> 96 and 480 -> 72 are in thirds), or `None` for a ratio with no such `q`.
+    fn whole_taps(&self) -> Option<(u32, Vec<u16>)> {
+        (1..=16u32).find_map(|q| {
+            let whole: Option<Vec<u16>> = self
+                .taps
+                .iter()
+                .map(|&t| {
+                    let v = t as f64 * q as f64;
+                    ((v - v.round()).abs() < 1e-5).then_some(v.round() as u16)
+                })
+                .collect();
+            whole.map(|w| (q, w))
+        })
+    }
+}
+
+/// The resize in whole numbers, for source sizes whose weights are all multiples of `1 / q`
+/// on both axes (the camera's 640x480, 320x240 and 1280x720 to 96x72 are in thirds): the sums
+/// are exact, and each output is one rounding of `sum * norm`. The vertical sums of 16 pixels
+/// fit one AVX2 register of u16 (16 at a time, against 8 f32), and the horizontal pass becomes
+/// multiply-adds of 16-tap windows: together about a third of the time of the f32 passes.
+#[derive(Debug, Clone)]
+struct WholeMap {
+    /// Vertical taps (multiples of `1 / qy`), indexed like `AxisMap::taps`.
+    y_taps: Vec<u16>,
+    /// For output column `o`: its 16-tap window of horizontal weights (multiples of `1 / qx`),
+    /// starting at source column `x.spans[o].1`, zero past the span.
+    x_windows: Vec<[i16; WINDOW]>,
+    /// `1 / (qx * qy * scale_x * scale_y * 255)`.
+    norm: f32,
+    /// Vertical pass result: out_h rows of `src_w + WINDOW` sums (the tail stays zero, so a
+    /// window may run past the last column).
+    rows: Vec<u16>,
+}
+
+/// Taps per horizontal window: one AVX2 register of i16.
+const WINDOW: usize = 16;
+
+impl WholeMap {
+    /// `None` where the sums could overflow (a vertical sum must fit i16, a whole sum the 24
+    /// bits an f32 holds exactly), a span is wider than a window, or a tap is not whole.
+    fn new(x: &AxisMap, y: &AxisMap, src_w: usize, out_h: usize) -> Option<Self> {
+        let ((qx, x_taps), (qy, y_taps)) = (x.whole_taps()?, y.whole_taps()?);
+        let most = |m: &AxisMap, taps: &[u16]| {
+            m.spans.iter().map(|&(s, _, n)| taps[s..s + n].iter().map(|&t| t as u32).sum::<u32>()).max().unwrap_or(0)
+        };
+        let (most_x, most_y) = (most(x, &x_taps), most(y, &y_taps));
+        if most_y * 255 > i16::MAX as u32 || most_x * most_y * 255 >= 1 << 24 {
+            return None;
+        }
+        let mut x_windows = Vec::with_capacity(x.spans.len());
+        for &(start, _, n) in &x.spans {
+            if n > WINDOW {
+                return None;
+            }
+            let mut win = [0i16; WINDOW];
+            for (w, &t) in win.iter_mut().zip(&x_taps[start..start + n]) {
+                *w = t as i16;
+            }
+            x_windows.push(win);
+        }
+        let norm = (1.0 / (qx as f64 * qy as f64 * x.scale * y.scale * 255.0)) as f32;
+        Some(Self { y_taps, x_windows, norm, rows: vec![0; out_h * (src_w + WINDOW)] })
+    }
 }
 
 /// Area-averaging resize from any luma size to a fixed output size, output in [0, 1].
@@ -234,11 +300,22 @@ pub struct AreaResizer {
     y: AxisMap,
     /// Vertical pass result: out_h rows of src_w values.
     rows: Vec<f32>,
+    /// The exact whole-number passes, where this source size allows them.
+    whole: Option<WholeMap>,
 }
 
 impl AreaResizer {
     pub fn new(out_w: usize, out_h: usize) -> Self {
-        Self { out_w, out_h, src_w: 0, src_h: 0, x: AxisMap::default(), y: AxisMap::default(), rows: Vec::new() }
+        Self {
+            out_w,
+            out_h,
+            src_w: 0,
+            src_h: 0,
+            x: AxisMap::default(),
+            y: AxisMap::default(),
+            rows: Vec::new(),
+            whole: None,
+        }
     }
 
     pub fn out_size(&self) -> (usize, usize) {
@@ -251,7 +328,8 @@ impl AreaResizer {
             self.src_h = h;
             self.x = AxisMap::new(w, self.out_w);
             self.y = AxisMap::new(h, self.out_h);
-            self.rows = vec![0.0; self.out_h * w];
+            self.whole = WholeMap::new(&self.x, &self.y, w, self.out_h);
+            self.rows = if self.whole.is_some() { Vec::new() } else { vec![0.0; self.out_h * w] };
         }
     }
 
@@ -270,15 +348,12 @@ impl AreaResizer {
             return;
         }
         self.prepare(w, h);
-        let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
-        let passes = Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src: frame, out_w: self.out_w, norm, out };
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            unsafe { passes.run_avx2() };
+        if let Some(whole) = &mut self.whole {
+            run_passes(WholePasses { x: &self.x, y: &self.y, map: whole, src: frame, out_w: self.out_w, out });
             return;
         }
-        passes.run();
+        let norm = (1.0 / (self.x.scale * self.y.scale * 255.0)) as f32;
+        run_passes(Passes { x: &self.x, y: &self.y, rows: &mut self.rows, src: frame, out_w: self.out_w, norm, out });
     }
 }
 
@@ -296,18 +371,32 @@ struct Passes<'a> {
     out: &'a mut [f32],
 }
 
-impl Passes<'_> {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn run_avx2(self) {
-        self.passes::<true>();
-    }
-
-    fn run(self) {
-        self.passes::<false>();
-    }
-
+/// The two passes of a resize, compiled twice by [`run_passes`].
+trait TwoPasses: Sized {
     /// With `AVX2` only where the CPU has it (see [`add_yuyv_row`]).
+    fn passes<const AVX2: bool>(self);
+}
+
+/// Runs `p` compiled with AVX2 where the CPU has it, for the build's baseline CPU otherwise.
+fn run_passes<P: TwoPasses>(p: P) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        unsafe { run_passes_avx2(p) };
+        return;
+    }
+    p.passes::<false>();
+}
+
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn run_passes_avx2<P: TwoPasses>(p: P) {
+    p.passes::<true>();
+}
+
+impl TwoPasses for Passes<'_> {
     #[inline(always)]
     fn passes<const AVX2: bool>(self) {
         let Passes { x, y, rows, src, out_w, norm, out } = self;
@@ -353,7 +442,7 @@ fn add_yuyv_row<const AVX2: bool>(acc: &mut [f32], r: &[u8], wt: f32) {
     assert_eq!(r.len(), 2 * acc.len(), "a YUYV row");
     #[cfg(target_arch = "x86_64")]
     let done = if AVX2 {
-        // SAFETY: AVX2 is only asked for from `Passes::run_avx2`, after the CPU check; the
+        // SAFETY: AVX2 is only asked for from `run_passes_avx2`, after the CPU check; the
         // loads and stores stay inside `acc` and `r` (8 outputs from 16 bytes per block).
         unsafe {
             use std::arch::x86_64::*;
@@ -378,6 +467,129 @@ fn add_yuyv_row<const AVX2: bool>(acc: &mut [f32], r: &[u8], wt: f32) {
     }
 }
 
+/// The passes of one whole-number resize ([`WholeMap`]), compiled for the baseline CPU and,
+/// on x86-64, with AVX2 chosen at run time; the sums are whole, so both give the same bits.
+struct WholePasses<'a> {
+    x: &'a AxisMap,
+    y: &'a AxisMap,
+    map: &'a mut WholeMap,
+    src: &'a FrameRef<'a>,
+    out_w: usize,
+    out: &'a mut [f32],
+}
+
+impl TwoPasses for WholePasses<'_> {
+    #[inline(always)]
+    fn passes<const AVX2: bool>(self) {
+        let WholePasses { x, y, map, src, out_w, out } = self;
+        let w = src.width();
+        let stride = w + WINDOW;
+        for (oy, &(start, first, n)) in y.spans.iter().enumerate() {
+            let acc = &mut map.rows[oy * stride..oy * stride + w];
+            acc.fill(0);
+            for (k, &wt) in map.y_taps[start..start + n].iter().enumerate() {
+                let r = src.row_bytes(first + k);
+                if src.pixel_step == 1 {
+                    for (a, &p) in acc.iter_mut().zip(r) {
+                        *a += wt * p as u16;
+                    }
+                } else {
+                    add_yuyv_row_whole::<AVX2>(acc, r, wt);
+                }
+            }
+        }
+        let norm = map.norm;
+        for (row, dst) in map.rows.chunks_exact(stride).zip(out.chunks_exact_mut(out_w)) {
+            #[cfg(target_arch = "x86_64")]
+            let done = if AVX2 {
+                // SAFETY: AVX2 is only asked for from `run_passes_avx2`, after the CPU check. Each
+                // window reads 16 sums from its span's first column, inside `row` (a row has
+                // `WINDOW` zeros after its last column); the stores are inside `dst`.
+                unsafe { windows_avx2(row, &x.spans, &map.x_windows, norm, dst) }
+            } else {
+                0
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let done = 0;
+            for ((d, &(_, first, _)), win) in dst.iter_mut().zip(&x.spans).zip(&map.x_windows).skip(done) {
+                let sum: u32 = win.iter().zip(&row[first..first + WINDOW]).map(|(&t, &v)| t as u32 * v as u32).sum();
+                *d = sum as f32 * norm;
+            }
+        }
+    }
+}
+
+/// `acc[i] += wt * Y_i` over one YUYV row (`r` holds `2 * acc.len()` bytes, Y at the even
+/// ones), in whole numbers; with AVX2, 16 pixels at a time (chroma masked off each 16-bit pair).
+#[inline(always)]
+fn add_yuyv_row_whole<const AVX2: bool>(acc: &mut [u16], r: &[u8], wt: u16) {
+    assert_eq!(r.len(), 2 * acc.len(), "a YUYV row");
+    #[cfg(target_arch = "x86_64")]
+    let done = if AVX2 {
+        // SAFETY: AVX2 is only asked for from `run_passes_avx2`, after the CPU check; the
+        // loads and stores stay inside `acc` and `r` (16 outputs from 32 bytes per block).
+        unsafe {
+            use std::arch::x86_64::*;
+            let w = _mm256_set1_epi16(wt as i16);
+            let low_byte = _mm256_set1_epi16(0xFF);
+            for b in 0..acc.len() / 16 {
+                let pairs = _mm256_loadu_si256(r.as_ptr().add(32 * b) as *const __m256i);
+                let y = _mm256_mullo_epi16(_mm256_and_si256(pairs, low_byte), w);
+                let a = acc.as_mut_ptr().add(16 * b) as *mut __m256i;
+                _mm256_storeu_si256(a, _mm256_add_epi16(_mm256_loadu_si256(a), y));
+            }
+        }
+        acc.len() / 16 * 16
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    for (a, p) in acc[done..].iter_mut().zip(r[2 * done..].chunks_exact(2)) {
+        *a += wt * p[0] as u16;
+    }
+}
+
+/// The horizontal pass of one row of vertical sums, 8 outputs at a time: each output is one
+/// 16-lane multiply-add of its window, and the eight results are summed across lanes together.
+/// Returns how many outputs it wrote (a multiple of 8; the caller does the rest).
+///
+/// # Safety
+/// AVX2 must be present; `row` must hold `WINDOW` values from every span's first column.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn windows_avx2(
+    row: &[u16],
+    spans: &[(usize, usize, usize)],
+    windows: &[[i16; WINDOW]],
+    norm: f32,
+    dst: &mut [f32],
+) -> usize {
+    use std::arch::x86_64::*;
+    let blocks = dst.len() / 8;
+    let scale = _mm256_set1_ps(norm);
+    for b in 0..blocks {
+        let mut v = [_mm256_setzero_si256(); 8];
+        for (j, vj) in v.iter_mut().enumerate() {
+            let o = 8 * b + j;
+            let first = spans[o].1;
+            debug_assert!(first + WINDOW <= row.len());
+            let sums = _mm256_loadu_si256(row.as_ptr().add(first) as *const __m256i);
+            let win = _mm256_loadu_si256(windows[o].as_ptr() as *const __m256i);
+            *vj = _mm256_madd_epi16(sums, win);
+        }
+        let t0 = _mm256_hadd_epi32(v[0], v[1]);
+        let t1 = _mm256_hadd_epi32(v[2], v[3]);
+        let t2 = _mm256_hadd_epi32(v[4], v[5]);
+        let t3 = _mm256_hadd_epi32(v[6], v[7]);
+        let u0 = _mm256_hadd_epi32(t0, t1);
+        let u1 = _mm256_hadd_epi32(t2, t3);
+        let total = _mm256_add_epi32(_mm256_permute2x128_si256(u0, u1, 0x20), _mm256_permute2x128_si256(u0, u1, 0x31));
+        _mm256_storeu_ps(dst.as_mut_ptr().add(8 * b), _mm256_mul_ps(_mm256_cvtepi32_ps(total), scale));
+    }
+    blocks * 8
+}
+
 /// Converts a model-input image in [0, 1] back to 8-bit luma (rounded, clamped).
 pub fn to_luma8(input: &[f32], out: &mut [u8]) {
     for (o, &v) in out.iter_mut().zip(input) {
@@ -391,9 +603,14 @@ pub fn to_luma8(input: &[f32], out: &mut [u8]) {
 /// rounding gives the same bytes, and the fraction `x - whole` is exact.
 #[inline]
 pub fn unit_to_luma8(v: f32) -> u8 {
-    let x = (v * 255.0).clamp(0.0, 255.0);
-    let whole = x as u32;
-    (whole + u32::from(x - whole as f32 >= 0.5)) as u8
+    // `max` first: it takes 0 for NaN (`clamp` would keep the NaN).
+    #[allow(clippy::manual_clamp)]
+    let x = (v * 255.0).max(0.0).min(255.0);
+    // SAFETY: x is finite and in [0, 255], so the truncation is defined; unlike `as`, it has no
+    // saturation checks, so a loop of it vectorises (the recorder's 96x72 frame: 10.8 us with
+    // `as`, scalar).
+    let whole = unsafe { x.to_int_unchecked::<i32>() };
+    (whole + i32::from(x - whole as f32 >= 0.5)) as u8
 }
 
 #[cfg(test)]
@@ -433,9 +650,9 @@ mod tests {
             let passes = Passes { x: &x, y: &y, rows: &mut rows, src, out_w: ow, norm, out: &mut out };
             if avx2 {
                 // SAFETY: AVX2 is present, checked above.
-                unsafe { passes.run_avx2() }
+                unsafe { run_passes_avx2(passes) }
             } else {
-                passes.run()
+                passes.passes::<false>()
             }
             out
         };
@@ -445,6 +662,72 @@ mod tests {
         assert!(base2.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()), "YUYV in place differs");
         assert!(avx2_2.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()), "YUYV in place (AVX2) differs");
         assert!(base.iter().any(|&v| v > 0.1), "a resize of a textured frame");
+
+        // The whole-number passes: the same bits with and without AVX2, packed or YUYV.
+        let whole = |avx2: bool, src: &FrameRef<'_>| {
+            let mut map = WholeMap::new(&x, &y, w, oh).expect("640x480 -> 96x72 is in thirds");
+            let mut out = vec![0.0; ow * oh];
+            let passes = WholePasses { x: &x, y: &y, map: &mut map, src, out_w: ow, out: &mut out };
+            if avx2 {
+                // SAFETY: AVX2 is present, checked above.
+                unsafe { run_passes_avx2(passes) }
+            } else {
+                passes.passes::<false>()
+            }
+            out
+        };
+        let plain = whole(false, &frame);
+        for (avx2, src, what) in
+            [(true, &frame, "AVX2"), (false, &yuyv_frame, "YUYV"), (true, &yuyv_frame, "YUYV AVX2")]
+        {
+            let got = whole(avx2, src);
+            assert!(
+                got.iter().zip(&plain).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "whole passes, {what}: other bits"
+            );
+        }
+        // And the f32 passes' values, to their rounding.
+        let worst = plain.iter().zip(&base).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-6, "whole and f32 passes differ by {worst}");
+    }
+
+    #[test]
+    fn whole_passes_are_exact_where_the_weights_allow() {
+        // Thirds (the camera sizes), halves, and a ratio in 48ths that stays on the f32 passes.
+        for (w, h, whole) in [
+            (640, 480, true),
+            (320, 240, true),
+            (1280, 720, true),
+            (64, 48, true),
+            (192, 144, true),
+            (50, 30, false),
+            (97, 71, false),
+            (1920, 1080, false),
+        ] {
+            let (x, y) = (AxisMap::new(w, 96), AxisMap::new(h, 72));
+            assert_eq!(WholeMap::new(&x, &y, w, 72).is_some(), whole, "{w}x{h}");
+        }
+        // Against f64 area sums with the exact weights (thirds): one f32 rounding at most.
+        let (w, h) = (640, 480);
+        let luma: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 7) as u8).collect();
+        let out = resize(w, h, &luma, 96, 72);
+        let (x, y) = (AxisMap::new(w, 96), AxisMap::new(h, 72));
+        let mut worst = 0.0f64;
+        for (oy, &(ys, yf, yn)) in y.spans.iter().enumerate() {
+            for (ox, &(xs, xf, xn)) in x.spans.iter().enumerate() {
+                let mut sum = 0.0f64;
+                for j in 0..yn {
+                    for i in 0..xn {
+                        let t =
+                            (y.taps[ys + j] as f64 * 3.0).round() / 3.0 * (x.taps[xs + i] as f64 * 3.0).round() / 3.0;
+                        sum += t * luma[(yf + j) * w + xf + i] as f64;
+                    }
+                }
+                let want = sum / (x.scale * y.scale * 255.0);
+                worst = worst.max((out[oy * 96 + ox] as f64 - want).abs() / want.max(1e-3));
+            }
+        }
+        assert!(worst <= f32::EPSILON as f64, "relative error {worst}: more than one rounding");
     }
 
     /// `luma` laid out as a driver fills a buffer: GREY rows padded to `stride` bytes, or YUYV

@@ -200,7 +200,13 @@ pub fn measure(heatmap: &[f32], w: usize, h: usize, cfg: &MeasureConfig) -> Meas
 }
 
 fn first_non_finite(heatmap: &[f32]) -> Option<usize> {
-    heatmap.iter().position(|v| !v.is_finite())
+    // Blocks of 16 with no early exit inside, which the compiler vectorises; the scan by
+    // element only runs in a block that has a bad value (never, in flight).
+    const BLOCK: usize = 16;
+    let bad = |v: &f32| !v.is_finite();
+    heatmap.chunks(BLOCK).enumerate().find_map(|(b, block)| {
+        block.iter().fold(false, |any, v| any | bad(v)).then(|| b * BLOCK + block.iter().position(bad).unwrap_or(0))
+    })
 }
 
 /// The gates, on the selected blob and on the count of every pixel above threshold.
@@ -223,10 +229,25 @@ pub fn blob(heatmap: &[f32], w: usize, h: usize, threshold: f32) -> Blob {
 /// Moments over the pixels above threshold that `keep` (given the row-major index) accepts,
 /// summed in row-major order.
 #[inline]
-fn accumulate(heatmap: &[f32], w: usize, h: usize, threshold: f32, mut keep: impl FnMut(usize) -> bool) -> Blob {
+fn accumulate(heatmap: &[f32], w: usize, h: usize, threshold: f32, keep: impl FnMut(usize) -> bool) -> Blob {
+    let b = accumulate_box(heatmap, w, [0, 0, w - 1, h - 1], threshold, keep);
+    Blob { area_frac: b.pixels as f64 / (w * h) as f64, ..b }
+}
+
+/// [`accumulate`] over the box [x0, y0, x1, y1] (inclusive) of a `w`-wide heatmap: the same
+/// sums as over the whole image when no kept pixel lies outside it (`area_frac` is left to the
+/// caller).
+#[inline]
+fn accumulate_box(
+    heatmap: &[f32],
+    w: usize,
+    [x0, y0, x1, y1]: [usize; 4],
+    threshold: f32,
+    mut keep: impl FnMut(usize) -> bool,
+) -> Blob {
     let (mut n, mut m, mut sx, mut sy) = (0usize, 0.0f64, 0.0f64, 0.0f64);
-    for (j, row) in heatmap.chunks_exact(w).enumerate().take(h) {
-        for (i, &v) in row.iter().enumerate() {
+    for j in y0..=y1 {
+        for (i, &v) in (x0..).zip(&heatmap[j * w + x0..=j * w + x1]) {
             let p = v.min(1.0);
             if p >= threshold && keep(j * w + i) {
                 let p = p as f64;
@@ -238,7 +259,7 @@ fn accumulate(heatmap: &[f32], w: usize, h: usize, threshold: f32, mut keep: imp
         }
     }
     let centroid_px = if n > 0 && m > 0.0 { Some([sx / m, sy / m]) } else { None };
-    Blob { pixels: n, area_frac: n as f64 / (w * h) as f64, centroid_px, mass: m }
+    Blob { pixels: n, area_frac: 0.0, centroid_px, mass: m }
 }
 
 /// One 8-connected component of the thresholded pixels, as found by the flood fill.
@@ -505,7 +526,12 @@ impl BlobFinder {
         self.found.clear();
         let (mut id, mut total) = (0u32, 0usize);
         let (mut best, mut best_n, mut best_m) = (0u32, 0usize, 0.0f64);
-        for k in 0..w * h {
+        // Most blocks of a heatmap hold nothing above threshold: one vector test skips each.
+        const BLOCK: usize = 16;
+        let blocks = (0..w * h).step_by(BLOCK).filter(|&b| {
+            heatmap[b..(b + BLOCK).min(w * h)].iter().fold(false, |any, &v| any | (v.min(1.0) >= threshold))
+        });
+        for k in blocks.flat_map(|b| b..(b + BLOCK).min(w * h)) {
             if self.labels[k] != 0 || !above(k) {
                 continue;
             }
@@ -626,7 +652,13 @@ impl BlobFinder {
     fn select(&mut self, heatmap: &[f32], threshold: f32, id: u32) -> Blob {
         self.chosen = id;
         let labels = &self.labels;
-        accumulate(heatmap, self.w, self.h, threshold, |k| labels[k] == id)
+        let (w, h) = (self.w, self.h);
+        // Only the component's box holds its pixels; summed in the same row-major order.
+        let bbox =
+            (id as usize).checked_sub(1).and_then(|i| self.found.get(i)).filter(|c| c.id == id).map(|c| c.bbox_px);
+        let keep = |k: usize| labels[k] == id;
+        let b = accumulate_box(heatmap, w, bbox.unwrap_or([0, 0, w - 1, h - 1]), threshold, keep);
+        Blob { area_frac: b.pixels as f64 / (w * h) as f64, ..b }
     }
 
     /// Every component of the last labelling, in label (row-major first pixel) order.

@@ -36,9 +36,12 @@ What is measured (each on ``tests/fixtures/replay_clip.y4m``, one thread unless 
   link ``udpout`` to a loopback port nobody listens on), from ``wait4``'s ``ru_maxrss``.
 
 The last line is
-``pipeline/inference=R1 opencv_python/pipeline=R2 p99_us=N rss_mb=M camera_step/inference=R3``,
+``pipeline/inference=R1 opencv_python/pipeline=R2 p99_us=N rss_mb=M camera_step/inference=R3
+camera_step_yuyv/inference=R4``,
 with R1 = b / a (goal <= 1.15), R2 = c / b (goal >= 2.5) and R3 = d / a (goal <= 1.25; the worse
-of YUYV and MJPEG, both printed above it), all on CPU time per frame (on an idle machine wall
+of YUYV and MJPEG, both printed above it; MJPEG's decode alone costs more than the inference, so
+R4, YUYV alone, the format the follower asks a camera for before MJPEG, is printed beside it),
+all on CPU time per frame (on an idle machine wall
 time gives the same; on a loaded one only CPU time compares two processes fairly, and the
 wall-clock ratios are printed beside them), N the wall-clock p99 latency of (b) in
 microseconds, M the peak RSS in MB.
@@ -638,7 +641,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.fine and args.fine.is_file():
         doc["fine"] = fine_model(args, model, scratch, a_cpu, macs)
     last = (f"pipeline/inference={r1:.3f} opencv_python/pipeline={r2:.2f} p99_us={b_p99:.0f} "
-            f"rss_mb={rss['peak_rss_mb']:.1f} camera_step/inference={r3:.3f}")
+            f"rss_mb={rss['peak_rss_mb']:.1f} camera_step/inference={r3:.3f} "
+            f"camera_step_yuyv/inference={r3_yuyv:.3f}")
     doc["last_line"] = last
     doc["loadavg_end"] = list(os.getloadavg())
     doc["printed"] = _PRINTED + [last]

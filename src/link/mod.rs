@@ -140,6 +140,9 @@ fn bump(a: &AtomicU64) {
 struct Desk {
     sup: Supervisor,
     actions: Vec<Action>,
+    /// While the sender waits on `wake`: when its wait ends. A proposal wakes it only when
+    /// something falls due before that (a futex wake per frame costs the frame thread 3-6 us).
+    sender_waits_until: Option<Instant>,
 }
 
 struct Shared {
@@ -268,7 +271,11 @@ impl Link {
         let shared = Arc::new(Shared {
             tr,
             ap: Mutex::new(ApState::unknown()),
-            desk: Mutex::new(Desk { sup: Supervisor::new(params, opts, t0), actions: Vec::with_capacity(32) }),
+            desk: Mutex::new(Desk {
+                sup: Supervisor::new(params, opts, t0),
+                actions: Vec::with_capacity(32),
+                sender_waits_until: None,
+            }),
             wake: Condvar::new(),
             stop: AtomicBool::new(false),
             stopped: AtomicBool::new(false),
@@ -300,11 +307,14 @@ impl Link {
         let ap = *lock(&sh.ap);
         let now = Instant::now();
         sh.journal(now, || LinkInput::Propose(p));
-        let Desk { sup, actions } = &mut *g;
+        let Desk { sup, actions, sender_waits_until } = &mut *g;
         sup.propose(now, &ap, p, actions);
         sh.execute(sup, &ap, now, actions);
+        let wake = sender_waits_until.is_none_or(|until| sup.next_due(now) < until);
         drop(g);
-        sh.wake.notify_one();
+        if wake {
+            sh.wake.notify_one();
+        }
     }
 
     /// Tells the link that frames stopped (camera lost, input ended): zero goes out now, not
@@ -315,7 +325,7 @@ impl Link {
         let ap = *lock(&sh.ap);
         let now = Instant::now();
         sh.journal(now, || LinkInput::Stalled);
-        let Desk { sup, actions } = &mut *g;
+        let Desk { sup, actions, .. } = &mut *g;
         sup.frames_stalled(now, &ap, actions);
         sh.execute(sup, &ap, now, actions);
         drop(g);
@@ -481,7 +491,7 @@ impl Shared {
         let ap = *lock(&self.ap);
         let now = Instant::now();
         self.journal(now, || LinkInput::Say { severity, text: text.clone() });
-        let Desk { sup, actions } = &mut *g;
+        let Desk { sup, actions, .. } = &mut *g;
         sup.say(severity, text, actions);
         self.execute(sup, &ap, now, actions);
         drop(g);
@@ -558,7 +568,7 @@ fn port_lost(shared: &Shared, why: String) {
     };
     let now = Instant::now();
     shared.journal(now, || LinkInput::PortLost { why: why.clone() });
-    let Desk { sup, actions } = &mut *g;
+    let Desk { sup, actions, .. } = &mut *g;
     sup.port_lost(now, &why, actions);
     shared.execute(sup, &ap, now, actions);
 }
@@ -570,7 +580,7 @@ fn port_back(shared: &Shared) {
     let ap = *lock(&shared.ap);
     let now = Instant::now();
     shared.journal(now, || LinkInput::PortBack);
-    let Desk { sup, actions } = &mut *g;
+    let Desk { sup, actions, .. } = &mut *g;
     sup.port_back(now, &shared.params.address, actions);
     shared.execute(sup, &ap, now, actions);
     drop(g);
@@ -597,7 +607,7 @@ fn sender_loop(sh: Arc<Shared>) {
         let mut g = lock(&sh.desk);
         let ap = *lock(&sh.ap);
         let now = Instant::now();
-        let Desk { sup, actions } = &mut *g;
+        let Desk { sup, actions, .. } = &mut *g;
         if sh.stop.load(Ordering::SeqCst) && !sup.stopping() {
             // From now on only zero goes out (`propose` and `frames_stalled` do nothing).
             sh.journal(now, || LinkInput::Stop);
@@ -637,7 +647,9 @@ fn sender_loop(sh: Arc<Shared>) {
                     drop(g);
                     std::thread::sleep(wait);
                 } else if !sh.stop.load(Ordering::SeqCst) {
-                    let _ = sh.wake.wait_timeout(g, wait);
+                    g.sender_waits_until = Some(deadline);
+                    let (mut g, _) = sh.wake.wait_timeout(g, wait).unwrap_or_else(|e| e.into_inner());
+                    g.sender_waits_until = None;
                 }
             }
         }

@@ -546,7 +546,14 @@ impl Supervisor {
             }
         }
 
-        // The next thing due (MAX_SLEEP at most).
+        self.send_texts(now, port_down, out);
+        Next::At(self.next_due(now))
+    }
+
+    /// When the next [`Supervisor::tick`] is due, as seen at `now` (MAX_SLEEP at most): the
+    /// heartbeat, the keepalive, the frame timeout of a live command, the next STATUSTEXT.
+    /// A proposal that leaves this no earlier than the sender's wait need not wake it.
+    pub fn next_due(&self, now: Instant) -> Instant {
         let mut deadline = self.next_heartbeat.min(now + MAX_SLEEP);
         if let Some(t) = self.last_setpoint {
             deadline = deadline.min(t + self.keepalive);
@@ -556,14 +563,13 @@ impl Supervisor {
                 deadline = deadline.min(at + self.frame_timeout);
             }
         }
-        self.send_texts(now, port_down, out);
         if !self.texts.is_empty() {
             let rate = self.params.statustext_max_per_s;
             let wait =
                 Duration::from_secs_f64(((1.0 - self.tokens) / rate).max(0.0)).clamp(TEXT_WAIT_MIN, TEXT_WAIT_MAX);
             deadline = deadline.min(now + wait);
         }
-        Next::At(deadline)
+        deadline
     }
 
     /// `--engage`: request the mode at most `engage_max_attempts` times, only before it has
