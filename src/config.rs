@@ -126,14 +126,46 @@ pub struct RawLeader {
     /// ray to the leader in the follower's level frame (else body frame), forward-right-down, m^2
     /// (default 0.0088, the procedural airframe; at least 0).
     pub side_area_m2: f64,
-    /// Growth of the apparent area per unit |q_d| of that ray (seen from above or below: the
-    /// propeller discs), m^2 (default 0.104, the procedural airframe; at least 0).
+    /// Growth of the apparent area per unit q_d of that ray when it points down (the leader
+    /// below, seen from above: the propeller discs), m^2 (default 0.093, the procedural
+    /// airframe; at least 0).
     pub top_area_m2: f64,
+    /// The same when the ray points up (the leader above, seen from below: discs, arms and
+    /// landing gear), m^2 (default 0.115, the procedural airframe; at least 0).
+    pub bottom_area_m2: f64,
+    /// The linear model's correction factor at elevations q_d / |q_f| = -0.2, -0.15, ..., 0.2
+    /// (nine values in (0, 4]; linear between them, the end values beyond; default the
+    /// procedural airframe's, all 1 for the linear model alone).
+    pub elevation_gain: Vec<f64>,
 }
+
+/// `leader.elevation_gain`: nine finite factors in (0, 4].
+fn elevation_gain(key: &str, v: &[f64]) -> Result<[f64; 9], Invalid> {
+    let gain: [f64; 9] = v.try_into().map_err(|_| {
+        Invalid::new(key, format!("must hold 9 values (elevations -0.2 to 0.2 by 0.05), got {}", v.len()))
+    })?;
+    for g in gain {
+        if !(g.is_finite() && g > 0.0 && g <= 4.0) {
+            return Err(Invalid::new(key, format!("each value must be in (0, 4], got {g}")));
+        }
+    }
+    Ok(gain)
+}
+
+/// The procedural airframe's elevation gain (`followerml fill`).
+pub const PROCEDURAL_ELEVATION_GAIN: [f64; 9] = [0.933, 1.089, 1.068, 1.033, 1.024, 0.865, 0.948, 1.008, 1.05];
 
 impl Default for RawLeader {
     fn default() -> Self {
-        Self { width_m: 0.50, height_m: 0.15, silhouette_fill: 0.344, side_area_m2: 0.0088, top_area_m2: 0.104 }
+        Self {
+            width_m: 0.50,
+            height_m: 0.15,
+            silhouette_fill: 0.344,
+            side_area_m2: 0.0088,
+            top_area_m2: 0.093,
+            bottom_area_m2: 0.115,
+            elevation_gain: PROCEDURAL_ELEVATION_GAIN.to_vec(),
+        }
     }
 }
 
@@ -382,6 +414,8 @@ impl RawConfig {
             silhouette_fill: positive("leader.silhouette_fill", l.silhouette_fill)?,
             side_area_m2: non_negative("leader.side_area_m2", l.side_area_m2)?,
             top_area_m2: non_negative("leader.top_area_m2", l.top_area_m2)?,
+            bottom_area_m2: non_negative("leader.bottom_area_m2", l.bottom_area_m2)?,
+            elevation_gain: elevation_gain("leader.elevation_gain", &l.elevation_gain)?,
         };
         if leader.silhouette_fill > 1.0 {
             return Err(ConfigError::invalid(
@@ -772,6 +806,12 @@ mod tests {
         assert!(err("[track]\nacquire_max_range_m = 20.0\n").contains("track.acquire_max_range_m"));
         assert!(err("[track]\nacquire_max_range_m = 0.2\n").contains("track.acquire_max_range_m"));
         assert!(err("[leader]\ntop_area_m2 = -0.1\n").contains("leader.top_area_m2"));
+        assert!(err("[leader]\nbottom_area_m2 = -0.1\n").contains("leader.bottom_area_m2"));
+        assert!(err("[leader]\nelevation_gain = [1.0, 1.0]\n").contains("leader.elevation_gain"));
+        assert!(err("[leader]\nelevation_gain = [1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0]\n")
+            .contains("leader.elevation_gain"));
+        assert!(err("[leader]\nelevation_gain = [1.0, 1.0, 1.0, 1.0, nan, 1.0, 1.0, 1.0, 1.0]\n")
+            .contains("leader.elevation_gain"));
         assert!(err("[control]\nmax_speed_mps = inf\n").contains("control.max_speed_mps"));
         assert!(err("[control]\nformation_offset_m = [0, nan, 0]\n").contains("control.formation_offset_m[1]"));
         assert!(err("[control]\ndead_zone_diameter_m = -1\n").contains("control.dead_zone_diameter_m"));

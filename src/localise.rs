@@ -13,16 +13,27 @@
 //! Range from area. A planar patch of area a with unit normal n, at camera-frame position
 //! p = Z q (q = (X/Z, Y/Z, 1), the ray through its image), covers a |n . q| fx fy / Z^2 pixels
 //! (the solid angle a |n . p| / |p|^3 times the pixels per steradian there, fx fy |p|^3 / Z^3).
-//! The leader is modelled as three such faces, seen from behind (front, a_f = width * height *
-//! silhouette_fill), from the side (a_s) and from above (a_t), with normals along the forward,
-//! right and down axes of the frame it is assumed level in: the follower's level frame when the
-//! frame carries the follower's attitude, its body frame otherwise (formation flight: both
-//! level, same heading). With q_l = R q that ray in that frame (R = level_from_body *
-//! body_from_camera), the leader shows
+//! The leader is modelled as such faces, seen from behind (front, a_f = width * height *
+//! silhouette_fill), from the side (a_s), from above (a_t) and from below (a_b), with normals
+//! along the forward, right and down axes of the frame it is assumed level in: the follower's
+//! level frame when the frame carries the follower's attitude, its body frame otherwise
+//! (formation flight: both level, same heading). With q_l = R q that ray in that frame
+//! (R = level_from_body * body_from_camera), the leader shows
 //!
 //! ```text
-//! a(q) = a_f |q_l.x| + a_s |q_l.y| + a_t |q_l.z|
+//! a(q) = (a_f |q_l.x| + a_s |q_l.y| + a_v |q_l.z|) k(q_l.z / |q_l.x|)
 //! ```
+//!
+//! with a_v = a_t when the ray points down (q_l.z > 0: the leader below, seen from above) and
+//! a_b otherwise, and k the elevation gain (`leader.elevation_gain`, given at elevations -0.2,
+//! -0.15, ..., 0.2, linear between them): a quadcopter's apparent area is neither symmetric nor
+//! linear in elevation. From below its arms, motors and landing gear show beside the discs;
+//! seen from just above, the procedural airframe's discs hide behind its arms' plane, so its
+//! area stays flat up to 0.05 before it grows (k = 0.865 there). On views the fit never saw
+//! (`benches/range/area_model_fit.json`, `followerml fill --json`), range from the exact
+//! silhouette was 3.9 % long seen from above and 4.5 % short from below with one symmetric
+//! linear term (the model before), 0.3 % long and 0.9 % short with this one; the median
+//! |ratio - 1| went from 4.4 % to 1.7 %.
 //!
 //! For a box, a_s and a_t are its side and top areas. A quadcopter's parts overlap in
 //! projection, so its a_s and a_t are fitted to its apparent area over the views a follower has
@@ -103,8 +114,16 @@ pub struct LeaderConfig {
     pub height_m: f64,
     pub silhouette_fill: f64,
     pub side_area_m2: f64,
+    /// Seen from above (the level-frame ray points down) and from below, m^2.
     pub top_area_m2: f64,
+    pub bottom_area_m2: f64,
+    /// The linear model's correction at elevations [`ELEVATION_KNOTS`] (see [`Faces::shown`]).
+    pub elevation_gain: [f64; ELEVATION_KNOTS.len()],
 }
+
+/// The elevations (q_d / |q_f| of the level-frame ray, down positive) where `elevation_gain`
+/// is given: -0.2 to 0.2 in steps of 0.05.
+pub const ELEVATION_KNOTS: [f64; 9] = [-0.2, -0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15, 0.2];
 
 impl LeaderConfig {
     /// Effective frontal area, m^2 (width * height * fill).
@@ -112,12 +131,59 @@ impl LeaderConfig {
         self.width_m * self.height_m * self.silhouette_fill
     }
 
-    /// The apparent-area model's coefficients, m^2: front (width * height * fill), side and
-    /// top (the growth per unit |q_r| and |q_d| of the level-frame ray, right and down): see
-    /// [`crate::localise`].
-    pub fn face_areas_m2(&self) -> Vector3<f64> {
-        Vector3::new(self.effective_area_m2(), self.side_area_m2, self.top_area_m2)
+    /// The apparent-area model's coefficients, m^2: front (width * height * fill), side, top
+    /// and bottom (the growth per unit |q_r| of the level-frame ray, and per unit q_d when it
+    /// points down, seen from above, and up, seen from below): see [`crate::localise`].
+    pub fn face_areas_m2(&self) -> Faces {
+        Faces {
+            front: self.effective_area_m2(),
+            side: self.side_area_m2,
+            top: self.top_area_m2,
+            bottom: self.bottom_area_m2,
+            elevation_gain: self.elevation_gain,
+        }
     }
+}
+
+/// The leader's faces of the apparent-area model, m^2 (see the module notes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Faces {
+    pub front: f64,
+    pub side: f64,
+    /// Seen from above: the level-frame ray to the leader points down (q_d > 0).
+    pub top: f64,
+    /// Seen from below (q_d < 0).
+    pub bottom: f64,
+    /// The correction at [`ELEVATION_KNOTS`] (1 everywhere: the linear model alone).
+    pub elevation_gain: [f64; ELEVATION_KNOTS.len()],
+}
+
+impl Faces {
+    /// a(q) for the level-frame ray `l` (forward, right, down): the linear model times the
+    /// elevation gain at e = l.z / |l.x| (linear between the knots, the end value beyond).
+    pub fn shown(&self, l: &Vector3<f64>) -> f64 {
+        let vertical = if l.z > 0.0 { self.top } else { self.bottom };
+        let linear = self.front * l.x.abs() + self.side * l.y.abs() + vertical * l.z.abs();
+        linear * elevation_gain_at(&self.elevation_gain, l.z / l.x.abs().max(1e-9))
+    }
+
+    /// Every face times `k` (the elevation gain is a ratio: unchanged).
+    pub fn scaled(&self, k: f64) -> Self {
+        Self { front: self.front * k, side: self.side * k, top: self.top * k, bottom: self.bottom * k, ..*self }
+    }
+}
+
+/// `gain` (at [`ELEVATION_KNOTS`]) at elevation `e`: linear between the knots, the end values
+/// beyond them (NaN gives the first).
+pub fn elevation_gain_at(gain: &[f64; ELEVATION_KNOTS.len()], e: f64) -> f64 {
+    const FIRST: f64 = ELEVATION_KNOTS[0];
+    const STEP: f64 = 0.05;
+    let last = ELEVATION_KNOTS.len() - 1;
+    let x = ((e - FIRST) / STEP).clamp(0.0, last as f64);
+    let x = if x.is_nan() { 0.0 } else { x };
+    let i = (x.floor() as usize).min(last - 1);
+    let frac = x - i as f64;
+    gain[i] + frac * (gain[i + 1] - gain[i])
 }
 
 /// The mounting rotation: body_from_camera = R_z(yaw) R_y(pitch) R_x(roll) * B, where B maps the
@@ -160,7 +226,7 @@ pub struct CameraModel {
     /// The leader's projected areas as the model's blob sees them, m^2: front, side and top
     /// (normals forward, right, down in the level or body frame), each times the model's blob
     /// area gain.
-    pub leader_faces_m2: Vector3<f64>,
+    pub leader_faces_m2: Faces,
     /// The model's blob area gain g that `leader_faces_m2` is multiplied by (1 until
     /// [`Self::with_blob_area_gain`]), dimensionless; [`Self::camera_point_from_silhouette`]
     /// takes it back out.
@@ -194,7 +260,7 @@ impl CameraModel {
 
     /// The same camera for a model whose blob area gain is `gain` (see the module notes).
     pub fn with_blob_area_gain(mut self, gain: f64) -> Self {
-        self.leader_faces_m2 *= gain;
+        self.leader_faces_m2 = self.leader_faces_m2.scaled(gain);
         self.blob_area_gain *= gain;
         self
     }
@@ -205,7 +271,7 @@ impl CameraModel {
     pub fn shown_area_m2(&self, q: &Vector3<f64>, level: Option<&Matrix3<f64>>) -> f64 {
         let body = self.body_from_camera * q;
         let l = level.map_or(body, |r| r * body);
-        self.leader_faces_m2.dot(&l.abs())
+        self.leader_faces_m2.shown(&l)
     }
 
     /// The pixels the leader covers at camera-frame position `cam` (in front of the camera):
@@ -357,27 +423,63 @@ mod tests {
     }
 
     #[test]
-    fn an_off_axis_leader_shows_its_top_and_side() {
-        let m = model();
+    fn an_off_axis_leader_shows_its_top_bottom_and_side() {
+        // The linear model alone (the elevation gain is checked below).
+        let mut m = model();
+        m.leader_faces_m2.elevation_gain = [1.0; ELEVATION_KNOTS.len()];
         let f = m.leader_faces_m2;
         let px = |p: Vector3<f64>| m.leader_pixels(&p, None);
         // Straight ahead: the front only, a_f fx fy / Z^2.
         let ahead = px(Vector3::new(0.0, 0.0, 2.0));
-        assert!((ahead - f.x * m.fx * m.fy / 4.0).abs() < 1e-9);
-        // 10 % of the range above the axis: a_f + 0.1 a_t, whether above or below.
+        assert!((ahead - f.front * m.fx * m.fy / 4.0).abs() < 1e-9);
+        // 10 % of the range above the axis: a_f + 0.1 a_b (seen from below); below it,
+        // a_f + 0.1 a_t (seen from above).
         let above = px(Vector3::new(0.0, -0.2, 2.0));
-        assert!((above / ahead - (1.0 + 0.1 * f.z / f.x)).abs() < 1e-9);
-        assert!((px(Vector3::new(0.0, 0.2, 2.0)) - above).abs() < 1e-9);
+        assert!((above / ahead - (1.0 + 0.1 * f.bottom / f.front)).abs() < 1e-9);
+        let below = px(Vector3::new(0.0, 0.2, 2.0));
+        assert!((below / ahead - (1.0 + 0.1 * f.top / f.front)).abs() < 1e-9);
         // To the side: the side face instead.
-        assert!((px(Vector3::new(0.4, 0.0, 2.0)) / ahead - (1.0 + 0.2 * f.y / f.x)).abs() < 1e-9);
-        // The defaults (procedural airframe): the top is several times the front, so an
-        // off-axis leader measured with the front alone would come out much too near.
-        assert!(f.z > 3.0 * f.x && f.y > 0.0, "{f}");
-        // A follower pitched up 0.1 rad sees a leader straight ahead of its body from 0.1 rad
-        // above the leader's level plane: de-rotated, the top shows.
-        let pitched = level_from_body(0.0, 0.1);
-        let r = m.leader_pixels(&Vector3::new(0.0, 0.0, 2.0), Some(&pitched)) / ahead;
-        assert!((r - (0.1f64.cos() + 0.1f64.sin() * f.z / f.x)).abs() < 1e-9, "{r}");
+        assert!((px(Vector3::new(0.4, 0.0, 2.0)) / ahead - (1.0 + 0.2 * f.side / f.front)).abs() < 1e-9);
+        // The defaults (procedural airframe): top and bottom are several times the front, so
+        // an off-axis leader measured with the front alone would come out much too near; from
+        // below, arms and landing gear show beside the discs.
+        assert!(f.top > 3.0 * f.front && f.bottom > f.top && f.side > 0.0, "{f:?}");
+        // A follower pitched down 0.1 rad sees a leader straight ahead of its body 0.1 rad below
+        // its level plane: de-rotated, the top shows; pitched up, the bottom.
+        for (pitch, face) in [(-0.1, f.top), (0.1, f.bottom)] {
+            let pitched = level_from_body(0.0, pitch);
+            let r = m.leader_pixels(&Vector3::new(0.0, 0.0, 2.0), Some(&pitched)) / ahead;
+            assert!((r - (0.1f64.cos() + 0.1f64.sin() * face / f.front)).abs() < 1e-9, "{r}");
+        }
+    }
+
+    #[test]
+    fn the_elevation_gain_interpolates_between_knots_and_holds_beyond() {
+        let gain = [0.9, 1.1, 1.0, 1.2, 1.0, 0.8, 1.0, 1.05, 1.3];
+        for (k, &e) in ELEVATION_KNOTS.iter().enumerate() {
+            assert!((elevation_gain_at(&gain, e) - gain[k]).abs() < 1e-12, "knot {e}");
+        }
+        assert!((elevation_gain_at(&gain, 0.025) - 0.9).abs() < 1e-12);
+        assert!((elevation_gain_at(&gain, -0.1875) - 0.95).abs() < 1e-12);
+        for (e, want) in [(-0.5, 0.9), (0.21, 1.3), (9.0, 1.3), (f64::NEG_INFINITY, 0.9), (f64::NAN, 0.9)] {
+            assert_eq!(elevation_gain_at(&gain, e), want, "{e}");
+        }
+        // In the model: a leader 0.05 of the range below the axis (seen from above) shows the
+        // linear model's area times the gain there; the default airframe's is below 1 (seen
+        // from just above, its discs hide behind the arms' plane).
+        let mut m = model();
+        let linear = {
+            let mut l = m.clone();
+            l.leader_faces_m2.elevation_gain = [1.0; ELEVATION_KNOTS.len()];
+            l.leader_pixels(&Vector3::new(0.0, 0.1, 2.0), None)
+        };
+        let shown = m.leader_pixels(&Vector3::new(0.0, 0.1, 2.0), None);
+        assert!((shown / linear - m.leader_faces_m2.elevation_gain[5]).abs() < 1e-12);
+        assert!(m.leader_faces_m2.elevation_gain[5] < 1.0);
+        m.leader_faces_m2.elevation_gain = gain;
+        let p = Vector3::new(0.3, -0.3, 2.0);
+        let got = m.camera_point(m.project(&p), m.leader_pixels(&p, None) / (96.0 * 72.0), None).unwrap();
+        assert!((got - p).norm() < 1e-9, "the range inverts the gained model: {got}");
     }
 
     #[test]

@@ -12,7 +12,7 @@
 use std::path::Path;
 
 use follower::config::Config;
-use follower::localise::{level_from_body, CameraModel};
+use follower::localise::{elevation_gain_at, level_from_body, CameraModel};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
@@ -65,9 +65,12 @@ fn case_camera(inp: &Value) -> CameraModel {
         o.z
     );
     let l = &inp["leader"];
-    let leader = ["width_m", "height_m", "silhouette_fill", "side_area_m2", "top_area_m2"]
+    let gain: Vec<String> =
+        l["elevation_gain"].as_array().expect("elevation_gain").iter().map(|v| format!("{:?}", num(v))).collect();
+    let leader = ["width_m", "height_m", "silhouette_fill", "side_area_m2", "top_area_m2", "bottom_area_m2"]
         .map(|k| format!("{k} = {:?}", num(&l[k])))
-        .join("\n");
+        .join("\n")
+        + &format!("\nelevation_gain = [{}]", gain.join(", "));
     let w = inp["width"].as_u64().unwrap() as usize;
     let h = inp["height"].as_u64().unwrap() as usize;
     camera(w, h, &cam, &leader, num(&inp["blob_area_gain"]))
@@ -107,13 +110,21 @@ fn check_case(case: &Value) -> Vec<String> {
         }
         _ => b.push("level_from_body: known in one, unknown in the other".into()),
     }
-    let faces = vec3(&exp["leader_faces_m2"]);
-    chk_norm(b, "leader_faces_m2", (m.leader_faces_m2 - faces).norm(), faces.norm());
+    let faces: Vec<f64> = exp["leader_faces_m2"].as_array().expect("leader_faces_m2").iter().map(num).collect();
+    let f = m.leader_faces_m2;
+    let diff = [f.front, f.side, f.top, f.bottom].iter().zip(&faces).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    if faces.len() == 4 {
+        chk_norm(b, "leader_faces_m2", diff, faces.iter().map(|v| v * v).sum::<f64>().sqrt());
+    } else {
+        b.push(format!("leader_faces_m2: {} values, not front, side, top, bottom", faces.len()));
+    }
     let ray = vec3(&exp["ray_cam"]);
     let ray_level = vec3(&exp["ray_level"]);
     let body_ray = m.body_from_camera * ray;
     let l_ray = level.map_or(body_ray, |l| l * body_ray);
     chk_norm(b, "ray_level", (l_ray - ray_level).norm(), ray_level.norm());
+    let e = l_ray.z / l_ray.x.abs().max(1e-9);
+    chk(b, "elevation_gain_at_ray", elevation_gain_at(&f.elevation_gain, e), num(&exp["elevation_gain_at_ray"]));
     chk(b, "shown_area_m2", m.shown_area_m2(&ray, level.as_ref()), num(&exp["shown_area_m2"]));
 
     let c = px2(&inp["centroid_px"]);
@@ -178,13 +189,23 @@ fn golden_cases_span_the_inputs() {
         inputs().any(|i| num(&i["leader"]["top_area_m2"]) == 0.0)
             && inputs().any(|i| num(&i["leader"]["top_area_m2"]) > 0.0)
     );
+    // Top and bottom apart, with rays that see each (down: q_l.z > 0, up: < 0).
+    let apart = |i: &Value| num(&i["leader"]["top_area_m2"]) != num(&i["leader"]["bottom_area_m2"]);
+    let ray_z = |c: &Value| num(&c["expected"]["ray_level"][2]);
+    assert!(cases.iter().any(|c| apart(&c["inputs"]) && ray_z(c) > 1e-3));
+    assert!(cases.iter().any(|c| apart(&c["inputs"]) && ray_z(c) < -1e-3));
+    // The elevation gain between knots, and beyond the last.
+    let gain_at = |c: &Value| num(&c["expected"]["elevation_gain_at_ray"]);
+    let knots: Vec<f64> = cases[0]["inputs"]["leader"]["elevation_gain"].as_array().unwrap().iter().map(num).collect();
+    assert!(cases.iter().any(|c| knots.iter().all(|k| (gain_at(c) - k).abs() > 1e-6)));
+    assert!(cases.iter().any(|c| ray_z(c).abs() > 0.2 * num(&c["expected"]["ray_level"][0]).abs()));
     assert!(inputs().any(|i| num(&i["area_frac"]) <= 0.0));
 }
 
-// -- hand-derived cases (the same four in scripts/tests/test_forward_model.py) ----------------
+// -- hand-derived cases (the same five in scripts/tests/test_forward_model.py) ----------------
 
 const DEFAULT_LEADER: &str =
-    "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 0.344\nside_area_m2 = 0.0088\ntop_area_m2 = 0.104";
+    "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 0.344\nside_area_m2 = 0.0088\ntop_area_m2 = 0.104\nbottom_area_m2 = 0.115\nelevation_gain = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]";
 
 fn near(got: f64, want: f64) {
     assert!((got - want).abs() <= 1e-12 * want.abs().max(1.0), "{got} vs {want}");
@@ -220,7 +241,7 @@ fn hand_right_edge_shows_the_side() {
         96,
         72,
         "hfov_deg = 90.0\nvfov_deg = 70.0",
-        "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 1.0\nside_area_m2 = 0.025\ntop_area_m2 = 0.3",
+        "width_m = 0.5\nheight_m = 0.15\nsilhouette_fill = 1.0\nside_area_m2 = 0.025\ntop_area_m2 = 0.3\nelevation_gain = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]",
         1.3,
     );
     let fy = 36.0 / 35.0f64.to_radians().tan();
@@ -248,14 +269,24 @@ fn hand_tilted_camera_on_a_pitched_follower_looks_level() {
     near3(level * f.body_m, Vector3::new(z, 0.0, 0.0));
 }
 
-/// A follower pitched up 0.1 rad sees the leader straight ahead of its body from 0.1 rad above
-/// the leader's level plane: a = a_f cos 0.1 + a_t sin 0.1.
+/// A follower pitched down 0.1 rad sees the leader straight ahead of its body 0.1 rad below its
+/// level plane, from above: a = a_f cos 0.1 + a_t sin 0.1.
 #[test]
 fn hand_pitched_follower_sees_the_top() {
     let m = camera(96, 72, "hfov_deg = 37.0\nvfov_deg = 28.0", DEFAULT_LEADER, 1.0);
-    let level = level_from_body(0.0, 0.1);
+    let level = level_from_body(0.0, -0.1);
     let a = 0.5 * 0.15 * 0.344 * 0.1f64.cos() + 0.104 * 0.1f64.sin();
     near(m.shown_area_m2(&Vector3::new(0.0, 0.0, 1.0), Some(&level)), a);
     let z = (a * m.fx * m.fy / (0.004 * 96.0 * 72.0)).sqrt();
     near(m.fix([48.0, 36.0], 0.004, Some(&level)).unwrap().cam_m.z, z);
+}
+
+/// Pitched up 0.1 rad, the leader straight ahead of the body is above the level plane and
+/// shows its bottom: a = a_f cos 0.1 + a_b sin 0.1.
+#[test]
+fn hand_follower_pitched_up_sees_the_bottom() {
+    let m = camera(96, 72, "hfov_deg = 37.0\nvfov_deg = 28.0", DEFAULT_LEADER, 1.0);
+    let level = level_from_body(0.0, 0.1);
+    let a = 0.5 * 0.15 * 0.344 * 0.1f64.cos() + 0.115 * 0.1f64.sin();
+    near(m.shown_area_m2(&Vector3::new(0.0, 0.0, 1.0), Some(&level)), a);
 }

@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     pf.add_argument("--golden-model", default=None, help="ONNX model for the golden frames")
     pf.add_argument("--no-clip", action="store_true")
 
-    sub.add_parser("fill", help="print silhouette_fill of the procedural airframe")
+    fl = sub.add_parser("fill", help="print the procedural airframe's [leader] area model")
+    fl.add_argument("--json", default=None, help="also write the whole fit to this JSON file")
     pg = sub.add_parser("forward-golden", help="rewrite the forward model's golden file (forward.py)")
     pg.add_argument("--check", action="store_true", help="compare with the file instead")
 
@@ -116,7 +117,16 @@ def main(argv: list[str] | None = None) -> int:
 
         m = render.apparent_area_model()
         print(f"silhouette_fill = {m['fill']:.3f}\nside_area_m2 = {m['side_m2']:.4f}\ntop_area_m2 = {m['top_m2']:.3f}\n"
-              f"# least squares over 1.5-4 m, |q| <= 0.2: median relative residual {m['median_rel_residual']:.3f}")
+              f"bottom_area_m2 = {m['bottom_m2']:.3f}\n"
+              f"elevation_gain = [{', '.join(f'{g:.3f}' for g in m['elevation_gain'])}]\n"
+              f"# least squares over 1.5-4 m, |q| <= 0.2: median relative residual {m['median_rel_residual']:.3f} "
+              f"({m['median_rel_residual_linear']:.3f} without elevation_gain)")
+        if args.json:
+            import json
+            from pathlib import Path
+
+            Path(args.json).write_text(json.dumps({"command": "scripts/followerml.sh fill --json " + args.json, **m},
+                                                  indent=1) + "\n")
         return 0
     return 2
 

@@ -28,10 +28,13 @@ turned into radians as ``deg * (pi / 180)``, Rust's ``to_radians``):
    level.
 6. **Bearing ray** through the centroid (cx, cy), camera frame, unit depth:
    q = ((cx - W/2)/fx, (cy - H/2)/fy, 1); in the level (or body) frame q_l = L R_bc q.
-7. **Apparent area** along that ray, m^2 at unit depth: the leader as three faces seen from
-   behind, the side and above, normals along the level frame's forward, right and down axes:
-   a(q) = g (a_f |q_l.x| + a_s |q_l.y| + a_t |q_l.z|), a_f = width_m * height_m *
-   silhouette_fill, a_s = side_area_m2, a_t = top_area_m2 (``[leader]``), g the model's blob
+7. **Apparent area** along that ray, m^2 at unit depth: the leader as faces seen from behind,
+   the side, above and below, normals along the level frame's forward, right and down axes:
+   a(q) = g (a_f |q_l.x| + a_s |q_l.y| + a_v |q_l.z|), a_v = a_t when q_l.z > 0 (the ray
+   points down: the leader below, seen from above) and a_b otherwise, a_f = width_m * height_m *
+   silhouette_fill, a_s = side_area_m2, a_t = top_area_m2, a_b = bottom_area_m2 (``[leader]``),
+   times the correction ``elevation_gain`` at e = q_l.z / |q_l.x| (given at e = -0.2, -0.15,
+   ..., 0.2, linear between, the end values beyond), g the model's blob
    area gain (blob area / silhouette area; dividing the blob's pixels by g is the same as
    multiplying the faces by it, which is what Rust does).
 8. **Range** (camera depth) from the blob's area fraction A = pixels / (W H):
@@ -69,8 +72,11 @@ CAMERA_FROM_BODY_FORWARD = BODY_FROM_CAMERA_FORWARD.T.copy()
 DEFAULT_CAMERA: dict[str, Any] = {"hfov_deg": 37.0, "vfov_deg": 28.0, "mount_roll_deg": 0.0,
                                   "mount_pitch_deg": 0.0, "mount_yaw_deg": 0.0,
                                   "offset_body_m": [0.0, 0.0, 0.0]}
-DEFAULT_LEADER: dict[str, float] = {"width_m": 0.50, "height_m": 0.15, "silhouette_fill": 0.344,
-                                    "side_area_m2": 0.0088, "top_area_m2": 0.104}
+DEFAULT_LEADER: dict[str, Any] = {"width_m": 0.50, "height_m": 0.15, "silhouette_fill": 0.344,
+                                  "side_area_m2": 0.0088, "top_area_m2": 0.093, "bottom_area_m2": 0.115,
+                                  "elevation_gain": [0.933, 1.089, 1.068, 1.033, 1.024, 0.865, 0.948, 1.008, 1.05]}
+#: The elevations (q_d / |q_f| of the level-frame ray, down positive) of ``elevation_gain``.
+ELEVATION_KNOTS = (-0.2, -0.15, -0.1, -0.05, 0.0, 0.05, 0.1, 0.15, 0.2)
 
 REPO = Path(__file__).resolve().parents[2]
 GOLDEN_PATH = REPO / "tests" / "fixtures" / "forward_model_golden.json"
@@ -127,11 +133,30 @@ def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     return rot_y(pitch_rad) @ rot_x(roll_rad)
 
 
+def elevation_gain_at(gain: Sequence[float], e: float) -> float:
+    """``gain`` (at ELEVATION_KNOTS) at elevation ``e``: linear between the knots, the end
+    values beyond them (NaN gives the first); the arithmetic of localise::elevation_gain_at."""
+    first, step, last = ELEVATION_KNOTS[0], 0.05, len(ELEVATION_KNOTS) - 1
+    x = (e - first) / step
+    x = 0.0 if math.isnan(x) else min(max(x, 0.0), float(last))
+    i = min(int(math.floor(x)), last - 1)
+    frac = x - i
+    return float(gain[i] + frac * (gain[i + 1] - gain[i]))
+
+
+def elevation_gain(leader: Mapping[str, Any] | None = None) -> tuple[float, ...]:
+    """The ``[leader]`` section's elevation_gain (missing: the binary's default)."""
+    g = tuple(float(v) for v in {**DEFAULT_LEADER, **(leader or {})}["elevation_gain"])
+    if len(g) != len(ELEVATION_KNOTS):
+        raise ValueError(f"leader.elevation_gain must hold {len(ELEVATION_KNOTS)} values, got {len(g)}")
+    return g
+
+
 def face_areas_m2(leader: Mapping[str, float] | None = None) -> np.ndarray:
-    """(a_f, a_s, a_t), m^2, of a ``[leader]`` section (missing keys: the binary's defaults)."""
+    """(a_f, a_s, a_t, a_b), m^2, of a ``[leader]`` section (missing keys: the binary's defaults)."""
     ld = {**DEFAULT_LEADER, **(leader or {})}
     return np.array([ld["width_m"] * ld["height_m"] * ld["silhouette_fill"], ld["side_area_m2"],
-                     ld["top_area_m2"]], dtype=np.float64)
+                     ld["top_area_m2"], ld["bottom_area_m2"]], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -146,6 +171,7 @@ class CameraModel:
     body_from_camera: np.ndarray = field(default_factory=lambda: BODY_FROM_CAMERA_FORWARD.copy())
     offset_body_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     leader_faces_m2: np.ndarray = field(default_factory=face_areas_m2)
+    elevation_gain: tuple[float, ...] = field(default_factory=elevation_gain)
 
     @classmethod
     def from_config(cls, width: int, height: int, camera: Mapping[str, Any] | None = None,
@@ -157,7 +183,7 @@ class CameraModel:
         r = mount_rotation(math.radians(c["mount_roll_deg"]), math.radians(c["mount_pitch_deg"]),
                            math.radians(c["mount_yaw_deg"]))
         return cls(width, height, fx, fy, r, np.asarray(c["offset_body_m"], dtype=np.float64),
-                   face_areas_m2(leader)).with_blob_area_gain(blob_area_gain)
+                   face_areas_m2(leader), elevation_gain(leader)).with_blob_area_gain(blob_area_gain)
 
     def with_blob_area_gain(self, gain: float) -> "CameraModel":
         return replace(self, leader_faces_m2=self.leader_faces_m2 * gain)
@@ -174,7 +200,10 @@ class CameraModel:
 
     def shown_area_m2(self, q: np.ndarray, level: np.ndarray | None = None) -> float:
         """a(q), m^2 at unit depth, gain included, for the camera-frame ray ``q`` (z = 1)."""
-        return float(self.leader_faces_m2 @ np.abs(self.level_ray(q, level)))
+        f, l = self.leader_faces_m2, self.level_ray(q, level)
+        vertical = f[2] if l[2] > 0.0 else f[3]
+        linear = f[0] * abs(l[0]) + f[1] * abs(l[1]) + vertical * abs(l[2])
+        return float(linear * elevation_gain_at(self.elevation_gain, l[2] / max(abs(l[0]), 1e-9)))
 
     def leader_pixels(self, cam_m: np.ndarray, level: np.ndarray | None = None) -> float:
         """Pixels the leader covers at camera-frame position ``cam_m`` (the forward direction)."""
@@ -215,8 +244,10 @@ class CameraModel:
 
 # -- the golden file ---------------------------------------------------------------------------
 
-FRONT_ONLY = {"width_m": 0.50, "height_m": 0.15, "silhouette_fill": 0.344, "side_area_m2": 0.0, "top_area_m2": 0.0}
-BOX = {"width_m": 0.40, "height_m": 0.20, "silhouette_fill": 1.0, "side_area_m2": 0.05, "top_area_m2": 0.16}
+FRONT_ONLY = {"width_m": 0.50, "height_m": 0.15, "silhouette_fill": 0.344, "side_area_m2": 0.0, "top_area_m2": 0.0,
+              "bottom_area_m2": 0.0, "elevation_gain": [1.0] * 9}
+BOX = {"width_m": 0.40, "height_m": 0.20, "silhouette_fill": 1.0, "side_area_m2": 0.05, "top_area_m2": 0.16,
+       "bottom_area_m2": 0.16, "elevation_gain": [1.0] * 9}
 
 
 def _pixels(w: int, h: int) -> list[tuple[str, list[float]]]:
@@ -284,13 +315,15 @@ def evaluate_case(case: Mapping[str, Any]) -> dict[str, Any]:
     m = _model_of(case)
     level = _level_of(case)
     q = m.ray(case["centroid_px"])
+    lr = m.level_ray(q, level)
     out: dict[str, Any] = {
         "fx": m.fx, "fy": m.fy,
         "body_from_camera": m.body_from_camera.tolist(),
         "level_from_body": None if level is None else level.tolist(),
         "leader_faces_m2": m.leader_faces_m2.tolist(),
+        "elevation_gain_at_ray": elevation_gain_at(m.elevation_gain, float(lr[2] / max(abs(lr[0]), 1e-9))),
         "ray_cam": q.tolist(),
-        "ray_level": m.level_ray(q, level).tolist(),
+        "ray_level": lr.tolist(),
         "shown_area_m2": m.shown_area_m2(q, level),
     }
     fix = m.fix(case["centroid_px"], case["area_frac"], level)
@@ -317,7 +350,7 @@ def golden() -> dict[str, Any]:
                   "Python repr (round-trip exact). Angles: *_deg in degrees as in "
                   "config/follower.toml, attitude_rad = [roll, pitch] in rad or null (unknown). "
                   "area_frac = blob pixels / (W H). Outputs: fx, fy (px); body_from_camera, "
-                  "level_from_body (row-major); leader_faces_m2 = gain * (a_f, a_s, a_t); "
+                  "level_from_body (row-major); leader_faces_m2 = gain * (a_f, a_s, a_t, a_b); elevation_gain_at_ray = the elevation gain along ray_level; "
                   "ray_cam = q; ray_level = L R_bc q; shown_area_m2 = a(q) with the gain; "
                   "range_m = Z; cam_m = Z q; body_m = R_bc cam_m + offset; pixels = the pixels "
                   "the leader at cam_m covers (= area_frac W H). Checked by tests/forward_model.rs "

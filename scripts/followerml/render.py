@@ -288,35 +288,84 @@ def silhouette_fill(af: Airframe | None = None, yaw_deg: float = 10.0, n: int = 
     return float(np.mean(areas) / (WIDTH_M * HEIGHT_M))
 
 
-def apparent_area_model(af: Airframe | None = None) -> dict:
-    """The linear model of the level airframe's apparent area that range from area uses
-    (src/localise.rs): area(q) = front + side |q_x| + top |q_y| for a leader on the camera ray
-    q = (X/Z, Y/Z, 1), in m^2 at unit depth. Least squares over the views a follower has of
-    it: 1.5-4 m away, |q_x|, |q_y| up to 0.2, yaw -0.1, 0, 0.1 rad, drawn as the simulator and
-    the fixtures draw it (320 x 240, edge inset 0.5, area-averaged to 96 x 72). A convex box
-    would give its side and top areas; a quadcopter's parts overlap in projection, so the fit
-    gives less than the areas seen at 90 degrees (side 0.025, top 0.134 m^2 for the default
-    airframe). Returns front_m2, side_m2, top_m2, fill (front over the 0.50 x 0.15 m box) and
-    the median relative residual."""
-    af = af or Airframe()
+def _apparent_areas(af: Airframe, parts, zs, qs, yaws) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q_x, q_y) of each view, its exact silhouette's area (m^2 at unit depth, from the
+    pixels at 96 x 72) and its depth, over the grid zs x qs x qs x yaws; drawn as the simulator
+    and the fixtures draw it (320 x 240, edge inset 0.5, area-averaged to 96 x 72)."""
     cam, small = Camera(320, 240), Camera(96, 72)
-    parts = build_parts(af)
-    rows, areas = [], []
-    for z in (1.5, 2.0, 3.0, 4.0):
-        for qx in np.linspace(-0.2, 0.2, 9):
-            for qy in np.linspace(-0.2, 0.2, 9):
-                for yaw in (-0.1, 0.0, 0.1):
+    q, area, depth = [], [], []
+    for z in zs:
+        for qx in qs:
+            for qy in qs:
+                for yaw in yaws:
                     r = render(Pose((qx * z, qy * z, z), yaw=yaw), cam, af, supersample=2, parts=parts,
                                edge_inset_px=0.5)
                     px = float(cv2.resize(r.mask.astype(np.float32), (small.width, small.height),
                                           interpolation=cv2.INTER_AREA).sum())
-                    rows.append((1.0, abs(qx), abs(qy)))
-                    areas.append(px * z * z / (small.fx * small.fy))
-    a, b = np.array(rows), np.array(areas)
-    coef = np.linalg.lstsq(a, b, rcond=None)[0]
-    resid = float(np.median(np.abs(a @ coef - b) / b))
+                    q.append((qx, qy))
+                    area.append(px * z * z / (small.fx * small.fy))
+                    depth.append(z)
+    return np.array(q), np.array(area), np.array(depth)
+
+
+#: The elevations of leader.elevation_gain (src/localise.rs ELEVATION_KNOTS).
+ELEVATION_KNOTS = np.linspace(-0.2, 0.2, 9)
+
+
+def apparent_area_model(af: Airframe | None = None) -> dict:
+    """The model of the level airframe's apparent area that range from area uses
+    (src/localise.rs), in m^2 at unit depth for a leader on the camera ray q = (X/Z, Y/Z, 1)
+    (y down: q_y > 0 is a leader below the camera, seen from above):
+
+        area(q) = (front + side |q_x| + top max(q_y, 0) + bottom max(-q_y, 0)) k(q_y)
+
+    The linear part by least squares over the views a follower has of it: 1.5-4 m away, |q_x|,
+    |q_y| up to 0.2 (the nine elevations of the knots), yaw -0.1, 0, 0.1 rad. A convex box
+    would give its side and top areas; a quadcopter's parts overlap in projection, so the fit
+    gives less than the areas seen at 90 degrees (side 0.025, top 0.134 m^2 for the default
+    airframe). Top and bottom apart, and then k, the elevation gain (what the binary's
+    leader.elevation_gain holds: the median of true over linear at each knot), because the area
+    is neither symmetric nor linear in elevation: from below the arms, motors and landing gear
+    show beside the discs, and seen from just above the discs hide behind the arms' plane.
+
+    Returns front_m2, side_m2, top_m2, bottom_m2, fill (front over the 0.50 x 0.15 m box),
+    elevation_gain, the median relative residuals of the linear and the corrected model on the
+    fit's views, and ``held_out``: on views the fit never saw (1.75, 2.5 and 3.5 m, q between
+    the fit's grid points, yaw -0.05 and 0.05), range from the exact silhouette over the true
+    range (sqrt of predicted over true area), median below, on and above the axis, for one
+    symmetric linear term (the model before top and bottom came apart), the linear model and
+    the corrected one, with each one's median |ratio - 1|."""
+    af = af or Airframe()
+    parts = build_parts(af)
+    q, b, _ = _apparent_areas(af, parts, (1.5, 2.0, 3.0, 4.0), np.linspace(-0.2, 0.2, 9), (-0.1, 0.0, 0.1))
+
+    def rows(q: np.ndarray) -> np.ndarray:
+        return np.c_[np.ones(len(q)), np.abs(q[:, 0]), np.maximum(q[:, 1], 0.0), np.maximum(-q[:, 1], 0.0)]
+
+    def sym_rows(q: np.ndarray) -> np.ndarray:
+        return np.c_[np.ones(len(q)), np.abs(q[:, 0]), np.abs(q[:, 1])]
+
+    coef = np.linalg.lstsq(rows(q), b, rcond=None)[0]
+    sym_coef = np.linalg.lstsq(sym_rows(q), b, rcond=None)[0]
+    linear = rows(q) @ coef
+    gain = [float(np.median((b / linear)[np.abs(q[:, 1] - k) < 1e-9])) for k in ELEVATION_KNOTS]
+    corrected = linear * np.interp(q[:, 1], ELEVATION_KNOTS, gain)
+
+    hq, hb, _ = _apparent_areas(af, parts, (1.75, 2.5, 3.5), np.linspace(-0.175, 0.175, 8), (-0.05, 0.05))
+    forms = {"symmetric_linear": sym_rows(hq) @ sym_coef, "linear": rows(hq) @ coef}
+    forms["corrected"] = forms["linear"] * np.interp(hq[:, 1], ELEVATION_KNOTS, gain)
+    sides = {"below_axis_seen_from_above": hq[:, 1] > 0.0, "above_axis_seen_from_below": hq[:, 1] < 0.0}
+    held_out = {}
+    for form, pred in forms.items():
+        ratio = np.sqrt(pred / hb)
+        held_out[form] = {**{side: float(np.median(ratio[m])) for side, m in sides.items()},
+                          "median_abs_dev": float(np.median(np.abs(ratio - 1.0)))}
     return {"front_m2": float(coef[0]), "side_m2": float(coef[1]), "top_m2": float(coef[2]),
-            "fill": float(coef[0] / (WIDTH_M * HEIGHT_M)), "median_rel_residual": resid}
+            "bottom_m2": float(coef[3]), "fill": float(coef[0] / (WIDTH_M * HEIGHT_M)),
+            "elevation_gain": gain,
+            "median_rel_residual_linear": float(np.median(np.abs(linear - b) / b)),
+            "median_rel_residual": float(np.median(np.abs(corrected - b) / b)),
+            "held_out": {"views": int(len(hb)), "range_ratio": held_out}}
 
 
 def side_and_top_areas(af: Airframe | None = None, z: float = 6.0) -> tuple[float, float]:

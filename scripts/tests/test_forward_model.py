@@ -71,10 +71,10 @@ def test_python_matches_the_golden_case(case: dict) -> None:
         assert float(np.linalg.norm(back - inp["centroid_px"])) <= REL * inp["width"]
 
 
-# -- hand-derived cases (the same four in tests/forward_model.rs) ------------------------------
+# -- hand-derived cases (the same five in tests/forward_model.rs) ------------------------------
 
 DEFAULT_LEADER = {"width_m": 0.5, "height_m": 0.15, "silhouette_fill": 0.344, "side_area_m2": 0.0088,
-                  "top_area_m2": 0.104}
+                  "top_area_m2": 0.104, "bottom_area_m2": 0.115, "elevation_gain": [1.0] * 9}
 
 
 def _near(got, want) -> None:
@@ -98,7 +98,8 @@ def test_hand_centre_pixel_zero_attitude() -> None:
 
 def test_hand_right_edge_shows_the_side() -> None:
     """hfov 90 deg: u = W is 45 deg right, q = (1, 0, 1); front 0.075 + side 0.025 m^2, gain 1.3."""
-    leader = {"width_m": 0.5, "height_m": 0.15, "silhouette_fill": 1.0, "side_area_m2": 0.025, "top_area_m2": 0.3}
+    leader = {"width_m": 0.5, "height_m": 0.15, "silhouette_fill": 1.0, "side_area_m2": 0.025, "top_area_m2": 0.3,
+              "elevation_gain": [1.0] * 9}
     m = forward.CameraModel.from_config(96, 72, {"hfov_deg": 90.0, "vfov_deg": 70.0}, leader, 1.3)
     fy = 36.0 / math.tan(math.radians(35.0))
     _near(m.fx, 48.0)
@@ -125,13 +126,23 @@ def test_hand_tilted_camera_on_a_pitched_follower_looks_level() -> None:
 
 
 def test_hand_pitched_follower_sees_the_top() -> None:
-    """Follower pitched up 0.1 rad, leader straight ahead of its body: a = a_f cos 0.1 + a_t sin 0.1."""
+    """Follower pitched down 0.1 rad, leader straight ahead of its body (below its level plane,
+    seen from above): a = a_f cos 0.1 + a_t sin 0.1."""
     m = forward.CameraModel.from_config(96, 72, {"hfov_deg": 37.0, "vfov_deg": 28.0}, DEFAULT_LEADER)
-    level = forward.level_from_body(0.0, 0.1)
+    level = forward.level_from_body(0.0, -0.1)
     a = 0.5 * 0.15 * 0.344 * math.cos(0.1) + 0.104 * math.sin(0.1)
     _near(m.shown_area_m2(np.array([0.0, 0.0, 1.0]), level), a)
     z = math.sqrt(a * m.fx * m.fy / (0.004 * 96 * 72))
     _near(m.range_m([48.0, 36.0], 0.004, level), z)
+
+
+def test_hand_follower_pitched_up_sees_the_bottom() -> None:
+    """Follower pitched up 0.1 rad, leader straight ahead of its body (above its level plane,
+    seen from below): a = a_f cos 0.1 + a_b sin 0.1."""
+    m = forward.CameraModel.from_config(96, 72, {"hfov_deg": 37.0, "vfov_deg": 28.0}, DEFAULT_LEADER)
+    level = forward.level_from_body(0.0, 0.1)
+    a = 0.5 * 0.15 * 0.344 * math.cos(0.1) + 0.115 * math.sin(0.1)
+    _near(m.shown_area_m2(np.array([0.0, 0.0, 1.0]), level), a)
 
 
 # -- the Python users go through forward.py ----------------------------------------------------

@@ -92,12 +92,12 @@ def test_range_from_area_recovers_distance() -> None:
 
 def test_range_from_area_off_the_axis_needs_the_side_and_top() -> None:
     """Off the axis the leader shows its top (and side): the binary's model (the default
-    [leader] section: front, side and top) keeps range from the rendered silhouette within a
+    [leader] section: front, side, top and bottom) keeps range from the rendered silhouette within a
     few per cent, where the frontal term alone, the Python formula before the forward model was
     shared, came out 23-30 % short."""
     cam = Camera(96, 72)
     full = cam.model()
-    front = cam.model({"side_area_m2": 0.0, "top_area_m2": 0.0})
+    front = cam.model({"side_area_m2": 0.0, "top_area_m2": 0.0, "bottom_area_m2": 0.0})
     ys, xs = np.mgrid[0:72, 0:96] + 0.5
     for qx, qy, z in ((0.0, 0.15, 3.0), (0.2, 0.2, 3.0), (0.25, -0.2, 2.5)):
         m = render.render(render.Pose((qx * z, qy * z, z)), cam, supersample=8).mask
@@ -125,11 +125,25 @@ def test_apparent_area_model_matches_the_config_and_the_geometry() -> None:
     # four propeller discs (less than their whole 4 pi r^2: parts overlap in projection).
     assert m["fill"] == pytest.approx(render.silhouette_fill(), rel=0.06)
     assert 0.5 * 4 * math.pi * af.prop_radius**2 < m["top_m2"] < 1.1 * 4 * math.pi * af.prop_radius**2
-    assert 0.0 < m["side_m2"] < m["front_m2"] and m["median_rel_residual"] < 0.15
+    assert 0.0 < m["side_m2"] < m["front_m2"] and m["median_rel_residual"] < 0.1
     # Below the areas seen at 90 degrees, which a box would give.
     side90, top90 = render.side_and_top_areas()
     assert m["side_m2"] < side90 and m["top_m2"] < top90
+    # From below, arms and landing gear show beside the discs: more than from above, still
+    # less than straight from below (the same outline as from above, seen from far).
+    assert m["top_m2"] < m["bottom_m2"] < top90
     cfg = tomllib.loads((Path(__file__).resolve().parents[2] / "config" / "follower.toml").read_text())
     assert cfg["leader"]["silhouette_fill"] == pytest.approx(m["fill"], abs=1e-3)
     assert cfg["leader"]["side_area_m2"] == pytest.approx(m["side_m2"], abs=1e-4)
     assert cfg["leader"]["top_area_m2"] == pytest.approx(m["top_m2"], abs=1e-3)
+    assert cfg["leader"]["bottom_area_m2"] == pytest.approx(m["bottom_m2"], abs=1e-3)
+    assert cfg["leader"]["elevation_gain"] == pytest.approx(m["elevation_gain"], abs=1e-3)
+    # The correction earns its place: it fits the views better than the line alone, and on
+    # views the fit never saw it ranges better than the line, which ranges better than one
+    # symmetric term.
+    assert m["median_rel_residual"] < 0.8 * m["median_rel_residual_linear"]
+    held = m["held_out"]["range_ratio"]
+    dev = {form: held[form]["median_abs_dev"] for form in held}
+    assert dev["corrected"] < 0.7 * dev["linear"] < 0.7 * dev["symmetric_linear"]
+    assert abs(held["corrected"]["below_axis_seen_from_above"] - 1) < 0.01
+    assert abs(held["corrected"]["above_axis_seen_from_below"] - 1) < 0.02
