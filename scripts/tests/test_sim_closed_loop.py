@@ -21,7 +21,8 @@ differences of another CPU), and 27.4 / 43.9 cm since fixes whose range disagree
 track update it by their bearing (2026-12-18), so the bounds are 25 % above the larger of each.
 Since groups near the chosen blob join it (``measure.track_join_gap_px = 2``, 2026-12-21,
 benches/sim/track_join/): exact segmentation 16.0 / 9.7 cm, whose bounds follow (1.25x); the
-shipped model 27.1 / 40.4 cm, inside its bounds.
+shipped model 27.1 / 40.4 cm, inside its bounds. With the area model's top, bottom and elevation
+gain (benches/sim/area_model_variants.txt): 15.9 / 9.5 cm and 27.3 / 32.1 cm, inside them.
 
 It also checks the lockstep itself: every frame got its setpoint stamped with the frame time,
 and the same run twice gives the same numbers.
