@@ -1,0 +1,61 @@
+"""The campaign's webcam record (followerml.campaign_eval): entries append, earlier ones stay,
+and a scoring with a model missing is refused."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from followerml import campaign_eval
+
+
+def _eval(*names: str) -> dict:
+    return {"labels": "x", "models": [{"model": n, "hit_rate": 0.9} for n in names]}
+
+
+def _flight(name: str) -> dict:
+    return {"labels": "x", "models": [{"model": name, "hit": 150}]}
+
+
+def test_entries_append_and_earlier_ones_stay(tmp_path: Path) -> None:
+    rec = tmp_path / "webcam_eval.json"
+    passes = {"siamese": 100, "baseline": 120}
+    first = campaign_eval.entry("campaign2", passes, _eval("s.onnx", "b.onnx"), [_flight("s.onnx"), _flight("b.onnx")],
+                                "one", date="2026-12-21")
+    campaign_eval.append(rec, "campaign2", first)
+    second = campaign_eval.entry("campaign2", {"siamese": 200, "baseline": 220}, _eval("s.onnx", "b.onnx"),
+                                 [_flight("s.onnx"), _flight("b.onnx")], "two", date="2026-12-22")
+    doc = campaign_eval.append(rec, "campaign2", second)
+    assert json.loads(rec.read_text()) == doc
+    assert [h["note"] for h in doc["history"]] == ["one", "two"]
+    assert doc["history"][0]["campaign_passes"] == passes
+    assert doc["history"][1]["label_flight"] == [{"model": "s.onnx", "hit": 150}, {"model": "b.onnx", "hit": 150}]
+    assert doc["history"][1]["past_the_shipped"] == 550016
+    other = campaign_eval.entry("campaign", passes, _eval("s", "b"), [_flight("s"), _flight("b")], "")
+    assert "past_the_shipped" not in other
+
+
+def test_a_scoring_with_a_model_or_passes_missing_is_refused() -> None:
+    with pytest.raises(ValueError, match="2 models"):
+        campaign_eval.entry("campaign2", {"siamese": 1, "baseline": 2}, _eval("s"), [_flight("s"), _flight("b")], "")
+    with pytest.raises(ValueError, match="baseline"):
+        campaign_eval.entry("campaign2", {"siamese": 1}, _eval("s", "b"), [_flight("s"), _flight("b")], "")
+
+
+def test_the_cli_reads_progress_and_eval_files(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for n, p in (("siamese", 10), ("baseline", 20)):
+        (tmp_path / "models" / "c9" / n).mkdir(parents=True)
+        (tmp_path / "models" / "c9" / n / "progress.json").write_text(json.dumps({"passes_done": p}))
+    ev = tmp_path / "ev"
+    ev.mkdir()
+    (ev / "label_eval.json").write_text(json.dumps(_eval("s", "b")))
+    assert campaign_eval.main(["--campaign", "c9", "--eval-dir", str(ev)]) == 1  # no flight files yet
+    assert not (tmp_path / "models" / "c9" / "webcam_eval.json").exists()
+    for n in ("siamese", "baseline"):
+        (ev / f"label_flight_{n}.json").write_text(json.dumps(_flight(n)))
+    assert campaign_eval.main(["--campaign", "c9", "--eval-dir", str(ev), "--note", "n"]) == 0
+    doc = json.loads((tmp_path / "models" / "c9" / "webcam_eval.json").read_text())
+    assert doc["history"][0]["campaign_passes"] == {"siamese": 10, "baseline": 20}
