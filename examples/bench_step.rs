@@ -489,9 +489,9 @@ impl CameraCase {
             s.cpu.push(c1 - c0);
             s.convert.push((t1 - t0).as_secs_f64());
             s.step.push((t2 - t1).as_secs_f64());
-            s.resize.push(clock.times().resize * 1e-6);
-            s.segment.push(clock.times().segment * 1e-6);
             let t = clock.times();
+            s.resize.push(t.resize * 1e-6);
+            s.segment.push(t.segment * 1e-6);
             s.measure.push(t.measure * 1e-6);
             s.localise_to_control.push((t.localise + t.track + t.control) * 1e-6);
             s.propose.push((t3 - t2).as_secs_f64());

@@ -24,6 +24,7 @@ use serde::Deserialize;
 // The core modules own their validated sections; this loader builds them (and re-exports them
 // for its users). No core module depends on this one (tests/module_graph.rs).
 pub use crate::control::ControlConfig;
+use crate::localise::ELEVATION_KNOTS;
 pub use crate::localise::{mount_rotation, CameraConfig, LeaderConfig};
 use crate::measure::BlobMode;
 pub use crate::measure::MeasureConfig;
@@ -140,9 +141,10 @@ pub struct RawLeader {
 }
 
 /// `leader.elevation_gain`: nine finite factors in (0, 4].
-fn elevation_gain(key: &str, v: &[f64]) -> Result<[f64; 9], Invalid> {
-    let gain: [f64; 9] = v.try_into().map_err(|_| {
-        Invalid::new(key, format!("must hold 9 values (elevations -0.2 to 0.2 by 0.05), got {}", v.len()))
+fn elevation_gain(key: &str, v: &[f64]) -> Result<[f64; ELEVATION_KNOTS.len()], Invalid> {
+    let gain: [f64; ELEVATION_KNOTS.len()] = v.try_into().map_err(|_| {
+        let n = ELEVATION_KNOTS.len();
+        Invalid::new(key, format!("must hold {n} values (elevations -0.2 to 0.2 by 0.05), got {}", v.len()))
     })?;
     for g in gain {
         if !(g.is_finite() && g > 0.0 && g <= 4.0) {
@@ -153,7 +155,8 @@ fn elevation_gain(key: &str, v: &[f64]) -> Result<[f64; 9], Invalid> {
 }
 
 /// The procedural airframe's elevation gain (`followerml fill`).
-pub const PROCEDURAL_ELEVATION_GAIN: [f64; 9] = [0.933, 1.089, 1.068, 1.033, 1.024, 0.865, 0.948, 1.008, 1.05];
+pub const PROCEDURAL_ELEVATION_GAIN: [f64; ELEVATION_KNOTS.len()] =
+    [0.933, 1.089, 1.068, 1.033, 1.024, 0.865, 0.948, 1.008, 1.05];
 
 impl Default for RawLeader {
     fn default() -> Self {

@@ -230,17 +230,16 @@ pub fn blob(heatmap: &[f32], w: usize, h: usize, threshold: f32) -> Blob {
 /// summed in row-major order.
 #[inline]
 fn accumulate(heatmap: &[f32], w: usize, h: usize, threshold: f32, keep: impl FnMut(usize) -> bool) -> Blob {
-    let b = accumulate_box(heatmap, w, [0, 0, w - 1, h - 1], threshold, keep);
-    Blob { area_frac: b.pixels as f64 / (w * h) as f64, ..b }
+    accumulate_box(heatmap, w, h, [0, 0, w - 1, h - 1], threshold, keep)
 }
 
-/// [`accumulate`] over the box [x0, y0, x1, y1] (inclusive) of a `w`-wide heatmap: the same
-/// sums as over the whole image when no kept pixel lies outside it (`area_frac` is left to the
-/// caller).
+/// [`accumulate`] over the box [x0, y0, x1, y1] (inclusive) of a `w x h` heatmap: the same
+/// sums as over the whole image when no kept pixel lies outside it.
 #[inline]
 fn accumulate_box(
     heatmap: &[f32],
     w: usize,
+    h: usize,
     [x0, y0, x1, y1]: [usize; 4],
     threshold: f32,
     mut keep: impl FnMut(usize) -> bool,
@@ -259,7 +258,7 @@ fn accumulate_box(
         }
     }
     let centroid_px = if n > 0 && m > 0.0 { Some([sx / m, sy / m]) } else { None };
-    Blob { pixels: n, area_frac: 0.0, centroid_px, mass: m }
+    Blob { pixels: n, area_frac: n as f64 / (w * h) as f64, centroid_px, mass: m }
 }
 
 /// One 8-connected component of the thresholded pixels, as found by the flood fill.
@@ -422,11 +421,8 @@ impl BlobFinder {
         let chosen = self.chosen;
         // Where to look for the blob's pixels: the chosen component's box (ids are 1-based
         // indices into `found`), or the whole image in "all" mode.
-        let [bx0, by0, bx1, by1] = if all {
-            [0, 0, w - 1, h - 1]
-        } else {
-            self.found.get((chosen as usize).checked_sub(1)?).filter(|c| c.id == chosen)?.bbox_px
-        };
+        let [bx0, by0, bx1, by1] =
+            if all { [0, 0, w - 1, h - 1] } else { self.found.get(self.component_index(chosen)?)?.bbox_px };
         let p_at = |k: usize| heatmap[k].min(1.0);
 
         self.grown.fill(false);
@@ -585,8 +581,7 @@ impl BlobFinder {
     /// Whether any joined. Nothing allocated.
     fn join_near_chosen(&mut self, gap: usize, max_px: f64) -> bool {
         let chosen = self.chosen;
-        let Some(ci) = (chosen as usize).checked_sub(1).filter(|&i| self.found.get(i).is_some_and(|c| c.id == chosen))
-        else {
+        let Some(ci) = self.component_index(chosen) else {
             return false;
         };
         let (w, h, reach) = (self.w, self.h, gap + 1);
@@ -654,11 +649,14 @@ impl BlobFinder {
         let labels = &self.labels;
         let (w, h) = (self.w, self.h);
         // Only the component's box holds its pixels; summed in the same row-major order.
-        let bbox =
-            (id as usize).checked_sub(1).and_then(|i| self.found.get(i)).filter(|c| c.id == id).map(|c| c.bbox_px);
-        let keep = |k: usize| labels[k] == id;
-        let b = accumulate_box(heatmap, w, bbox.unwrap_or([0, 0, w - 1, h - 1]), threshold, keep);
-        Blob { area_frac: b.pixels as f64 / (w * h) as f64, ..b }
+        let bbox = self.component_index(id).map_or([0, 0, w - 1, h - 1], |i| self.found[i].bbox_px);
+        accumulate_box(heatmap, w, h, bbox, threshold, |k| labels[k] == id)
+    }
+
+    /// Where component `id` of the last labelling is in `found` (ids are 1-based indices into
+    /// it), if it is there.
+    fn component_index(&self, id: u32) -> Option<usize> {
+        (id as usize).checked_sub(1).filter(|&i| self.found.get(i).is_some_and(|c| c.id == id))
     }
 
     /// Every component of the last labelling, in label (row-major first pixel) order.

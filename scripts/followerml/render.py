@@ -308,8 +308,8 @@ def _apparent_areas(af: Airframe, parts, zs, qs, yaws) -> tuple[np.ndarray, np.n
     return np.array(q), np.array(area), np.array(depth)
 
 
-#: The elevations of leader.elevation_gain (src/localise.rs ELEVATION_KNOTS).
-ELEVATION_KNOTS = np.linspace(-0.2, 0.2, 9)
+#: The elevations of leader.elevation_gain (forward.py and src/localise.rs).
+ELEVATION_KNOTS = np.array(forward.ELEVATION_KNOTS)
 
 
 def apparent_area_model(af: Airframe | None = None) -> dict:
@@ -337,7 +337,7 @@ def apparent_area_model(af: Airframe | None = None) -> dict:
     the corrected one, with each one's median |ratio - 1|."""
     af = af or Airframe()
     parts = build_parts(af)
-    q, b, _ = _apparent_areas(af, parts, (1.5, 2.0, 3.0, 4.0), np.linspace(-0.2, 0.2, 9), (-0.1, 0.0, 0.1))
+    q, b, _ = _apparent_areas(af, parts, (1.5, 2.0, 3.0, 4.0), ELEVATION_KNOTS, (-0.1, 0.0, 0.1))
 
     def rows(q: np.ndarray) -> np.ndarray:
         return np.c_[np.ones(len(q)), np.abs(q[:, 0]), np.maximum(q[:, 1], 0.0), np.maximum(-q[:, 1], 0.0)]
