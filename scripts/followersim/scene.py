@@ -413,8 +413,9 @@ class GreenscreenLeader:
 
     def leader_config(self, model: Path | None) -> dict:
         """What a user flying this quadcopter would put in the binary's config: its frontal area
-        (as silhouette_fill of the 0.50 x 0.15 m box), no side, top or bottom growth (the cut-outs are
-        flat: they look the same from any elevation), and the model's blob area gain measured
+        (as silhouette_fill of the 0.50 x 0.15 m box), no side, top or bottom growth and no
+        elevation gain (that is the procedural airframe's; the cut-outs are flat: they look the
+        same from any elevation), and the model's blob area gain measured
         on the real quadcopter (its follower.blob_area_gain_greenscreen, when the file has it),
         and, when the file has follower.range_model_greenscreen, ``inference.range_model =
         "model_greenscreen"`` (the range model fitted on it; the runner keeps it when a bench
@@ -422,7 +423,8 @@ class GreenscreenLeader:
         from followerml import calibrate, rangefit
 
         cfg: dict = {"leader": {"silhouette_fill": min(1.0, self.front_area_m2 / (WIDTH_M * HEIGHT_M)),
-                                "side_area_m2": 0.0, "top_area_m2": 0.0, "bottom_area_m2": 0.0}}
+                                "side_area_m2": 0.0, "top_area_m2": 0.0, "bottom_area_m2": 0.0,
+                                "elevation_gain": [1.0] * 9}}
         gain = calibrate.read_gain(model, calibrate.GREENSCREEN_KEY) if model and Path(model).suffix == ".onnx" else None
         if gain is not None:
             cfg["inference"] = {"blob_area_gain": gain}

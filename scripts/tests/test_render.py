@@ -97,7 +97,7 @@ def test_range_from_area_off_the_axis_needs_the_side_and_top() -> None:
     shared, came out 23-30 % short."""
     cam = Camera(96, 72)
     full = cam.model()
-    front = cam.model({"side_area_m2": 0.0, "top_area_m2": 0.0, "bottom_area_m2": 0.0})
+    front = cam.model({"side_area_m2": 0.0, "top_area_m2": 0.0, "bottom_area_m2": 0.0, "elevation_gain": [1.0] * 9})
     ys, xs = np.mgrid[0:72, 0:96] + 0.5
     for qx, qy, z in ((0.0, 0.15, 3.0), (0.2, 0.2, 3.0), (0.25, -0.2, 2.5)):
         m = render.render(render.Pose((qx * z, qy * z, z)), cam, supersample=8).mask

@@ -605,7 +605,7 @@ def test_greenscreen_leader_configures_the_binary_for_the_real_quadcopter(tmp_pa
     fill = cfg["leader"]["silhouette_fill"]
     assert fill == pytest.approx(gl.front_area_m2 / 0.075) and 0.2 < fill < 0.8
     assert cfg["leader"]["side_area_m2"] == 0.0 and cfg["leader"]["top_area_m2"] == 0.0
-    assert cfg["leader"]["bottom_area_m2"] == 0.0
+    assert cfg["leader"]["bottom_area_m2"] == 0.0 and cfg["leader"]["elevation_gain"] == [1.0] * 9
     if model.is_file():
         assert cfg["inference"]["blob_area_gain"] == calibrate.read_gain(model, calibrate.GREENSCREEN_KEY)
     assert "inference" not in gl.leader_config(None)
