@@ -26,8 +26,8 @@ use serde::Deserialize;
 pub use crate::control::ControlConfig;
 use crate::localise::ELEVATION_KNOTS;
 pub use crate::localise::{mount_rotation, CameraConfig, LeaderConfig};
-use crate::measure::BlobMode;
 pub use crate::measure::MeasureConfig;
+use crate::measure::{BlobMode, ReacquireConfig};
 use crate::range::RangeModelMode;
 pub use crate::segment::{InferenceConfig, BLOB_AREA_GAIN_RANGE};
 pub use crate::track::TrackConfig;
@@ -263,10 +263,19 @@ pub struct RawMeasure {
     /// pixels from the chosen one join it while the joined blob covers at most 1.5 times the
     /// pixels the leader should cover at the predicted position. 0..=3 (default 2).
     pub track_join_gap_px: u32,
+    /// In "track" mode: after this long (s) with a blob at least `reacquire_area_ratio` times
+    /// the track's on every frame, the track lets go of its blob and restarts on that one
+    /// ([`crate::measure::Reacquire`]); 0 turns it off. >= 0 (default in `config/follower.toml`).
+    pub reacquire_after_s: f64,
+    /// How much larger (pixels over pixels) that blob must be, >= 1.
+    pub reacquire_area_ratio: f64,
 }
 
 /// `measure.hysteresis_threshold` when the file leaves it out (or the threshold, if lower).
 pub const DEFAULT_HYSTERESIS: f64 = 0.5;
+
+/// `measure.reacquire_after_s` and `measure.reacquire_area_ratio` when the file leaves them out.
+pub const DEFAULT_REACQUIRE: ReacquireConfig = ReacquireConfig { after_s: 0.5, area_ratio: 1.5 };
 
 impl Default for RawMeasure {
     fn default() -> Self {
@@ -278,6 +287,8 @@ impl Default for RawMeasure {
             hysteresis_threshold: None,
             join_gap_px: 0,
             track_join_gap_px: 2,
+            reacquire_after_s: DEFAULT_REACQUIRE.after_s,
+            reacquire_area_ratio: DEFAULT_REACQUIRE.area_ratio,
         }
     }
 }
@@ -522,9 +533,14 @@ impl RawConfig {
         let join_gap_px = crate::validate::int_in_range("measure.join_gap_px", m.join_gap_px, 0, 3)? as usize;
         let track_join_gap_px =
             crate::validate::int_in_range("measure.track_join_gap_px", m.track_join_gap_px, 0, 3)? as usize;
+        let reacquire = ReacquireConfig {
+            after_s: non_negative("measure.reacquire_after_s", m.reacquire_after_s)?,
+            area_ratio: in_range("measure.reacquire_area_ratio", m.reacquire_area_ratio, 1.0, 100.0)?,
+        };
         let measure = MeasureConfig {
             join_gap_px,
             track_join_gap_px,
+            reacquire,
             threshold: threshold as f32,
             min_area_px: m.min_area_px as usize,
             max_area_frac,
@@ -741,6 +757,15 @@ mod tests {
         let e = err("[measure]\njoin_gap_px = 4\n");
         assert!(e.contains("measure.join_gap_px") && e.contains("[0, 3]"), "{e}");
         assert!(err("[measure]\njoin_gap_px = -1\n").contains("join_gap_px"));
+        let r = parse("").unwrap().measure.reacquire;
+        assert_eq!(r, DEFAULT_REACQUIRE, "the default");
+        let r = parse("[measure]\nreacquire_after_s = 0\nreacquire_area_ratio = 1\n").unwrap().measure.reacquire;
+        assert_eq!((r.after_s, r.area_ratio), (0.0, 1.0), "off, and any larger rival");
+        for (key, bad) in [("reacquire_after_s", "-0.1"), ("reacquire_after_s", "nan"), ("reacquire_area_ratio", "0.9")]
+        {
+            let e = err(&format!("[measure]\n{key} = {bad}\n"));
+            assert!(e.contains(&format!("measure.{key}")), "{key} = {bad}: {e}");
+        }
         assert_eq!(parse("").unwrap().measure.track_join_gap_px, 2, "the default");
         assert_eq!(parse("[measure]\ntrack_join_gap_px = 0\n").unwrap().measure.track_join_gap_px, 0, "off");
         assert_eq!(parse("[measure]\ntrack_join_gap_px = 2\n").unwrap().measure.track_join_gap_px, 2);

@@ -61,6 +61,101 @@ pub struct MeasureConfig {
     /// leader is, groups up to this many pixels from the chosen one join it as long as the
     /// joined blob stays within [`TRACK_JOIN_MAX_FRAC`] of the leader's expected pixels (0: off).
     pub track_join_gap_px: usize,
+    /// `measure.reacquire_after_s` and `measure.reacquire_area_ratio`: when the track's blob
+    /// should give way to a larger rival ([`Reacquire`]).
+    pub reacquire: ReacquireConfig,
+}
+
+/// When a held track lets go of its blob for a larger one (`measure.reacquire_*`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReacquireConfig {
+    /// How much more time (s) the frames that disagree with the track must have had than those
+    /// that agree with it before the track is dropped ([`Reacquire`]); 0: never (the track keeps
+    /// its blob as long as it is inside the gate).
+    pub after_s: f64,
+    /// How much larger than the track's blob (pixels over pixels) a rival must be for its
+    /// frame to disagree with the track, >= 1.
+    pub area_ratio: f64,
+}
+
+impl ReacquireConfig {
+    /// Never let go: what `"track"` mode did before re-acquisition existed.
+    pub const OFF: Self = Self { after_s: 0.0, area_ratio: 1.0 };
+}
+
+/// What one frame says about whether the track holds the leader (see [`Reacquire`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrackEvidence {
+    /// The filter took the track's blob and no rival was `area_ratio` times larger.
+    Agrees,
+    /// A rival was `area_ratio` times the track's blob, or the blob measured (the largest, none
+    /// being inside the gate) was gated.
+    Disagrees,
+    /// Nothing to say: no blob, or one refused for another reason (too small, out of range).
+    Silent,
+}
+
+impl TrackEvidence {
+    /// The evidence of a frame whose blob had `blob_px` pixels, its largest rival `rival_px`
+    /// ([`BlobFinder::larger_rival_px`]), after the filter `accepted` its fix (in full or for its
+    /// bearing) or `gated` it.
+    pub fn of_frame(blob_px: usize, rival_px: Option<usize>, accepted: bool, gated: bool, area_ratio: f64) -> Self {
+        let outgrown = rival_px.is_some_and(|r| r as f64 >= area_ratio * blob_px as f64);
+        if outgrown || gated {
+            TrackEvidence::Disagrees
+        } else if accepted {
+            TrackEvidence::Agrees
+        } else {
+            TrackEvidence::Silent
+        }
+    }
+}
+
+/// Breaks a false lock of `"track"` mode. Track mode keeps the blob nearest the track's
+/// prediction, so that a larger piece of clutter elsewhere cannot take the measurement from a
+/// held leader. The same rule holds a track that restarted on clutter, or followed a clutter
+/// blob the leader passed by: the leader, outside the gate, is then measured only when the
+/// clutter blob vanishes for a frame, and gated, and the track's own restart
+/// (`track.reinit_after_s`) needs a run of gated frames that the clutter's accepted frames keep
+/// breaking. On the labelled webcam frames a checkpoint whose largest blob was the quadcopter
+/// on 98.8 % of them stayed on a second blob in a top corner for about 4 s this way. The rule
+/// weighs the frames: each one that disagrees with the track ([`TrackEvidence`]) adds its
+/// time, each one that agrees takes its time off (down to 0); at `after_s` the track is
+/// dropped, and the next frame, with no track, measures the largest blob and starts a new track
+/// that confirms as any does (the drone holds still meanwhile).
+#[derive(Debug, Clone, Default)]
+pub struct Reacquire {
+    /// Disagreeing time less agreeing time since the last restart, s, >= 0.
+    score_s: f64,
+    /// Time of the last frame fed, s.
+    last_t_s: Option<f64>,
+}
+
+impl Reacquire {
+    /// The longest a frame may weigh, s: a gap in the frames (a stalled source) is not evidence.
+    pub const MAX_FRAME_S: f64 = 0.2;
+
+    /// Feeds one frame at `t_s` (s) of a held track. True when the track should be dropped now
+    /// (the score then starts again from 0).
+    pub fn observe(&mut self, t_s: f64, evidence: TrackEvidence, cfg: &ReacquireConfig) -> bool {
+        let dt = self.last_t_s.map_or(0.0, |t0| (t_s - t0).clamp(0.0, Self::MAX_FRAME_S));
+        self.last_t_s = Some(t_s);
+        match evidence {
+            TrackEvidence::Disagrees => self.score_s += dt,
+            TrackEvidence::Agrees => self.score_s = (self.score_s - dt).max(0.0),
+            TrackEvidence::Silent => {}
+        }
+        if cfg.after_s > 0.0 && self.score_s >= cfg.after_s {
+            self.score_s = 0.0;
+            return true;
+        }
+        false
+    }
+
+    /// Forgets the evidence (a new track, a source restart).
+    pub fn reset(&mut self) {
+        *self = Self::default();
+    }
 }
 
 /// How large, against the pixels the leader is expected to cover at the track's predicted
@@ -665,6 +760,15 @@ impl BlobFinder {
         &self.found
     }
 
+    /// Pixels of the largest component of the last measurement other than the chosen one, when
+    /// it is larger than the chosen one (after any join): a rival that `"track"` mode passed
+    /// over for the track's prediction. None in `"all"` and `"largest"` modes and whenever the
+    /// chosen component is the largest.
+    pub fn larger_rival_px(&self) -> Option<usize> {
+        let chosen = self.component_index(self.chosen).map_or(0, |i| self.found[i].pixels);
+        self.found.iter().filter(|c| c.id != self.chosen).map(|c| c.pixels).max().filter(|&n| n > chosen)
+    }
+
     /// Whether pixel `k` (row-major) belongs to the component chosen by the last
     /// [`BlobFinder::largest`] (or `"largest"` measurement).
     pub fn in_chosen(&self, k: usize) -> bool {
@@ -696,6 +800,7 @@ mod tests {
             hysteresis_threshold: 0.5,
             join_gap_px: 0,
             track_join_gap_px: 0,
+            reacquire: ReacquireConfig::OFF,
         }
     }
 
@@ -958,6 +1063,91 @@ mod tests {
         assert!(!f.in_chosen(0));
         assert_eq!(f.largest(&vec![0.0; w * h], 0.85), Blob::default());
         assert!(!f.in_chosen(7 * w + 7));
+    }
+
+    #[test]
+    fn the_larger_rival_is_the_component_track_mode_passed_over() {
+        let (w, h) = (20, 10);
+        let mut hm = vec![0.0f32; w * h];
+        paint(&mut hm, w, &rect(0, 6, 0, 6), 1.0); // 36 px
+        paint(&mut hm, w, &rect(14, 18, 4, 8), 1.0); // 16 px
+        paint(&mut hm, w, &rect(8, 11, 8, 10), 1.0); // 6 px
+        let c = MeasureConfig { blob: BlobMode::Track, ..cfg() };
+        let mut f = BlobFinder::new(w, h);
+        // The track prefers the 16-pixel component: the 36-pixel one is its larger rival.
+        f.measure_preferring(&hm, &c, None, |k| Some(if k.pixels == 16 { 0.0 } else { 1.0 }));
+        assert_eq!(f.larger_rival_px(), Some(36));
+        // It prefers the 6-pixel one: the largest other one is still the rival.
+        f.measure_preferring(&hm, &c, None, |k| Some(if k.pixels == 6 { 0.0 } else { 1.0 }));
+        assert_eq!(f.larger_rival_px(), Some(36));
+        // It prefers the largest, or nothing is in its gate: no larger rival.
+        f.measure_preferring(&hm, &c, None, |k| Some(if k.pixels == 36 { 0.0 } else { 1.0 }));
+        assert_eq!(f.larger_rival_px(), None);
+        f.measure_preferring(&hm, &c, None, |_| None);
+        assert_eq!(f.larger_rival_px(), None);
+        // "largest" never has one; nor has an empty heatmap.
+        f.measure(&hm, &cfg_largest());
+        assert_eq!(f.larger_rival_px(), None);
+        f.measure_preferring(&vec![0.0; w * h], &c, None, |_| Some(0.0));
+        assert_eq!(f.larger_rival_px(), None);
+    }
+
+    #[test]
+    fn track_evidence_of_a_frame() {
+        use TrackEvidence::*;
+        // (blob px, rival px, accepted, gated) at ratio 1.5.
+        let of = |b, r, a, g| TrackEvidence::of_frame(b, r, a, g, 1.5);
+        assert_eq!(of(100, None, true, false), Agrees);
+        assert_eq!(of(100, Some(149), true, false), Agrees, "a rival under 1.5 times the blob");
+        assert_eq!(of(100, Some(150), true, false), Disagrees, "a rival 1.5 times the blob");
+        assert_eq!(of(100, Some(150), false, false), Disagrees, "whether the fix was taken or not");
+        assert_eq!(of(100, None, false, true), Disagrees, "the blob measured was gated");
+        assert_eq!(of(0, None, false, false), Silent, "no blob");
+        assert_eq!(of(100, None, false, false), Silent, "refused for another reason");
+        // At ratio 1 any larger rival disagrees.
+        assert_eq!(TrackEvidence::of_frame(100, Some(101), true, false, 1.0), Disagrees);
+    }
+
+    #[test]
+    fn reacquire_weighs_disagreeing_against_agreeing_time() {
+        use TrackEvidence::*;
+        let cfg = ReacquireConfig { after_s: 0.5, area_ratio: 1.5 };
+        let dt = 1.0 / 32.0; // exact in binary: the sums below are exact
+        let mut r = Reacquire::default();
+        let mut t = 0.0;
+        let mut feed = |r: &mut Reacquire, e, n: usize| {
+            (0..n)
+                .map(|_| {
+                    t += dt;
+                    r.observe(t, e, &cfg)
+                })
+                .position(|fired| fired)
+        };
+        // The first frame only sets the clock; 14 more disagreeing frames are 14/32 s < 0.5 s.
+        assert_eq!(feed(&mut r, Disagrees, 15), None);
+        // 10 agreeing frames take 10/32 s off; silent frames change nothing.
+        assert_eq!(feed(&mut r, Agrees, 10), None);
+        assert_eq!(feed(&mut r, Silent, 50), None);
+        // 4/32 s left: 12 more disagreeing frames reach 0.5 s (16/32), on the 12th.
+        assert_eq!(feed(&mut r, Disagrees, 20), Some(11));
+        // Then it starts again from 0: agreeing frames cannot store credit below it.
+        assert_eq!(feed(&mut r, Agrees, 100), None);
+        assert_eq!(feed(&mut r, Disagrees, 20), Some(15));
+        // A gap in the frames weighs MAX_FRAME_S at most.
+        let mut r = Reacquire::default();
+        assert!(!r.observe(0.0, Disagrees, &cfg) && !r.observe(10.0, Disagrees, &cfg));
+        assert!(!r.observe(10.0 + 0.25, Disagrees, &cfg), "0.2 + 0.25 s < 0.5 s");
+        assert!(r.observe(10.0 + 0.5, Disagrees, &cfg), "0.2 + 0.25 + 0.25 s");
+        // after_s = 0: never.
+        let mut r = Reacquire::default();
+        assert!((0..1000).all(|k| !r.observe(k as f64 * dt, Disagrees, &ReacquireConfig::OFF)));
+        // reset forgets the score and the clock.
+        let mut r = Reacquire::default();
+        for k in 0..16 {
+            r.observe(k as f64 * dt, Disagrees, &cfg);
+        }
+        r.reset();
+        assert!(!r.observe(16.0 * dt, Disagrees, &cfg) && !r.observe(17.0 * dt, Disagrees, &cfg));
     }
 
     #[test]

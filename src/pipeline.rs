@@ -43,7 +43,7 @@ use crate::frame::{AreaResizer, FrameRef};
 use crate::localise::{level_from_body, CameraModel, Fix};
 use crate::localise::{CameraConfig, LeaderConfig};
 use crate::measure::MeasureConfig;
-use crate::measure::{Blob, BlobFeatures, BlobFinder, Measurement};
+use crate::measure::{Blob, BlobFeatures, BlobFinder, Measurement, Reacquire, TrackEvidence};
 use crate::range::{RangeEstimator, RangeModel};
 use crate::segment::InferenceConfig;
 use crate::segment::{GainSource, OrtSegmenter, RangeModelSource, SegmentError, Segmenter, RANGE_MODEL_KEY};
@@ -161,12 +161,19 @@ pub struct StepRecord {
     /// The fix updated the filter by its bearing alone: its full 3-D fix was gated (its range
     /// disagreed with the track), the point on its line of sight at the track's range was not.
     pub bearing_only: bool,
+    /// The track was dropped at the end of this frame: a larger blob had outgrown its blob, or
+    /// its fixes were gated, for `measure.reacquire_after_s` on balance
+    /// ([`crate::measure::Reacquire`]); the next frame starts a track on the largest blob.
+    pub reacquired: bool,
     /// Set when the frame was refused (command zero).
     pub refusal: Option<Refusal>,
     /// Set when the frame gave no usable fix.
     pub rejection: Option<Rejection>,
     /// The blob measured in the heatmap (zero when refused).
     pub blob: Blob,
+    /// Pixels of the largest other blob, when it is larger than the measured one: in `"track"`
+    /// mode, a rival passed over for the track's prediction; None otherwise.
+    pub rival_px: Option<usize>,
     /// Features of that blob (soft mass, hysteresis area, bounding box, moments, border
     /// distance), whether or not it passed the gates; None when it was empty or the frame was
     /// refused. Reported only: nothing in the chain reads them.
@@ -219,6 +226,8 @@ pub struct Pipeline {
     measure_cfg: MeasureConfig,
     /// Label and flood-fill buffers of `measure.blob = "largest"`, sized for the model input.
     blob_finder: BlobFinder,
+    /// Whether a larger blob has outgrown the track's ("track" mode's false-lock breaker).
+    reacquire: Reacquire,
     camera: CameraModel,
     /// The fitted range model in force (config `"model"` and the model declares one); None:
     /// range from area.
@@ -334,6 +343,7 @@ impl Pipeline {
             segmenter,
             measure_cfg: cfg.measure.clone(),
             blob_finder: BlobFinder::new(w, h),
+            reacquire: Reacquire::default(),
             camera: CameraModel::new(w, h, cfg.camera, cfg.leader).with_blob_area_gain(gain),
             range_model,
             tracker: Tracker::new(cfg.track.clone()),
@@ -391,9 +401,11 @@ impl Pipeline {
         r.attitude_rad = None;
         r.detected = false;
         r.bearing_only = false;
+        r.reacquired = false;
         r.refusal = None;
         r.rejection = None;
         r.blob = Blob::default();
+        r.rival_px = None;
         r.blob_features = None;
         r.leader_cam_m = None;
         r.range_source = None;
@@ -414,6 +426,40 @@ impl Pipeline {
             self.track_cfg.max_range_m
         } else {
             self.track_cfg.acquire_max_range_m
+        }
+    }
+
+    /// Weighs this frame's evidence for the track it started with (when it started with one)
+    /// and drops the track when a larger blob has outgrown it ([`Reacquire`]): the record then
+    /// says `searching`, with no estimate, and the next frame measures the largest blob.
+    fn weigh_track(&mut self, t: f64, held_track: bool) {
+        if !held_track {
+            self.reacquire.reset();
+            return;
+        }
+        let r = &self.record;
+        let gated = r.rejection == Some(Rejection::Gated);
+        let evidence = TrackEvidence::of_frame(
+            r.blob.pixels,
+            r.rival_px,
+            r.detected,
+            gated,
+            self.measure_cfg.reacquire.area_ratio,
+        );
+        if self.reacquire.observe(t, evidence, &self.measure_cfg.reacquire) {
+            tracing::info!(
+                frame = r.frame,
+                blob_px = r.blob.pixels,
+                rival_px = r.rival_px,
+                "the track's blob has been outgrown or gated for measure.reacquire_after_s; track dropped, the largest blob is measured next"
+            );
+            self.tracker.reset();
+            self.reacquire.reset();
+            let r = &mut self.record;
+            r.reacquired = true;
+            r.track = self.tracker.state();
+            r.leader_body_m = None;
+            r.leader_vel_body_mps = None;
         }
     }
 
@@ -471,6 +517,7 @@ impl Pipeline {
         let level = attitude.map(|[roll, pitch]| level_from_body(roll, pitch));
         let max_range_m = self.usable_max_range_m();
         let mut fix = None;
+        let mut held_track = false;
         if self.record.refusal.is_none() {
             // "track" mode: score each blob by where it would put the leader against the
             // track's prediction (`locate`, as for the chosen blob below). The track is
@@ -495,6 +542,8 @@ impl Pipeline {
                 (cam.z > track_cfg.min_range_m).then(|| camera.leader_pixels(&cam, level.as_ref()))
             });
             let measured = self.blob_finder.measure_preferring(&self.heatmap, &self.measure_cfg, expected_px, cost);
+            self.record.rival_px = self.blob_finder.larger_rival_px();
+            held_track = prediction.is_some();
             self.record.blob_features = self.blob_finder.features();
             match measured {
                 Measurement::NonFinite { index } => {
@@ -544,6 +593,7 @@ impl Pipeline {
         marks.end(Stage::Localise);
 
         self.finish_track(t, body_fix);
+        self.weigh_track(t, held_track);
         marks.end(Stage::Track);
 
         if self.record.refusal.is_none() {
@@ -558,6 +608,7 @@ impl Pipeline {
     /// Forgets the track (for a source restart).
     pub fn reset_track(&mut self) {
         self.tracker.reset();
+        self.reacquire.reset();
     }
 }
 
@@ -721,6 +772,65 @@ pub(crate) mod tests {
                 assert_eq!((rt.blob, rt.track), (rl.blob, rl.track), "frame {k}: the same while there is one blob");
             }
         }
+    }
+
+    #[test]
+    fn a_track_held_on_a_small_blob_lets_go_of_it_when_a_larger_one_outgrows_it() {
+        // The track starts on a far, small blob (4 m); from frame 10 a blob four times its
+        // size (2 m away, well off to the side) is in every frame too. "track" keeps the small
+        // one while it is in the gate; re-acquisition drops it after reacquire_after_s (0.5 s
+        // by default) and starts a track on the larger blob.
+        let cfg = Config::defaults(Path::new("/"));
+        assert_eq!((cfg.measure.reacquire.after_s, cfg.measure.reacquire.area_ratio), (0.5, 1.5), "the defaults");
+        let mut off_cfg = cfg.clone();
+        off_cfg.measure.reacquire = crate::measure::ReacquireConfig::OFF;
+        let (mut on, mut off) = (pipeline_with(cfg.clone()), pipeline_with(off_cfg));
+        let (w, h) = on.input_size();
+        let small = frame_with_leader(&on, &Vector3::new(4.0, -0.9, 0.0));
+        let large = frame_with_leader(&on, &Vector3::new(2.0, 0.5, 0.0));
+        let (small_px, large_px) = [&small, &large].map(|f| f.iter().filter(|&&v| v == 240).count()).into();
+        assert!(large_px as f64 >= 1.5 * small_px as f64, "{small_px} {large_px}");
+        let both: Vec<u8> = small.iter().zip(&large).map(|(&a, &b)| a.max(b)).collect();
+        let fps = 32.0; // frame times exact in binary: the 0.5 s is reached exactly
+        let (mut dropped_at, mut on_large_at) = (None, None);
+        for k in 0..90u64 {
+            let luma = if k < 10 { &small } else { &both };
+            let t = k as f64 / fps;
+            let ro = on.step(FrameRef::new(luma, w, h, t, k).unwrap()).clone();
+            let rf = off.step(FrameRef::new(luma, w, h, t, k).unwrap()).clone();
+            // Without re-acquisition the track keeps the small blob, the larger one its rival.
+            assert_eq!(rf.blob.pixels, small_px, "frame {k}: {rf:?}");
+            assert!(!rf.reacquired);
+            if k >= 10 {
+                assert_eq!(rf.rival_px, Some(large_px), "frame {k}");
+            }
+            if ro.reacquired {
+                assert_eq!(dropped_at, None, "dropped once, at frame {k}");
+                dropped_at = Some(k);
+                assert_eq!(ro.track, TrackState::Searching, "{ro:?}");
+                assert!(ro.leader_body_m.is_none() && !ro.commanding(), "no estimate, no command: {ro:?}");
+            }
+            match dropped_at {
+                None => assert_eq!(ro.blob.pixels, small_px, "frame {k}: {ro:?}"),
+                Some(d) if k > d => {
+                    assert_eq!(ro.blob.pixels, large_px, "frame {k}: the larger blob, measured after the drop");
+                    assert_eq!(ro.rival_px, None);
+                    if ro.track == TrackState::Tracking && on_large_at.is_none() {
+                        on_large_at = Some(k);
+                    }
+                }
+                Some(_) => {}
+            }
+        }
+        // Frame 10 is the first to disagree and weighs its 1/32 s: the 16th, frame 25, makes 0.5 s.
+        let dropped_at = dropped_at.expect("the track was dropped");
+        assert_eq!(dropped_at, 10 + (0.5 * fps) as u64 - 1, "dropped at frame {dropped_at}");
+        // The new track confirms as any does, then tracks the larger blob.
+        let confirm = cfg.track.confirm_fixes as u64;
+        assert_eq!(on_large_at, Some(dropped_at + confirm), "tracking the larger blob from frame {on_large_at:?}");
+        let last = on.step(FrameRef::new(&both, w, h, 3.0, 90).unwrap()).clone();
+        let body = last.leader_body_m.expect("a track");
+        assert!((body - Vector3::new(2.0, 0.5, 0.0)).norm() < 0.3, "{body}");
     }
 
     #[test]

@@ -5,11 +5,15 @@
 //! - `t` (s, from the frame), `frame` (index), `detected` (a fix reached the filter and was
 //!   accepted, in full or for its bearing alone), `bearing_only` (true when the filter took
 //!   the fix for its bearing alone: its range disagreed with the track; [`crate::track`]),
+//!   `reacquired` (true when the track was dropped at the end of the frame because a larger
+//!   blob had outgrown its own, or its fixes were gated, for `measure.reacquire_after_s`;
+//!   [`crate::measure::Reacquire`]),
 //!   `refused` (null, or why the frame was refused: "bad_frame", "inference_failed",
 //!   "non_finite_heatmap"), `rejected` (null, or why there was no fix: "too_small",
 //!   "too_large", "range_out_of_bounds", "beyond_acquire_range", "gated");
 //! - `centroid_px` [x, y] (pixels of the model input), `area_frac` (A_t), `pixels` (count above
-//!   threshold);
+//!   threshold), `rival_px` (pixels of the largest other blob when it is larger than this one:
+//!   in "track" mode, one passed over for the track's prediction; else null);
 //! - `blob_features` (null when there is no blob or the frame was refused): {`area_px`,
 //!   `soft_mass`, `hysteresis_px`, `bbox_w_px`, `bbox_h_px`, `major_std_px`, `minor_std_px`,
 //!   `major_angle_rad`, `border_px`}, pixels of the model input and radians, as documented on
@@ -29,7 +33,7 @@
 //!
 //! Issue 13 added `bearing_only`, `range_source` and `range_std_frac`, so that a fitted range
 //! model and the bearing-only updates can be told apart from range from area and full fixes in
-//! a replay or a flight log.
+//! a replay or a flight log. Issue 12's track re-acquisition added `reacquired` and `rival_px`.
 
 use std::io::{self, Write};
 
@@ -72,7 +76,11 @@ fn string(w: &mut impl Write, s: Option<&str>) -> io::Result<()> {
 pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     w.write_all(b"{\"t\":")?;
     num(w, r.t_s)?;
-    write!(w, ",\"frame\":{},\"detected\":{},\"bearing_only\":{},\"refused\":", r.frame, r.detected, r.bearing_only)?;
+    write!(
+        w,
+        ",\"frame\":{},\"detected\":{},\"bearing_only\":{},\"reacquired\":{},\"refused\":",
+        r.frame, r.detected, r.bearing_only, r.reacquired
+    )?;
     string(w, r.refusal.map(|x| x.as_str()))?;
     w.write_all(b",\"rejected\":")?;
     string(w, r.rejection.map(|x| x.as_str()))?;
@@ -90,9 +98,13 @@ pub fn write_record(w: &mut impl Write, r: &StepRecord) -> io::Result<()> {
     w.write_all(b",\"area_frac\":")?;
     if r.refusal.is_none() {
         num(w, r.blob.area_frac)?;
-        write!(w, ",\"pixels\":{}", r.blob.pixels)?;
+        write!(w, ",\"pixels\":{},\"rival_px\":", r.blob.pixels)?;
+        match r.rival_px {
+            Some(n) => write!(w, "{n}")?,
+            None => w.write_all(b"null")?,
+        }
     } else {
-        w.write_all(b"null,\"pixels\":null")?;
+        w.write_all(b"null,\"pixels\":null,\"rival_px\":null")?;
     }
     w.write_all(b",\"blob_features\":")?;
     match r.blob_features.as_ref().filter(|_| r.refusal.is_none()) {
@@ -185,6 +197,8 @@ mod tests {
             "frame",
             "detected",
             "bearing_only",
+            "reacquired",
+            "rival_px",
             "range_source",
             "range_std_frac",
             "centroid_px",
@@ -255,7 +269,8 @@ mod tests {
         assert_eq!((v["range_source"].as_str(), v["range_std_frac"].as_f64()), (Some("fitted"), Some(0.0625)));
         // The documented order: bearing_only after detected, the range keys after leader_cam_m.
         let at = |k: &str| s.find(&format!("\"{k}\":")).unwrap();
-        assert!(at("detected") < at("bearing_only") && at("bearing_only") < at("refused"), "{s}");
+        assert!(at("detected") < at("bearing_only") && at("bearing_only") < at("reacquired"), "{s}");
+        assert!(at("reacquired") < at("refused") && at("pixels") < at("rival_px"), "{s}");
         assert!(
             at("leader_cam_m") < at("range_source")
                 && at("range_source") < at("range_std_frac")

@@ -120,3 +120,25 @@ def project_config(over: dict[str, Any] | None = None) -> dict[str, Any]:
             cfg = tomllib.load(fh)
         absolutise(cfg, REPO_ROOT)
     return merge_config(cfg, over or {})
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``--set SECTION.KEY=VALUE`` (VALUE a TOML value: 2, 0.5, "track", true) as a nested
+    table of the binary's config; raises ValueError naming a malformed one."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        path = key.strip().split(".")
+        if not sep or len(path) < 2 or not all(path):
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"--set {item!r}: {value.strip()!r} is not a TOML value ({e})") from None
+        node = out
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = v
+    return out

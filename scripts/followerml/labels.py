@@ -298,14 +298,15 @@ def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_
 
 
 def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | None = None,
-                   fps: float = 30.0) -> dict:
+                   fps: float = 30.0, overrides: dict | None = None) -> dict:
     """The flight chain on the real clip: all 665 frames in order (64x48, the binary's own resize
     to the model input) through ``follower replay`` with the project's config and ``model``, so
     with its track mode, track join and gates. On each labelled frame the telemetry's fix is
     scored: "hit" when the filter took a fix whose centroid lies in the box, "wrong" when it took
     one outside, "miss" when it took none; "far" counts the frames whose taken fix lies more than
     ``evaluate.FAR_PX`` from the box. Unlike :func:`webcam_metrics` (every blob, largest wins),
-    this is what the follower would steer by, the track included."""
+    this is what the follower would steer by, the track included. ``overrides`` ({section: {key:
+    value}}) are set over the project's config, the model's keys last."""
     import subprocess
     import tempfile
 
@@ -313,8 +314,9 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
 
     exe = binary or flightbin.find_binary(required=True)
     w, h = model_size(model)
-    cfg = flightbin.project_config({"inference": {"model": str(Path(model).resolve()), "input_width": w,
-                                                  "input_height": h}})
+    over = {k: dict(v) for k, v in (overrides or {}).items()}
+    over.setdefault("inference", {}).update({"model": str(Path(model).resolve()), "input_width": w, "input_height": h})
+    cfg = flightbin.project_config(over)
     cam = video.read_webcam_zip()
     with tempfile.TemporaryDirectory(prefix="label_flight_") as tmp:
         d = Path(tmp)
@@ -352,7 +354,9 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
     return {"model": str(model), "input_size": [w, h], "frames_replayed": len(rows), "labelled": len(labels),
             **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
             "miss_rate": counts["miss"] / n, "far_rate": counts["far"] / n,
-            "config": {"measure.blob": cfg.get("measure", {}).get("blob"), "fps": fps}, "per_frame": per_frame}
+            "config": {"measure.blob": cfg.get("measure", {}).get("blob"), "fps": fps,
+                       **{f"{k}.{kk}": vv for k, v in (overrides or {}).items() for kk, vv in v.items()}},
+            "per_frame": per_frame}
 
 
 def one_line(r: dict) -> str:
@@ -415,6 +419,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
                                        "the labelled frames")
     pf.add_argument("models", nargs="+", type=Path)
     pf.add_argument("--json", type=Path, default=None)
+    pf.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config value over config/follower.toml (repeatable; VALUE in TOML, e.g. "
+                         "measure.reacquire_after_s=0.0)")
     pm = sub.add_parser("compare", help="where models fire on labelled frames, side by side, as one PNG "
                                         "(default: frames where the first model has a far false positive)")
     pm.add_argument("models", nargs="+", type=Path)
@@ -461,8 +468,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.label_cmd == "flight":
         flights = []
+        from .flightbin import parse_set
+
+        overrides = parse_set(args.set)
         for m in args.models:
-            r = flight_metrics(m)
+            r = flight_metrics(m, overrides=overrides)
             print(f"{Path(m).name}: flight pick on {r['present']} labelled frames: hit {100 * r['hit_rate']:.1f}% "
                   f"({r['hit']}), wrong {r['wrong']} ({r['far']} far), no fix {r['miss']} "
                   f"[{r['frames_replayed']} frames replayed, blob mode {r['config']['measure.blob']}]")

@@ -43,6 +43,8 @@ from .metrics import GOAL, PAPER
 from .range_study import fix_errors
 from .runner import SimError, run
 
+from followerml.flightbin import parse_set
+
 SCEN_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 ESTIMATORS = binmod.RANGE_ESTIMATORS
 
@@ -112,28 +114,6 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool, ideal: boo
             cells.append(" / ".join(vals))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``--set SECTION.KEY=VALUE`` (VALUE a TOML value: 2, 0.5, "track", true) as a nested
-    table of the binary's config; raises ValueError naming a malformed one."""
-    import tomllib
-
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        path = key.strip().split(".")
-        if not sep or len(path) < 2 or not all(path):
-            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
-        try:
-            v = tomllib.loads(f"v = {value.strip()}")["v"]
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"--set {item!r}: {value.strip()!r} is not a TOML value ({e})") from None
-        node = out
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-        node[path[-1]] = v
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

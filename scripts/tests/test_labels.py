@@ -191,3 +191,19 @@ def test_the_flight_binary_keeps_the_shipped_models_track_on_the_real_clip() -> 
     assert r["hit_rate"] >= 0.95, f"hit {r['hit']} of {r['present']}, wrong {r['wrong']}, no fix {r['miss']}"
     assert r["far"] <= 2, f"{r['far']} fixes far from the leader"
     assert r["config"]["measure.blob"] == "track"
+
+
+@needs_clip
+def test_label_flight_sets_config_values_over_the_projects() -> None:
+    """``label flight --set``: the values reach the binary (one it refuses fails the replay, naming
+    the key) and are recorded beside the figures."""
+    from followerml import flightbin
+
+    exe, model = flightbin.find_binary(), paths.MODELS_DIR / "follower_siamese_96x72.onnx"
+    if exe is None or not model.is_file():
+        pytest.skip("needs the follower binary and the shipped model (scripts/setup.sh)")
+    bad = flightbin.parse_set(["measure.reacquire_area_ratio=0.5"])
+    with pytest.raises(RuntimeError, match="measure.reacquire_area_ratio"):
+        labels.flight_metrics(model, binary=exe, overrides=bad)
+    r = labels.flight_metrics(model, binary=exe, overrides=flightbin.parse_set(["measure.reacquire_after_s=0.0"]))
+    assert r["config"]["measure.reacquire_after_s"] == 0.0 and r["present"] >= 150
