@@ -1,7 +1,7 @@
 """The campaign's record of its checkpoints on the labelled webcam frames
 (``models/CAMPAIGN/webcam_eval.json``), which ``scripts/campaign eval`` appends to: one entry per
-scoring, with the passes each run had done, the date, a note, and what ``followerml label
-eval`` and ``followerml label flight`` wrote. Those are the figures issue 12 tunes the campaign
+scoring, with the passes each run had done, the date, a note, what ``followerml label eval`` and
+``followerml label flight`` wrote, and the greenscreen pixel figures of ``followerml evaluate``. Those are the figures issue 12 tunes the campaign
 on, so the file keeps every entry and never rewrites an earlier one."""
 
 from __future__ import annotations
@@ -27,11 +27,37 @@ def new_record(campaign: str) -> dict[str, Any]:
             "history": []}
 
 
+def greenscreen_figures(evaluated: dict) -> dict[str, Any]:
+    """The pixel figures of each run in what ``followerml evaluate --json`` wrote (issue 12's
+    first done-when: F1 at h_m), with the best F1 along the run group's precision/recall curve
+    beside them (how far the operating point is from the curve's best)."""
+    def best_f1(curve: dict) -> dict[str, float]:
+        f1 = [2 * p * r / (p + r) if p + r > 0 else 0.0 for p, r in zip(curve["precision"], curve["recall"])]
+        i = max(range(len(f1)), key=f1.__getitem__)
+        return {"threshold": curve["threshold"][i], "f1": f1[i], "precision": curve["precision"][i],
+                "recall": curve["recall"][i]}
+
+    runs = evaluated.get("runs") or {}
+    if not runs:
+        raise ValueError("the greenscreen evaluation holds no run")
+    groups = evaluated.get("groups") or {}
+    out: dict[str, Any] = {"what": f"followerml evaluate, {evaluated.get('test_pairs_per_fold')} test pairs per greenscreen "
+                                   f"fold block, h_m {evaluated.get('h_m')}; in-training figures unless held_out",
+                           "runs": {}}
+    for run, r in runs.items():
+        at = {k: r["at_h_m"][k] for k in ("precision", "recall", "f1", "frames_with_far_fp")}
+        g = groups.get(f"ws={r.get('ws')}")
+        out["runs"][Path(run).name] = {"ws": r.get("ws"), "passes": r.get("passes"), "held_out": r.get("held_out"),
+                                       "at_h_m": at, **({"best_on_curve": best_f1(g["curve"])} if g else {})}
+    return out
+
+
 def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight: Sequence[dict], note: str,
-          date: str | None = None) -> dict[str, Any]:
+          date: str | None = None, greenscreen: dict | None = None) -> dict[str, Any]:
     """One scoring: ``label_eval`` is what ``label eval --json`` wrote (both models),
-    ``label_flight`` what each ``label flight --json`` wrote. Raises ValueError when a run's
-    passes are missing or a file holds no model."""
+    ``label_flight`` what each ``label flight --json`` wrote, ``greenscreen`` (optional) what
+    ``followerml evaluate --json`` wrote. Raises ValueError when a run's passes are missing or a
+    file holds no model."""
     missing = [n for n in RUNS if not isinstance(passes.get(n), int)]
     if missing:
         raise ValueError(f"no passes for {', '.join(missing)}")
@@ -45,6 +71,8 @@ def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight:
                            "label_eval": evals, "label_flight": flights}
     if campaign in PAST_THE_SHIPPED:
         out["past_the_shipped"] = PAST_THE_SHIPPED[campaign]
+    if greenscreen is not None:
+        out["greenscreen_test_banks"] = greenscreen_figures(greenscreen)
     return out
 
 
@@ -62,12 +90,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-dir", required=True, type=Path,
                     help="where label_eval.json and label_flight_NAME.json were written")
     ap.add_argument("--note", default="")
+    ap.add_argument("--greenscreen", type=Path, default=None,
+                    help="what followerml evaluate --json wrote for the same checkpoints (optional)")
     a = ap.parse_args(argv)
     models = Path("models") / a.campaign
     try:
         passes = {n: json.loads((models / n / "progress.json").read_text())["passes_done"] for n in RUNS}
         new = entry(a.campaign, passes, json.loads((a.eval_dir / "label_eval.json").read_text()),
-                    [json.loads((a.eval_dir / f"label_flight_{n}.json").read_text()) for n in RUNS], a.note)
+                    [json.loads((a.eval_dir / f"label_flight_{n}.json").read_text()) for n in RUNS], a.note,
+                    greenscreen=json.loads(a.greenscreen.read_text()) if a.greenscreen else None)
     except (OSError, KeyError, ValueError) as e:
         print(f"campaign eval: {e}", file=sys.stderr)
         return 1

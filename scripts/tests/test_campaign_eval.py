@@ -59,3 +59,22 @@ def test_the_cli_reads_progress_and_eval_files(tmp_path: Path, monkeypatch: pyte
     assert campaign_eval.main(["--campaign", "c9", "--eval-dir", str(ev), "--note", "n"]) == 0
     doc = json.loads((tmp_path / "models" / "c9" / "webcam_eval.json").read_text())
     assert doc["history"][0]["campaign_passes"] == {"siamese": 10, "baseline": 20}
+
+
+def test_greenscreen_figures_take_each_run_and_its_groups_best_f1() -> None:
+    curve = {"threshold": [0.0, 0.5, 0.85], "precision": [0.1, 0.5, 0.6], "recall": [1.0, 0.5, 0.3]}
+    at = {"precision": 0.6, "recall": 0.3, "f1": 0.4, "frames_with_far_fp": 7, "fp_pixels": 1}
+    evaluated = {"h_m": 0.85, "test_pairs_per_fold": 500, "groups": {"ws=0.1": {"curve": curve}},
+                 "runs": {"out/x/campaign2_siamese": {"ws": 0.1, "passes": 10, "held_out": False, "at_h_m": at},
+                          "out/x/campaign2_baseline": {"ws": 0.0, "passes": 12, "held_out": False, "at_h_m": at}}}
+    g = campaign_eval.greenscreen_figures(evaluated)
+    s = g["runs"]["campaign2_siamese"]
+    assert s["at_h_m"] == {"precision": 0.6, "recall": 0.3, "f1": 0.4, "frames_with_far_fp": 7}
+    # F1 along the curve: 0.18, 0.5, 0.4: the best is at 0.5.
+    assert s["best_on_curve"]["threshold"] == 0.5 and s["best_on_curve"]["f1"] == pytest.approx(0.5)
+    assert "best_on_curve" not in g["runs"]["campaign2_baseline"], "no ws=0.0 group to read"
+    e = campaign_eval.entry("campaign2", {"siamese": 1, "baseline": 2}, _eval("s", "b"), [_flight("s"), _flight("b")],
+                            "", greenscreen=evaluated)
+    assert e["greenscreen_test_banks"] == g
+    with pytest.raises(ValueError, match="no run"):
+        campaign_eval.greenscreen_figures({"runs": {}})
