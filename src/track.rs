@@ -32,7 +32,12 @@
 //! A run of fixes whose full 3-D fix is gated for `reinit_after_s` (every frame with a fix,
 //! none accepted in full: bearing-only updates count in the run) means the leader is somewhere
 //! the filter did not expect (a false track, a jump, or a range that has drifted): the track
-//! restarts on the latest fix.
+//! restarts on the latest fix, if that fix is one the run vouches for. A bearing-only fix is:
+//! the run says the range has drifted, and the fix has the track's bearing. A fix gated in
+//! bearing too only when the fixes gated in bearing have themselves run for `reinit_after_s`:
+//! otherwise a run of bearing-only updates (the leader's blob cut by the image border, say)
+//! would hand the track to the first blob elsewhere that the next frame offers, which on the
+//! labelled webcam frames was a patch of background in the opposite corner.
 //!
 //! A new track is not acted on at once: it is `confirming` until `confirm_fixes` consecutive
 //! frames have given fixes that the filter accepted (in full or for their bearing). A single false detection (a blob of
@@ -165,8 +170,11 @@ pub struct Tracker {
     t: f64,
     /// Time of the last accepted fix.
     t_fix: f64,
-    /// Start of the current run of frames whose fixes were all gated, if any.
+    /// Start of the current run of frames whose fixes were all gated in full (bearing-only
+    /// updates included), if any.
     gated_since: Option<f64>,
+    /// Start of the current run of frames whose fixes were gated in bearing too, if any.
+    rejected_since: Option<f64>,
     /// Consecutive accepted fixes of the track being confirmed.
     confirmations: u32,
 }
@@ -210,6 +218,7 @@ impl Tracker {
             t: 0.0,
             t_fix: 0.0,
             gated_since: None,
+            rejected_since: None,
             confirmations: 0,
         }
     }
@@ -242,20 +251,33 @@ impl Tracker {
                 self.initialise(t, o.position_m, o.covariance);
                 FixOutcome::Initialised
             }
-            (true, Some(o)) => match self.update(t, &o) {
-                // Consistently gated (or taken for the bearing alone: the range disagrees) for
-                // reinit_after_s: the leader is elsewhere now.
-                FixOutcome::Gated { .. } | FixOutcome::BearingOnly { .. }
-                    if t - *self.gated_since.get_or_insert(t) >= self.cfg.reinit_after_s =>
-                {
-                    self.initialise(t, o.position_m, o.covariance);
-                    FixOutcome::Initialised
+            (true, Some(o)) => {
+                let reinit = self.cfg.reinit_after_s;
+                match self.update(t, &o) {
+                    // Taken for the bearing alone (the range disagrees), after a run of fixes
+                    // gated in full for reinit_after_s: the range has drifted; restart on it.
+                    FixOutcome::BearingOnly { .. } if t - *self.gated_since.get_or_insert(t) >= reinit => {
+                        self.initialise(t, o.position_m, o.covariance);
+                        FixOutcome::Initialised
+                    }
+                    // Gated in bearing too: only a run of such fixes says the leader is there.
+                    FixOutcome::Gated { .. } if {
+                        self.gated_since.get_or_insert(t);
+                        t - *self.rejected_since.get_or_insert(t) >= reinit
+                    } =>
+                    {
+                        self.initialise(t, o.position_m, o.covariance);
+                        FixOutcome::Initialised
+                    }
+                    other => other,
                 }
-                other => other,
-            },
+            }
         };
         if !matches!(outcome, FixOutcome::Gated { .. } | FixOutcome::BearingOnly { .. }) {
             self.gated_since = None;
+        }
+        if !matches!(outcome, FixOutcome::Gated { .. }) {
+            self.rejected_since = None;
         }
         self.state = match outcome {
             FixOutcome::Initialised => {
@@ -316,6 +338,7 @@ impl Tracker {
         self.t = t;
         self.t_fix = t;
         self.gated_since = None;
+        self.rejected_since = None;
     }
 
     fn predict(&mut self, dt: f64) {
@@ -652,6 +675,32 @@ mod tests {
             assert!(!matches!(out, FixOutcome::Initialised | FixOutcome::Gated { .. }), "k = {k}: {out:?}");
             assert_eq!(t.state(), TrackState::Tracking, "k = {k}");
         }
+    }
+
+    #[test]
+    fn a_run_of_bearing_only_updates_does_not_hand_the_track_to_a_fix_elsewhere() {
+        // The webcam case: the leader's fixes are taken for their bearing for 0.2 s (its blob cut
+        // by the border reads too far), then it vanishes and a blob elsewhere is offered.
+        let doubled = CAMERA + (leader() - CAMERA) * 2.0;
+        let elsewhere = CAMERA + (leader() + Vector3::new(0.0, 1.0, 0.0) - CAMERA) * 2.0;
+        let mut t = tracked();
+        for k in 11..15 {
+            assert!(matches!(t.step(k as f64 * 0.05, seen(doubled)), FixOutcome::BearingOnly { .. }), "k = {k}");
+        }
+        // 0.75 s: 0.2 s after the run began, the fix elsewhere is gated; at 0.80 s, 0.25 s after
+        // it began, it is gated still (its own run is 0.05 s old) ...
+        let outcomes: Vec<_> = (15..21).map(|k| t.step(k as f64 * 0.05, seen(elsewhere))).collect();
+        assert!(outcomes[..5].iter().all(|o| matches!(o, FixOutcome::Gated { .. })), "{outcomes:?}");
+        // ... and after reinit_after_s of fixes gated in bearing (0.75 .. 1.00 s) the track restarts on it.
+        assert_eq!(outcomes[5], FixOutcome::Initialised, "{outcomes:?}");
+        assert!((t.position().unwrap() - elsewhere).norm() < 1e-6);
+        // A bearing-only fix after gated ones restarts on itself once the whole run is long
+        // enough: the run of fixes gated in full counts both.
+        let mut t = tracked();
+        assert!(matches!(t.step(0.55, seen(elsewhere)), FixOutcome::Gated { .. }));
+        let outcomes: Vec<_> = (12..17).map(|k| t.step(k as f64 * 0.05, seen(doubled))).collect();
+        assert!(outcomes[..4].iter().all(|o| matches!(o, FixOutcome::BearingOnly { .. })), "{outcomes:?}");
+        assert_eq!(outcomes[4], FixOutcome::Initialised, "0.55 .. 0.80 s: {outcomes:?}");
     }
 
     #[test]
