@@ -253,23 +253,23 @@ impl Tracker {
             }
             (true, Some(o)) => {
                 let reinit = self.cfg.reinit_after_s;
-                match self.update(t, &o) {
+                let outcome = self.update(t, &o);
+                let restart = match outcome {
                     // Taken for the bearing alone (the range disagrees), after a run of fixes
                     // gated in full for reinit_after_s: the range has drifted; restart on it.
-                    FixOutcome::BearingOnly { .. } if t - *self.gated_since.get_or_insert(t) >= reinit => {
-                        self.initialise(t, o.position_m, o.covariance);
-                        FixOutcome::Initialised
-                    }
+                    FixOutcome::BearingOnly { .. } => t - *self.gated_since.get_or_insert(t) >= reinit,
                     // Gated in bearing too: only a run of such fixes says the leader is there.
-                    FixOutcome::Gated { .. } if {
+                    FixOutcome::Gated { .. } => {
                         self.gated_since.get_or_insert(t);
                         t - *self.rejected_since.get_or_insert(t) >= reinit
-                    } =>
-                    {
-                        self.initialise(t, o.position_m, o.covariance);
-                        FixOutcome::Initialised
                     }
-                    other => other,
+                    _ => false,
+                };
+                if restart {
+                    self.initialise(t, o.position_m, o.covariance);
+                    FixOutcome::Initialised
+                } else {
+                    outcome
                 }
             }
         };
