@@ -29,21 +29,11 @@ mkdir -p out/runs
 scripts/campaign run
 scripts/campaign wait
 
-recipe_args "$FOLD_PASSES"
-fold() { # w_s, fold
-  local name=fold$2_ws$1
-  [ -f "out/runs/$name/final.pt" ] && { echo "train_models: $name already trained"; return 0; }
-  echo "train_models: training $name"
-  ml train "${RECIPE[@]}" --ws "$1" --fold "$2" --passes "$FOLD_PASSES" --out "out/runs/$name" --resume \
-    > "out/runs/$name.log" 2>&1
-}
-throttle() { while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done; }
-for k in 0 1 2 3; do
-  for ws in 0 0.1; do fold "$ws" "$k" & throttle; done
-done
-wait
-
-ml evaluate out/runs/fold*_ws* --json models/eval.json --plot models/pr.png --test-pairs "$TEST_PAIRS"
+# Steps 2 and 3: scripts/crossval (resumable from models/crossval/ like the campaign).
+export FOLD_PASSES TEST_PAIRS JOBS
+scripts/crossval run
+scripts/crossval wait
+scripts/crossval evaluate
 for m in siamese baseline; do
   ml export "out/runs/${CAMPAIGN}_$m/final.pt" "models/follower_${m}_96x72.onnx" --eval models/eval.json
 done
