@@ -32,12 +32,15 @@
 //! A run of fixes whose full 3-D fix is gated for `reinit_after_s` (every frame with a fix,
 //! none accepted in full: bearing-only updates count in the run) means the leader is somewhere
 //! the filter did not expect (a false track, a jump, or a range that has drifted): the track
-//! restarts on the latest fix, if that fix is one the run vouches for. A bearing-only fix is:
-//! the run says the range has drifted, and the fix has the track's bearing. A fix gated in
-//! bearing too only when the fixes gated in bearing have themselves run for `reinit_after_s`:
-//! otherwise a run of bearing-only updates (the leader's blob cut by the image border, say)
-//! would hand the track to the first blob elsewhere that the next frame offers, which on the
-//! labelled webcam frames was a patch of background in the opposite corner.
+//! restarts on the latest fix, if that fix is one the run vouches for. A bearing-only fix is,
+//! `reinit_after_s` after the first bearing-only update of the run: the range has drifted, and
+//! the fix has the track's bearing. A fix gated in bearing too is when the fixes gated in
+//! bearing have themselves run for `reinit_after_s`. Each kind counts its own run: otherwise a
+//! run of bearing-only updates (the leader's blob cut by the image border, say) would hand the
+//! track to the first blob elsewhere that the next frame offers, and a run of gated fixes (the
+//! leader, after the track drifted) would hand it to a blob whose bearing the grown gate let in
+//! for a frame or two. On the labelled webcam frames both happened, with a patch of background
+//! in a top corner as the other blob.
 //!
 //! A new track is not acted on at once: it is `confirming` until `confirm_fixes` consecutive
 //! frames have given fixes that the filter accepted (in full or for their bearing). A single false detection (a blob of
@@ -170,9 +173,9 @@ pub struct Tracker {
     t: f64,
     /// Time of the last accepted fix.
     t_fix: f64,
-    /// Start of the current run of frames whose fixes were all gated in full (bearing-only
-    /// updates included), if any.
-    gated_since: Option<f64>,
+    /// Start of the current run of frames with no fix accepted in full that began with a
+    /// bearing-only update (fixes gated in bearing too continue it but do not start it), if any.
+    bearing_run_since: Option<f64>,
     /// Start of the current run of frames whose fixes were gated in bearing too, if any.
     rejected_since: Option<f64>,
     /// Consecutive accepted fixes of the track being confirmed.
@@ -217,7 +220,7 @@ impl Tracker {
             p: Matrix6::identity(),
             t: 0.0,
             t_fix: 0.0,
-            gated_since: None,
+            bearing_run_since: None,
             rejected_since: None,
             confirmations: 0,
         }
@@ -255,14 +258,11 @@ impl Tracker {
                 let reinit = self.cfg.reinit_after_s;
                 let outcome = self.update(t, &o);
                 let restart = match outcome {
-                    // Taken for the bearing alone (the range disagrees), after a run of fixes
-                    // gated in full for reinit_after_s: the range has drifted; restart on it.
-                    FixOutcome::BearingOnly { .. } => t - *self.gated_since.get_or_insert(t) >= reinit,
+                    // Taken for the bearing alone (the range disagrees), reinit_after_s after the
+                    // first of a run of such updates: the range has drifted; restart on it.
+                    FixOutcome::BearingOnly { .. } => t - *self.bearing_run_since.get_or_insert(t) >= reinit,
                     // Gated in bearing too: only a run of such fixes says the leader is there.
-                    FixOutcome::Gated { .. } => {
-                        self.gated_since.get_or_insert(t);
-                        t - *self.rejected_since.get_or_insert(t) >= reinit
-                    }
+                    FixOutcome::Gated { .. } => t - *self.rejected_since.get_or_insert(t) >= reinit,
                     _ => false,
                 };
                 if restart {
@@ -274,7 +274,7 @@ impl Tracker {
             }
         };
         if !matches!(outcome, FixOutcome::Gated { .. } | FixOutcome::BearingOnly { .. }) {
-            self.gated_since = None;
+            self.bearing_run_since = None;
         }
         if !matches!(outcome, FixOutcome::Gated { .. }) {
             self.rejected_since = None;
@@ -337,7 +337,7 @@ impl Tracker {
         self.p.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * v));
         self.t = t;
         self.t_fix = t;
-        self.gated_since = None;
+        self.bearing_run_since = None;
         self.rejected_since = None;
     }
 
@@ -694,13 +694,20 @@ mod tests {
         // ... and after reinit_after_s of fixes gated in bearing (0.75 .. 1.00 s) the track restarts on it.
         assert_eq!(outcomes[5], FixOutcome::Initialised, "{outcomes:?}");
         assert!((t.position().unwrap() - elsewhere).norm() < 1e-6);
-        // A bearing-only fix after gated ones restarts on itself once the whole run is long
-        // enough: the run of fixes gated in full counts both.
+        // Gated fixes before a run of bearing-only updates do not count into it: the run starts
+        // at the first bearing-only update (0.60 s) and restarts the track 0.25 s later.
         let mut t = tracked();
         assert!(matches!(t.step(0.55, seen(elsewhere)), FixOutcome::Gated { .. }));
-        let outcomes: Vec<_> = (12..17).map(|k| t.step(k as f64 * 0.05, seen(doubled))).collect();
-        assert!(outcomes[..4].iter().all(|o| matches!(o, FixOutcome::BearingOnly { .. })), "{outcomes:?}");
-        assert_eq!(outcomes[4], FixOutcome::Initialised, "0.55 .. 0.80 s: {outcomes:?}");
+        let outcomes: Vec<_> = (12..18).map(|k| t.step(k as f64 * 0.05, seen(doubled))).collect();
+        assert!(outcomes[..5].iter().all(|o| matches!(o, FixOutcome::BearingOnly { .. })), "{outcomes:?}");
+        assert_eq!(outcomes[5], FixOutcome::Initialised, "0.60 .. 0.85 s: {outcomes:?}");
+        // Gated fixes inside a bearing-only run continue it.
+        let mut t = tracked();
+        let fixes = [doubled, elsewhere, doubled, elsewhere, doubled, doubled];
+        let outcomes: Vec<_> =
+            fixes.iter().enumerate().map(|(i, z)| t.step((11 + i) as f64 * 0.05, seen(*z))).collect();
+        assert_eq!(outcomes[5], FixOutcome::Initialised, "0.55 .. 0.80 s: {outcomes:?}");
+        assert!((t.position().unwrap() - doubled).norm() < 1e-6);
     }
 
     #[test]
