@@ -117,8 +117,9 @@ impl TrackEvidence {
 /// blob the leader passed by: the leader, outside the gate, is then measured only when the
 /// clutter blob vanishes for a frame, and gated, and the track's own restart
 /// (`track.reinit_after_s`) needs a run of gated frames that the clutter's accepted frames keep
-/// breaking. On the labelled webcam frames a checkpoint whose largest blob was the quadcopter
-/// on 98.8 % of them stayed on a second blob in a top corner for about 4 s this way. The rule
+/// breaking. (On the labelled webcam frames, where this was first seen, most such locks came
+/// from the tracker's restart rule, since fixed; in the simulator the rule still shortens the
+/// false locks after the leader leaves the view: `benches/reacquire/README.md`.) The rule
 /// weighs the frames: each one that disagrees with the track ([`TrackEvidence`]) adds its
 /// time, each one that agrees takes its time off (down to 0); at `after_s` the track is
 /// dropped, and the next frame, with no track, measures the largest blob and starts a new track

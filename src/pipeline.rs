@@ -453,8 +453,8 @@ impl Pipeline {
                 rival_px = r.rival_px,
                 "the track's blob has been outgrown or gated for measure.reacquire_after_s; track dropped, the largest blob is measured next"
             );
+            // The next frame has no track, so weigh_track resets the evidence then.
             self.tracker.reset();
-            self.reacquire.reset();
             let r = &mut self.record;
             r.reacquired = true;
             r.track = self.tracker.state();
