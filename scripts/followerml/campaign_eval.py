@@ -29,8 +29,9 @@ def new_record(campaign: str) -> dict[str, Any]:
 
 def greenscreen_figures(evaluated: dict) -> dict[str, Any]:
     """The pixel figures of each run in what ``followerml evaluate --json`` wrote (issue 12's
-    first done-when: F1 at h_m), with the best F1 along the run group's precision/recall curve
-    beside them (how far the operating point is from the curve's best)."""
+    first done-when: F1 at h_m), with the best F1 along the run's own precision/recall curve
+    beside them (how far the operating point is from the curve's best); files written before
+    evaluate recorded it per run give the best along the run group's subsampled curve."""
     def best_f1(curve: dict) -> dict[str, float]:
         f1 = [2 * p * r / (p + r) if p + r > 0 else 0.0 for p, r in zip(curve["precision"], curve["recall"])]
         i = max(range(len(f1)), key=f1.__getitem__)
@@ -48,7 +49,10 @@ def greenscreen_figures(evaluated: dict) -> dict[str, Any]:
         at = {k: r["at_h_m"][k] for k in ("precision", "recall", "f1", "frames_with_far_fp")}
         g = groups.get(f"ws={r.get('ws')}")
         out["runs"][Path(run).name] = {"ws": r.get("ws"), "passes": r.get("passes"), "held_out": r.get("held_out"),
-                                       "at_h_m": at, **({"best_on_curve": best_f1(g["curve"])} if g else {})}
+                                       "at_h_m": at}
+        best = r.get("best_f1") or (best_f1(g["curve"]) if g else None)
+        if best is not None:
+            out["runs"][Path(run).name]["best_on_curve"] = best
     return out
 
 

@@ -136,7 +136,12 @@ def summarise(h: dict) -> dict:
                              "fp_pixels": int(c["fp"][j]), "far_fp_pixels": int(c["far_fp"][j])}
     step = max(1, N_BINS // 100)
     prec, rec = float(c["precision"][k]), float(c["recall"][k])
+    f1 = 2 * c["precision"] * c["recall"] / np.maximum(c["precision"] + c["recall"], 1e-12)
+    best = int(np.argmax(f1))
     return {
+        # The curve's highest F1 and where: how far h_m = 0.85 is from the model's own best.
+        "best_f1": {"threshold": float(c["threshold"][best]), "f1": float(f1[best]),
+                    "precision": float(c["precision"][best]), "recall": float(c["recall"][best])},
         "equal_recall": {str(r): at_equal_recall(c, r) for r in RECALL_LEVELS},
         "pixels": {"target": int(h["target"].sum()), "background": int(h["background"].sum()),
                    "far_background": int(h["far"].sum())},

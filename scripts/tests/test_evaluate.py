@@ -27,6 +27,10 @@ def test_pr_at_threshold_by_hand() -> None:
     r9 = s["at_recall"]["0.9"]
     assert r9["threshold"] == pytest.approx(0.5) and r9["fp_pixels"] == 9
     assert s["pixels"]["target"] == 100
+    # The curve's best: every target pixel and the 9 FP from just above 0 up to 0.5.
+    b = s["best_f1"]
+    assert b["f1"] == pytest.approx(2 * (100 / 109) / (1 + 100 / 109))
+    assert 0.0 < b["threshold"] <= 0.5 and b["recall"] == pytest.approx(1.0)
 
 
 def test_far_mask_distance() -> None:
