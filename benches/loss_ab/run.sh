@@ -33,3 +33,22 @@ for r in "$OUT"/r*_*/ out/runs/cv/fold0_ws0.1/ out/runs/cv/fold0_ws0/; do
 done
 PYTHONPATH=scripts .venv/bin/python -m followerml evaluate "${runs[@]}" --test-pairs "$TEST_PAIRS" \
   --json benches/loss_ab/fold0.json
+# The same fold0 Siamese run on two blocks it trained on: is the held-out gap generalisation?
+PYTHONPATH=scripts .venv/bin/python - "$TEST_PAIRS" <<'PY'
+import json, sys
+from pathlib import Path
+from followerml import evaluate, inject
+from followerml.train import load_final
+pairs = int(sys.argv[1])
+model, meta = load_final("out/runs/cv/fold0_ws0.1/final.pt")
+out = {"run": "out/runs/cv/fold0_ws0.1", "held_out_block": int(meta["fold"]), "test_pairs": pairs, "blocks": {}}
+for b in (0, 1, 2):
+    bank = inject.load_or_build(inject.test_spec(b, pairs), progress=False)
+    fr = bank.frames.reshape(-1, *bank.frames.shape[2:])
+    ms = bank.masks.reshape(-1, *bank.masks.shape[2:])
+    s = evaluate.summarise(evaluate.pixel_histograms(evaluate.heatmaps(model, fr), ms))
+    out["blocks"][str(b)] = {"in_training": b != meta["fold"], "at_h_m": s["at_h_m"], "best_f1": s["best_f1"]}
+Path("benches/loss_ab/fold0_by_block.json").write_text(json.dumps(out, indent=1) + "\n")
+for b, r in out["blocks"].items():
+    print(f"block {b} in_training={r['in_training']}: F1 @h_m {r['at_h_m']['f1']:.3f}, best {r['best_f1']['f1']:.3f}")
+PY
