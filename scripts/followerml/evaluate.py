@@ -27,7 +27,7 @@ from . import inject, paths
 N_BINS = 1000
 H_M = 0.85
 FAR_PX = 10.0
-RECALL_LEVELS = (0.3, 0.5, 0.7, 0.8, 0.9)
+RECALL_LEVELS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.8, 0.9)
 
 
 def heatmaps(model: torch.nn.Module | str | Path, frames: np.ndarray, batch: int = 256,
@@ -205,13 +205,46 @@ def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
             from . import labels
 
             per_run[str(run)]["webcam"] = labels.webcam_metrics(model)
+    summaries = {k: summarise(v) for k, v in groups.items()}
     result = {"h_m": H_M, "far_px": FAR_PX, "test_pairs_per_fold": test_pairs,
-              "groups": {k: summarise(v) for k, v in groups.items()}, "runs": per_run}
+              "common_recall": common_recall(summaries), "groups": summaries, "runs": per_run}
+    if webcam:
+        result["webcam_groups"] = webcam_groups(per_run)
     out_json.parent.mkdir(parents=True, exist_ok=True)
     out_json.write_text(json.dumps(result, indent=1) + "\n")
     if plot is not None:
         plot_pr(result, plot)
     return result
+
+
+def common_recall(groups: dict) -> float | None:
+    """The highest of RECALL_LEVELS that every group's curve reaches: where they can all be
+    compared at equal recall (None when some group never reaches the lowest)."""
+    ok = [r for r in RECALL_LEVELS if groups and all(g["equal_recall"].get(str(r)) for g in groups.values())]
+    return max(ok) if ok else None
+
+
+def webcam_groups(per_run: dict) -> dict:
+    """The labelled webcam figures of each w_s group: summed over its runs (one per fold), so a
+    group's rates weigh every fold's frames alike."""
+    out: dict[str, dict] = {}
+    for r in per_run.values():
+        w = r.get("webcam")
+        if not w:
+            continue
+        g = out.setdefault(f"ws={r.get('ws')}", {"runs": 0, "present": 0, "hits": 0, "wrong": 0, "misses": 0,
+                                                  "far_fp_frames": 0, "frames": 0, "static_share": []})
+        g["runs"] += 1
+        for k in ("present", "hits", "wrong", "misses", "frames"):
+            g[k] += int(w[k])
+        g["far_fp_frames"] += int(w["far_fp_frames"]["all"])
+        g["static_share"].append(w["static"]["share"])
+    for g in out.values():
+        g["hit_rate"] = g["hits"] / g["present"] if g["present"] else None
+        g["far_fp_frame_rate"] = g["far_fp_frames"] / g["frames"] if g["frames"] else None
+        shares = g.pop("static_share")
+        g["static_share_mean"] = float(np.mean(shares)) if shares else None
+    return out
 
 
 def plot_pr(result: dict, path: Path) -> None:
@@ -228,7 +261,11 @@ def plot_pr(result: dict, path: Path) -> None:
         ax.plot([g["at_h_m"]["recall"]], [g["at_h_m"]["precision"]], "o", color=colour)
         if "far_fp_per_frame" in c:
             bx.plot(c["recall"], c["far_fp_per_frame"], label=name, color=colour)
-    ax.set_xlabel("pixel recall")
+    level = result.get("common_recall")
+    if level:
+        for a in (ax, bx):
+            a.axvline(level, color="grey", linestyle=":", linewidth=1)
+    ax.set_xlabel("pixel recall" + (f" (dotted: recall {level}, where every group is compared)" if level else ""))
     ax.set_ylabel("pixel precision")
     ax.set_title(f"held-out pixels, dots: h_m = {result['h_m']}")
     ax.grid(True, alpha=0.3)

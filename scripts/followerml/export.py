@@ -220,15 +220,33 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
                      f"(h_m = {eval_json.get('h_m')}, far = more than {eval_json.get('far_px')} px "
                      "from the target mask):")
         lines.append("")
+        # Equal recall: the highest level every group's curve reaches (files from before
+        # evaluate recorded it: 0.5 at the threshold that reaches it).
+        level = eval_json.get("common_recall")
         lines.append("| model | precision @h_m | recall @h_m | FP px @h_m | far FP px @h_m "
-                     "| frames with far FP | far FP px @recall 0.5 |")
-        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+                     f"| frames with far FP | precision @recall {level or 0.5} | far FP px @recall {level or 0.5} |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for gname, g in sorted(eval_json.get("groups", {}).items()):
             a = g["at_h_m"]
-            r5 = (g.get("at_recall") or {}).get("0.5") or {}
+            eq = ((g.get("equal_recall") or {}).get(str(level)) if level else
+                  (g.get("at_recall") or {}).get("0.5")) or {}
+            far = eq.get("far_fp_pixels")
+            prec = eq.get("precision")
             lines.append(f"| {gname} | {a['precision']:.4f} | {a['recall']:.4f} | {a['fp_pixels']} | "
                          f"{a['far_fp_pixels']} | {a['frames_with_far_fp']} / {g['frames']} | "
-                         f"{r5.get('far_fp_pixels', 'n/a')} |")
+                         f"{'n/a' if prec is None else f'{prec:.4f}'} | {'n/a' if far is None else round(far)} |")
+        wg = eval_json.get("webcam_groups") or {}
+        if wg:
+            lines.append("")
+            lines.append("The same runs on the labelled webcam frames (`followerml label eval`: the largest blob, "
+                         "summed over each group's runs):")
+            lines.append("")
+            lines.append("| model | runs | hit rate | wrong | frames with far FP | static-background share (mean) |")
+            lines.append("| --- | --- | --- | --- | --- | --- |")
+            for gname, g in sorted(wg.items()):
+                hr, st = g.get("hit_rate"), g.get("static_share_mean")
+                lines.append(f"| {gname} | {g['runs']} | {'n/a' if hr is None else f'{hr:.3f}'} | {g['wrong']} | "
+                             f"{g['far_fp_frames']} / {g['frames']} | {'n/a' if st is None else f'{st:.3f}'} |")
         runs = eval_json.get("runs", {})
         if runs:
             lines.append("")

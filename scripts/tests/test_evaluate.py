@@ -71,3 +71,53 @@ def test_frames_with_far_fp_follow_the_threshold() -> None:
     c = evaluate.pr_curve(evaluate.pixel_histograms(p, masks))
     assert c["frames_with_far_fp"][100] == 3 and c["frames_with_far_fp"][500] == 2
     assert c["frames_with_far_fp"][900] == 1 and c["frames_with_far_fp"][960] == 0
+
+
+def _group(recalls_reached: float) -> dict:
+    """A summarise()-shaped group whose curve reaches recall ``recalls_reached``."""
+    eq = {str(r): ({"recall": r, "precision": 0.5, "far_fp_pixels": 10.0 * r} if r <= recalls_reached else None)
+          for r in evaluate.RECALL_LEVELS}
+    return {"equal_recall": eq}
+
+
+def test_common_recall_is_the_highest_level_every_group_reaches() -> None:
+    assert evaluate.common_recall({"ws=0": _group(0.35), "ws=0.1": _group(0.25)}) == 0.2
+    assert evaluate.common_recall({"ws=0": _group(0.95)}) == 0.9
+    assert evaluate.common_recall({"ws=0": _group(0.95), "ws=0.1": _group(0.05)}) is None
+    assert evaluate.common_recall({}) is None
+
+
+def _webcam(hits: int, present: int, far: int, share: float) -> dict:
+    return {"present": present, "hits": hits, "wrong": present - hits, "misses": 0, "frames": present,
+            "far_fp_frames": {"all": far}, "static": {"share": share}}
+
+
+def test_webcam_groups_sum_each_groups_runs() -> None:
+    per_run = {"a": {"ws": 0.1, "webcam": _webcam(160, 167, 3, 0.1)},
+               "b": {"ws": 0.1, "webcam": _webcam(150, 167, 9, 0.3)},
+               "c": {"ws": 0.0, "webcam": _webcam(100, 167, 20, 0.5)},
+               "d": {"ws": 0.0}}  # scored without --webcam: left out
+    g = evaluate.webcam_groups(per_run)
+    assert set(g) == {"ws=0.1", "ws=0.0"}
+    s = g["ws=0.1"]
+    assert s["runs"] == 2 and s["hits"] == 310 and s["present"] == 334 and s["wrong"] == 24
+    assert s["hit_rate"] == pytest.approx(310 / 334) and s["far_fp_frame_rate"] == pytest.approx(12 / 334)
+    assert s["static_share_mean"] == pytest.approx(0.2)
+    assert g["ws=0.0"]["runs"] == 1 and g["ws=0.0"]["far_fp_frames"] == 20
+
+
+def test_model_card_compares_groups_at_their_common_recall(tmp_path) -> None:
+    from followerml import export
+
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"x")
+    at = {"precision": 0.5, "recall": 0.3, "fp_pixels": 7, "far_fp_pixels": 3, "frames_with_far_fp": 2}
+    groups = {"ws=0.0": {**_group(0.35), "at_h_m": at, "frames": 8},
+              "ws=0.1": {**_group(0.25), "at_h_m": at, "frames": 8}}
+    ev = {"h_m": 0.85, "far_px": 10.0, "common_recall": evaluate.common_recall(groups), "groups": groups,
+          "webcam_groups": evaluate.webcam_groups({"a": {"ws": 0.1, "webcam": _webcam(160, 167, 3, 0.1)}}),
+          "runs": {}}
+    card = export.model_card("m", onnx, {}, {"max_abs_P": 0.0, "max_abs_H": 0.0}, False, ev)
+    assert "| precision @recall 0.2 | far FP px @recall 0.2 |" in card
+    assert "| ws=0.1 | 0.5000 | 0.3000 | 7 | 3 | 2 / 8 | 0.5000 | 2 |" in card
+    assert "| ws=0.1 | 1 | 0.958 | 7 | 3 / 167 | 0.100 |" in card
