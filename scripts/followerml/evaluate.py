@@ -170,7 +170,7 @@ def add_hist(a: dict | None, b: dict) -> dict:
 
 
 def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
-                  test_pairs: int = 2000, webcam: bool = False) -> dict:
+                  test_pairs: int = 2000, webcam: bool = False, note: str | None = None) -> dict:
     """Evaluate run folders (final.pt, else the checkpoint.pt of a run still training) on the
     test bank of their held-out fold (all four blocks for a run that held none out: in-training
     figures, marked ``held_out: false``); group by w_s. ``webcam``: also the labelled webcam set
@@ -206,7 +206,7 @@ def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
 
             per_run[str(run)]["webcam"] = labels.webcam_metrics(model)
     summaries = {k: summarise(v) for k, v in groups.items()}
-    result = {"h_m": H_M, "far_px": FAR_PX, "test_pairs_per_fold": test_pairs,
+    result = {**({"note": note} if note else {}), "h_m": H_M, "far_px": FAR_PX, "test_pairs_per_fold": test_pairs,
               "common_recall": common_recall(summaries), "groups": summaries, "runs": per_run}
     if webcam:
         result["webcam_groups"] = webcam_groups(per_run)
@@ -245,6 +245,16 @@ def webcam_groups(per_run: dict) -> dict:
         shares = g.pop("static_share")
         g["static_share_mean"] = float(np.mean(shares)) if shares else None
     return out
+
+
+def write_card_section(card: Path, result: dict) -> None:
+    """Rewrite a model card's evaluation section from ``result`` (the rest of the card stays)."""
+    from .calibrate import VARIANTS_HEADING
+    from .export import EVAL_HEADING, card_section_eval, put_card_section
+    from .rangefit import CARD_HEADING
+
+    card.write_text(put_card_section(card.read_text(), EVAL_HEADING, card_section_eval(result),
+                                     before=(VARIANTS_HEADING, CARD_HEADING)))
 
 
 def plot_pr(result: dict, path: Path) -> None:
@@ -304,10 +314,16 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--test-pairs", type=int, default=2000)
     p.add_argument("--webcam", action="store_true", help="also score every run on the labelled webcam set")
+    p.add_argument("--note", default=None, help="what the runs are: stored in the JSON, heads the cards' section")
+    p.add_argument("--card", type=Path, action="append", default=[],
+                   help="a model card (.md) whose evaluation section to rewrite from this evaluation (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
-    res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs, args.webcam)
+    res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs, args.webcam, args.note)
+    for card in args.card:
+        write_card_section(card, res)
+        print(f"rewrote the evaluation section of {card}")
     for k, g in res["groups"].items():
         print(k, json.dumps(g["at_h_m"]))
     if args.webcam:

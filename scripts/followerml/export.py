@@ -152,6 +152,59 @@ def gain_lines(gain: dict | None, greenscreen_gain: dict | None) -> list[str]:
     return lines
 
 
+EVAL_HEADING = "## Evaluation"
+
+
+def card_section_eval(eval_json: dict | None) -> str:
+    """The model card's evaluation section from what ``followerml evaluate --json`` wrote: the
+    fold runs' pixel figures at h_m and at the groups' common recall, and their labelled-webcam
+    figures when it has them, under the file's ``note`` (what the runs are). ``followerml evaluate
+    --card`` rewrites it in a card."""
+    lines = [EVAL_HEADING]
+    if eval_json and eval_json.get("note"):
+        lines += [eval_json["note"], ""]
+    if eval_json:
+        lines.append(f"Pixel figures on the fold test banks, held out for runs trained with --fold "
+                     f"(h_m = {eval_json.get('h_m')}, far = more than {eval_json.get('far_px')} px "
+                     "from the target mask):")
+        lines.append("")
+        # Equal recall: the highest level every group's curve reaches (files from before
+        # evaluate recorded it: 0.5 at the threshold that reaches it).
+        level = eval_json.get("common_recall")
+        lines.append("| model | precision @h_m | recall @h_m | FP px @h_m | far FP px @h_m "
+                     f"| frames with far FP | precision @recall {level or 0.5} | far FP px @recall {level or 0.5} |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        for gname, g in sorted(eval_json.get("groups", {}).items()):
+            a = g["at_h_m"]
+            eq = ((g.get("equal_recall") or {}).get(str(level)) if level else
+                  (g.get("at_recall") or {}).get("0.5")) or {}
+            far = eq.get("far_fp_pixels")
+            prec = eq.get("precision")
+            lines.append(f"| {gname} | {a['precision']:.4f} | {a['recall']:.4f} | {a['fp_pixels']} | "
+                         f"{a['far_fp_pixels']} | {a['frames_with_far_fp']} / {g['frames']} | "
+                         f"{'n/a' if prec is None else f'{prec:.4f}'} | {'n/a' if far is None else round(far)} |")
+        wg = eval_json.get("webcam_groups") or {}
+        if wg:
+            lines.append("")
+            lines.append("The same runs on the labelled webcam frames (`followerml label eval`: the largest blob, "
+                         "summed over each group's runs):")
+            lines.append("")
+            lines.append("| model | runs | hit rate | wrong | frames with far FP | static-background share (mean) |")
+            lines.append("| --- | --- | --- | --- | --- | --- |")
+            for gname, g in sorted(wg.items()):
+                hr, st = g.get("hit_rate"), g.get("static_share_mean")
+                lines.append(f"| {gname} | {g['runs']} | {'n/a' if hr is None else f'{hr:.3f}'} | {g['wrong']} | "
+                             f"{g['far_fp_frames']} / {g['frames']} | {'n/a' if st is None else f'{st:.3f}'} |")
+        runs = eval_json.get("runs", {})
+        if runs:
+            lines.append("")
+            lines.append("Runs: " + ", ".join(f"{k} (w_s {v.get('ws')}, fold {v.get('fold')}, "
+                                             f"{v.get('passes')} passes)" for k, v in runs.items()))
+    else:
+        lines.append("No evaluation JSON was given to the export (see `python -m followerml evaluate`).")
+    return "\n".join(lines) + "\n"
+
+
 def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic: bool,
                eval_json: dict | None, size: tuple[int, int] = (96, 72),
                gain: dict | None = None, greenscreen_gain: dict | None = None) -> str:
@@ -213,47 +266,8 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         f"- trained on {meta.get('train_pairs')} pairs; device {meta.get('device')}, "
         f"torch {meta.get('torch')}",
         "",
-        "## Evaluation",
     ]
-    if eval_json:
-        lines.append(f"Pixel figures on the fold test banks, held out for runs trained with --fold "
-                     f"(h_m = {eval_json.get('h_m')}, far = more than {eval_json.get('far_px')} px "
-                     "from the target mask):")
-        lines.append("")
-        # Equal recall: the highest level every group's curve reaches (files from before
-        # evaluate recorded it: 0.5 at the threshold that reaches it).
-        level = eval_json.get("common_recall")
-        lines.append("| model | precision @h_m | recall @h_m | FP px @h_m | far FP px @h_m "
-                     f"| frames with far FP | precision @recall {level or 0.5} | far FP px @recall {level or 0.5} |")
-        lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
-        for gname, g in sorted(eval_json.get("groups", {}).items()):
-            a = g["at_h_m"]
-            eq = ((g.get("equal_recall") or {}).get(str(level)) if level else
-                  (g.get("at_recall") or {}).get("0.5")) or {}
-            far = eq.get("far_fp_pixels")
-            prec = eq.get("precision")
-            lines.append(f"| {gname} | {a['precision']:.4f} | {a['recall']:.4f} | {a['fp_pixels']} | "
-                         f"{a['far_fp_pixels']} | {a['frames_with_far_fp']} / {g['frames']} | "
-                         f"{'n/a' if prec is None else f'{prec:.4f}'} | {'n/a' if far is None else round(far)} |")
-        wg = eval_json.get("webcam_groups") or {}
-        if wg:
-            lines.append("")
-            lines.append("The same runs on the labelled webcam frames (`followerml label eval`: the largest blob, "
-                         "summed over each group's runs):")
-            lines.append("")
-            lines.append("| model | runs | hit rate | wrong | frames with far FP | static-background share (mean) |")
-            lines.append("| --- | --- | --- | --- | --- | --- |")
-            for gname, g in sorted(wg.items()):
-                hr, st = g.get("hit_rate"), g.get("static_share_mean")
-                lines.append(f"| {gname} | {g['runs']} | {'n/a' if hr is None else f'{hr:.3f}'} | {g['wrong']} | "
-                             f"{g['far_fp_frames']} / {g['frames']} | {'n/a' if st is None else f'{st:.3f}'} |")
-        runs = eval_json.get("runs", {})
-        if runs:
-            lines.append("")
-            lines.append("Runs: " + ", ".join(f"{k} (w_s {v.get('ws')}, fold {v.get('fold')}, "
-                                             f"{v.get('passes')} passes)" for k, v in runs.items()))
-    else:
-        lines.append("No evaluation JSON was given to the export (see `python -m followerml evaluate`).")
+    lines += card_section_eval(eval_json).rstrip("\n").split("\n")
     lines += ["", f"Exported {datetime.date.today().isoformat()}.", ""]
     return "\n".join(lines)
 

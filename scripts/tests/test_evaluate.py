@@ -121,3 +121,21 @@ def test_model_card_compares_groups_at_their_common_recall(tmp_path) -> None:
     assert "| precision @recall 0.2 | far FP px @recall 0.2 |" in card
     assert "| ws=0.1 | 0.5000 | 0.3000 | 7 | 3 | 2 / 8 | 0.5000 | 2 |" in card
     assert "| ws=0.1 | 1 | 0.958 | 7 | 3 / 167 | 0.100 |" in card
+
+
+def test_card_section_is_rewritten_in_place(tmp_path) -> None:
+    card = tmp_path / "m.md"
+    card.write_text("# m\n\n## Training\n- t\n\n## Evaluation\nold figures\n\nRuns: old\n\n"
+                    "## Blob area gain on airframes calibration never saw\n\nv\n\n## Fitted range model\n\nf\n\n"
+                    "Exported 2026-12-15.\n")
+    at = {"precision": 0.5, "recall": 0.3, "fp_pixels": 7, "far_fp_pixels": 3, "frames_with_far_fp": 2}
+    groups = {"ws=0.1": {**_group(0.25), "at_h_m": at, "frames": 8}}
+    res = {"note": "the recipe's folds, not this model", "h_m": 0.85, "far_px": 10.0,
+           "common_recall": 0.2, "groups": groups, "runs": {}}
+    evaluate.write_card_section(card, res)
+    evaluate.write_card_section(card, res)  # twice: still one section
+    text = card.read_text()
+    assert "old figures" not in text and text.count("## Evaluation") == 1
+    assert text.index("## Training") < text.index("## Evaluation\nthe recipe's folds, not this model") \
+        < text.index("## Blob area gain") < text.index("## Fitted range model") < text.index("Exported")
+    assert "| ws=0.1 | 0.5000 | 0.3000 | 7 | 3 | 2 / 8 | 0.5000 | 2 |" in text
