@@ -62,12 +62,14 @@ COLUMNS = [  # key, header, scale, format
     ("lateral_median_m", "raw fix lateral median cm", 100, "{:.1f}"),
     ("range_ratio_median", "raw fix range ratio median", 1, "{:.2f}"),
     ("range_ratio_p90_abs_dev", "raw fix range ratio p90 |r-1|", 1, "{:.2f}"),
+    # What the segmentation hands the range estimate: blob pixels over the true silhouette's.
+    ("blob_silhouette_median", "blob / silhouette median", 1, "{:.2f}"),
 ]
 
 
 # Figures that need the binary's estimate: the ground-truth controller has none.
 PERCEPTION = ("localization_error_mean_m", "detection_rate", "false_lock_frac", "reacquire_mean_s",
-              "lateral_median_m", "range_ratio_median", "range_ratio_p90_abs_dev")
+              "lateral_median_m", "range_ratio_median", "range_ratio_p90_abs_dev", "blob_silhouette_median")
 
 
 def _fmt(v: Any, scale: float, fmt: str) -> str:

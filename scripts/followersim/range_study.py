@@ -64,15 +64,21 @@ def scenario_at(distance_m: float, width: int, height: int, duration_s: float, s
     }, source=f"bench_range D={distance_m}")
 
 
+ON_LEADER_FRAC = 0.05  # a fix whose lateral error is under this share of the range is on the leader
+
+
 def fix_errors(run_dir: Path) -> dict[str, float | None]:
     """From the binary's raw per-frame fixes (telemetry ``leader_cam_m``) against the truth:
     the median lateral (bearing) error in metres, and the median ratio of estimated to true
     range with the 90th percentile of its distance from 1, over the visible frames with a fix.
     Bearing comes from the centroid, range from the blob: the two fail differently, so they are
-    shown apart."""
+    shown apart. Beside them, the median of the blob's pixels over the true silhouette's
+    (``mask_px``, same resolution) on the fixes whose bearing is on the leader (lateral error
+    under ``ON_LEADER_FRAC`` of the range): what the segmentation hands the range estimate,
+    whatever the estimator makes of it."""
     tel_path = binmod.find_telemetry(run_dir)
     truth = {f["k"]: f for f in map(json.loads, (run_dir / "frames.jsonl").read_text().splitlines())}
-    lat, ratio = [], []
+    lat, ratio, blob_sil = [], [], []
     for t in binmod.read_jsonl(tel_path) if tel_path else []:
         f = truth.get(t.get("frame"))
         est = t.get("leader_cam_m")
@@ -81,9 +87,13 @@ def fix_errors(run_dir: Path) -> dict[str, float | None]:
         true = f["leader_cam_true"]
         lat.append(float(np.hypot(est[0] - true[0], est[1] - true[1])))
         ratio.append(est[2] / true[2])
+        blob = (t.get("blob_features") or {}).get("area_px")
+        if blob and f.get("mask_px") and lat[-1] < ON_LEADER_FRAC * true[2]:
+            blob_sil.append(float(blob) / float(f["mask_px"]))
     return {"lateral_median_m": float(np.median(lat)) if lat else None,
             "range_ratio_median": float(np.median(ratio)) if ratio else None,
-            "range_ratio_p90_abs_dev": float(np.quantile(np.abs(np.asarray(ratio) - 1), 0.9)) if ratio else None}
+            "range_ratio_p90_abs_dev": float(np.quantile(np.abs(np.asarray(ratio) - 1), 0.9)) if ratio else None,
+            "blob_silhouette_median": float(np.median(blob_sil)) if blob_sil else None}
 
 
 def resolved(row: dict[str, Any]) -> bool:

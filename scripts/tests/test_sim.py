@@ -637,3 +637,23 @@ def test_bench_sim_set_takes_toml_values_into_config_tables() -> None:
     for bad in ("measure.blob=largest", "track_join_gap_px=2", "measure.=1", "measure.x"):
         with pytest.raises(ValueError, match="--set"):
             parse_set([bad])
+
+
+def test_fix_errors_report_the_blob_over_the_silhouette_on_the_leader_only(tmp_path) -> None:
+    import json
+
+    from followersim.range_study import fix_errors
+
+    frames, tel = [], []
+    for k in range(4):
+        frames.append({"k": k, "visible": True, "leader_cam_true": [0.0, 0.0, 2.0], "mask_px": 100.0})
+    # Fixes 0-2 on the leader (blob 150, 150, 90 px over 100); fix 3 on a blob 0.5 m aside.
+    for k, (x, area) in enumerate([(0.01, 150), (0.02, 150), (0.0, 90), (0.5, 400)]):
+        tel.append({"frame": k, "leader_cam_m": [x, 0.0, 1.6], "blob_features": {"area_px": area}})
+    tel.append({"frame": 9, "leader_cam_m": [0.0, 0.0, 2.0]})  # no truth for it: skipped
+    (tmp_path / "frames.jsonl").write_text("".join(json.dumps(f) + "\n" for f in frames))
+    (tmp_path / "telemetry.jsonl").write_text("".join(json.dumps(t) + "\n" for t in tel))
+    e = fix_errors(tmp_path)
+    assert e["blob_silhouette_median"] == pytest.approx(1.5)
+    assert e["range_ratio_median"] == pytest.approx(0.8)
+    assert e["lateral_median_m"] == pytest.approx(0.015)
