@@ -9,10 +9,12 @@
 #   3. pixel precision/recall on each run's held-out fold, compared at equal recall
 #      (models/eval.json, models/pr.png, TEST_PAIRS pairs per fold);
 #   4. the labelled webcam set for every model (followerml label eval);
-#   5. export to ONNX (opset 17, onnxruntime parity check) with model cards, the golden frames
+#   5. export to ONNX (opset 17, onnxruntime parity check) with model cards, blob area gains,
+#      the fitted range model and the gain on airframe variants, the golden frames
 #      for the Rust parity test, and the real-webcam strip (out/eval/webcam_strip.png; it shows
 #      the authors' footage, so it stays out of the repository).
-# On this 2-core machine the campaign takes about 26 h per model pair: run it in pieces
+# On this 2-core machine campaign2 takes about 10 h per model, one core each (~260 passes/s on
+# 2026-12-21), on top of the folds (8 x 300 k passes, ~2.5 h per core): run them in pieces
 # (scripts/campaign run / snapshot) and this script once it has finished.
 # The authors' footage is read from ../shared/data/quadcopterVision/ (see its README).
 set -euo pipefail
@@ -35,7 +37,13 @@ scripts/crossval run
 scripts/crossval wait
 scripts/crossval evaluate
 for m in siamese baseline; do
-  ml export "out/runs/${CAMPAIGN}_$m/final.pt" "models/follower_${m}_96x72.onnx" --eval models/eval.json
+  onnx=models/follower_${m}_96x72.onnx
+  ml export "out/runs/${CAMPAIGN}_$m/final.pt" "$onnx" --eval models/eval.json
+  # The fitted range model (issue 13; metadata follower.range_model*, which the binary's
+  # range.estimator = "fitted" reads) and the gain on airframe variants, into the file and its
+  # card: the export writes a fresh card without them.
+  ml rangefit "$onnx" --airframe both --n-fit 1500 --n-test 500 --n-pairs 200 --write
+  ml calibrate "$onnx" --variants benches/range/blob_area_gain_variants.json
 done
 ml label eval models/follower_siamese_96x72.onnx models/follower_baseline_96x72.onnx --json models/webcam_eval.json
 ml fixtures --no-clip --golden-model models/follower_siamese_96x72.onnx
