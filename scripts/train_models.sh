@@ -14,7 +14,7 @@
 #      for the Rust parity test, and the real-webcam strip (out/eval/webcam_strip.png; it shows
 #      the authors' footage, so it stays out of the repository).
 # On this 2-core machine campaign2 takes about 10 h per model, one core each (~260 passes/s on
-# 2026-12-21), on top of the folds (8 x 300 k passes, ~2.5 h per core): run them in pieces
+# 2026-12-21), on top of the folds (8 x 300 k passes, ~1.5 h on both cores): run them in pieces
 # (scripts/campaign run / snapshot) and this script once it has finished.
 # The authors' footage is read from ../shared/data/quadcopterVision/ (see its README).
 set -euo pipefail
