@@ -106,7 +106,10 @@ def pr_curve(h: dict) -> dict:
 def at_equal_recall(c: dict, r: float) -> dict | None:
     """Precision, far false positives (pixels and frames) and threshold at recall exactly ``r``,
     interpolated linearly between the two thresholds whose recalls bracket it; None when the
-    curve never reaches ``r`` (a model whose recall saturates below it cannot be compared there)."""
+    curve never reaches ``r`` (a model whose recall saturates below it cannot be compared there).
+    Threshold 0 is left out: there every pixel fires, P = 0 included, so its recall of 1 is no
+    operating point, and interpolating towards it would compare a curve where it has ended."""
+    c = {k: v[1:] for k, v in c.items()}
     rec = c["recall"]  # non-increasing in the threshold
     if not (rec.min() <= r <= rec.max()):
         return None
@@ -137,7 +140,7 @@ def summarise(h: dict) -> dict:
     step = max(1, N_BINS // 100)
     prec, rec = float(c["precision"][k]), float(c["recall"][k])
     f1 = 2 * c["precision"] * c["recall"] / np.maximum(c["precision"] + c["recall"], 1e-12)
-    best = int(np.argmax(f1))
+    best = 1 + int(np.argmax(f1[1:]))  # threshold 0 is no operating point (see "curve")
     return {
         # The curve's highest F1 and where: how far h_m = 0.85 is from the model's own best.
         "best_f1": {"threshold": float(c["threshold"][best]), "f1": float(f1[best]),
@@ -151,10 +154,12 @@ def summarise(h: dict) -> dict:
                    "fp_pixels": int(c["fp"][k]), "far_fp_pixels": int(c["far_fp"][k]),
                    "frames_with_far_fp": h["frames_with_far_fp_at_hm"]},
         "at_recall": at_recall,
-        "curve": {"threshold": c["threshold"][::step].round(4).tolist(),
-                  "precision": c["precision"][::step].round(6).tolist(),
-                  "recall": c["recall"][::step].round(6).tolist(),
-                  "far_fp_per_frame": (c["far_fp"][::step] / max(1, h["frames"])).round(4).tolist()},
+        # From the first positive threshold: at 0 every pixel fires (P = 0 included), which is
+        # no operating point and would draw the curve on to recall 1.
+        "curve": {"threshold": c["threshold"][1::step].round(4).tolist(),
+                  "precision": c["precision"][1::step].round(6).tolist(),
+                  "recall": c["recall"][1::step].round(6).tolist(),
+                  "far_fp_per_frame": (c["far_fp"][1::step] / max(1, h["frames"])).round(4).tolist()},
     }
 
 
@@ -282,7 +287,7 @@ def plot_pr(result: dict, path: Path) -> None:
     ax.legend()
     bx.set_xlabel("pixel recall")
     bx.set_ylabel(f"far false-positive pixels per frame (> {result.get('far_px')} px from the target)")
-    bx.set_yscale("symlog", linthresh=0.1)
+    bx.set_yscale("log")
     bx.set_title("far false positives at equal recall")
     bx.grid(True, alpha=0.3)
     fig.tight_layout()

@@ -139,3 +139,16 @@ def test_card_section_is_rewritten_in_place(tmp_path) -> None:
     assert text.index("## Training") < text.index("## Evaluation\nthe recipe's folds, not this model") \
         < text.index("## Blob area gain") < text.index("## Fitted range model") < text.index("Exported")
     assert "| ws=0.1 | 0.5000 | 0.3000 | 7 | 3 | 2 / 8 | 0.5000 | 2 |" in text
+
+
+def test_equal_recall_never_reaches_past_the_last_positive_threshold() -> None:
+    """Half the target has P = 0: recall is 0.5 from threshold 0.001 up, so recall 0.7 exists only
+    at threshold 0, where everything fires; no comparison there."""
+    masks = np.zeros((1, 40, 40), bool)
+    masks[0, 10:20, 10:20] = True
+    p = np.zeros((1, 40, 40), np.float32)
+    p[0, 10:20, 10:15] = 0.9
+    s = evaluate.summarise(evaluate.pixel_histograms(p, masks))
+    assert s["equal_recall"]["0.7"] is None
+    assert s["equal_recall"]["0.5"]["recall"] == 0.5
+    assert evaluate.common_recall({"a": s}) == 0.5
