@@ -118,6 +118,43 @@ def table(rows: list[dict[str, Any]], models: list[str], floor: bool, ideal: boo
     return "\n".join(lines)
 
 
+def rescore(out: Path) -> int:
+    """Recompute the raw-fix columns (range_study.fix_errors) of an earlier bench from its run
+    folders under ``out`` and rewrite its bench.json and bench.md (the table; the note under it
+    stays): for a column added after the runs, without running them again."""
+    try:
+        doc = json.loads((out / "bench.json").read_text())
+        old_md = (out / "bench.md").read_text()
+    except (OSError, ValueError) as e:
+        print(f"bench_sim: --rescore needs the bench.json and bench.md of a bench in {out}: {e}", file=sys.stderr)
+        return 2
+    rows, meta = doc["rows"], doc["meta"]
+    for r in rows:
+        if "error" in r or r["model"] == "floor":
+            continue
+        d = out / r["scenario"] / r["model"].replace(":", "_")
+        if not (d / "frames.jsonl").is_file():
+            print(f"bench_sim: --rescore: {d} holds no run", file=sys.stderr)
+            return 2
+        r.update(fix_errors(d))
+    suffixes = [ESTIMATORS[e][0] for e in meta["estimators"]]
+    labels = [m + x for m in meta["models"] for x in suffixes]
+    if any(r["model"].startswith("ideal") for r in rows):
+        labels += ["ideal" + x for x in suffixes]
+    md = table(rows, labels, any(r["model"] == "floor" for r in rows))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=binmod.REPO, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        commit = ""
+    meta["rescored"] = {"commit": commit, "what": "raw-fix columns recomputed from the run folders (scripts/bench_sim --rescore)"}
+    (out / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    note = old_md.split("\n\n", 1)[1] if "\n\n" in old_md else ""
+    (out / "bench.md").write_text(md + "\n\n" + note)
+    print(f"rescored {len(rows)} runs: wrote {out / 'bench.json'} and {out / 'bench.md'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/bench_sim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(binmod.REPO / "out" / "bench_sim"))
@@ -132,7 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a config value for every run of the binary, over config/follower.toml "
                          "(repeatable; e.g. measure.track_join_gap_px=2)")
+    ap.add_argument("--rescore", action="store_true",
+                    help="run nothing: recompute the raw-fix columns of the bench already in --out from its "
+                         "run folders and rewrite its bench.json and bench.md")
     a = ap.parse_args(argv)
+    if a.rescore:
+        return rescore(Path(a.out))
     try:
         overrides = parse_set(a.set)
     except ValueError as e:

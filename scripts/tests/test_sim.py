@@ -657,3 +657,37 @@ def test_fix_errors_report_the_blob_over_the_silhouette_on_the_leader_only(tmp_p
     assert e["blob_silhouette_median"] == pytest.approx(1.5)
     assert e["range_ratio_median"] == pytest.approx(0.8)
     assert e["lateral_median_m"] == pytest.approx(0.015)
+
+
+def test_bench_rescore_adds_the_raw_fix_columns_from_the_run_folders(tmp_path) -> None:
+    from followersim import bench
+
+    def run_dir(name: str, blob: float) -> None:
+        d = tmp_path / "s1" / name
+        d.mkdir(parents=True)
+        (d / "frames.jsonl").write_text(json.dumps({"k": 0, "visible": True, "leader_cam_true": [0.0, 0.0, 2.0],
+                                                    "mask_px": 100.0}) + "\n")
+        (d / "telemetry.jsonl").write_text(json.dumps({"frame": 0, "leader_cam_m": [0.0, 0.0, 2.2],
+                                                       "blob_features": {"area_px": blob}}) + "\n")
+
+    run_dir("siamese", 150.0)
+    run_dir("siamese_fitted", 120.0)
+    rows = [{"scenario": "s1", "model": "siamese", "track_error_mean_m": 0.2, "range_m": [2.0, 2.0]},
+            {"scenario": "s1", "model": "siamese:fitted", "track_error_mean_m": 0.3, "range_m": [2.0, 2.0]},
+            {"scenario": "s1", "model": "floor", "track_error_mean_m": 0.1, "range_m": [2.0, 2.0]}]
+    meta = {"models": {"siamese": {}}, "estimators": ["area", "fitted"]}
+    (tmp_path / "bench.json").write_text(json.dumps({"meta": meta, "rows": rows}))
+    (tmp_path / "bench.md").write_text("| old table |\n\nThe note under it.\n")
+    assert bench.main(["--out", str(tmp_path), "--rescore"]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    got = {r["model"]: r for r in doc["rows"]}
+    assert got["siamese"]["blob_silhouette_median"] == pytest.approx(1.5)
+    assert got["siamese:fitted"]["blob_silhouette_median"] == pytest.approx(1.2)
+    assert got["siamese"]["range_ratio_median"] == pytest.approx(1.1)
+    assert "blob_silhouette_median" not in got["floor"] and "rescored" in doc["meta"]
+    md = (tmp_path / "bench.md").read_text()
+    assert "| s1 | 2.0-2.0 | 20.0 / 30.0 / 10.0 |" in md and "1.50 / 1.20" in md
+    assert md.endswith("The note under it.\n") and "old table" not in md
+    # A bench whose run folders are gone is refused, and nothing is rewritten.
+    (tmp_path / "s1" / "siamese" / "frames.jsonl").unlink()
+    assert bench.main(["--out", str(tmp_path), "--rescore"]) == 2
