@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -325,6 +326,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    missing = [str(c) for c in args.card if not c.is_file()]
+    if missing:  # before the evaluation, not after its minutes
+        print(f"evaluate: no model card {', '.join(missing)}", file=sys.stderr)
+        return 2
     res = evaluate_runs(args.runs, args.json, args.plot, args.test_pairs, args.webcam, args.note)
     for card in args.card:
         write_card_section(card, res)
