@@ -326,6 +326,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    no_weights = [str(r) for r in args.runs if not ((r / "final.pt").is_file() or (r / "checkpoint.pt").is_file())]
+    if no_weights:
+        print(f"evaluate: no final.pt or checkpoint.pt in {', '.join(no_weights)}", file=sys.stderr)
+        return 2
     missing = [str(c) for c in args.card if not c.is_file()]
     if missing:  # before the evaluation, not after its minutes
         print(f"evaluate: no model card {', '.join(missing)}", file=sys.stderr)

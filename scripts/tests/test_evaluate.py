@@ -154,12 +154,18 @@ def test_equal_recall_never_reaches_past_the_last_positive_threshold() -> None:
     assert evaluate.common_recall({"a": s}) == 0.5
 
 
-def test_evaluate_refuses_a_missing_card_before_evaluating(tmp_path, capsys) -> None:
+def test_evaluate_refuses_a_missing_run_or_card_before_evaluating(tmp_path, capsys) -> None:
     import argparse
 
     ap = argparse.ArgumentParser()
     evaluate.add_args(ap)
     args = ap.parse_args([str(tmp_path / "no_run"), "--json", str(tmp_path / "e.json"),
                           "--card", str(tmp_path / "missing.md")])
+    assert evaluate.run(args) == 2
+    assert "no final.pt or checkpoint.pt in" in capsys.readouterr().err
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "final.pt").write_bytes(b"")
+    args = ap.parse_args([str(run), "--json", str(tmp_path / "e.json"), "--card", str(tmp_path / "missing.md")])
     assert evaluate.run(args) == 2
     assert "no model card" in capsys.readouterr().err and not (tmp_path / "e.json").exists()
