@@ -2,8 +2,8 @@
 
 The file has input ``frame`` float32 [1, 1, 72, 96] (luma/255) and output ``heatmap`` float32
 [1, 1, 72, 96]; with ``--dynamic`` H and W are dynamic (multiples of 8). The export is checked
-against onnxruntime on random and structured inputs (max abs difference <= 1e-5, else it fails
-and removes the file). Weights are kept inside the .onnx (no external .onnx.data).
+against onnxruntime on random and structured inputs (both judged against a float64 evaluation:
+onnxruntime within 1e-5 or twice torch's own float32 error, else it fails and removes the file). Weights are kept inside the .onnx (no external .onnx.data).
 """
 
 from __future__ import annotations
@@ -95,18 +95,25 @@ def export_onnx(model: torch.nn.Module, onnx_path: Path, dynamic: bool = False,
 
 def parity(model: torch.nn.Module, onnx_path: Path, shapes: list[tuple[int, int]],
            seed: int = 0) -> dict:
-    """Compare torch with onnxruntime over a few inputs; raises ParityError.
+    """Compare onnxruntime with torch over a few inputs; raises ParityError.
 
-    The limit is 1e-5 absolute for heatmap values up to 1 (everything the flight binary uses:
-    P = min(H, 1)) and 1e-5 relative above 1: the raw ReLU output of a trained model reaches
-    tens, where one float32 ulp is already ~4e-6 and torch itself differs from a float64
-    evaluation by ~2e-5. Returns the max abs difference of H, of P, and the worst ratio.
+    Both are judged against a float64 evaluation of the same weights. The file passes when
+    onnxruntime's error there is within 1e-5 (absolute for heatmap values up to 1, everything
+    the flight binary uses: P = min(H, 1); relative above 1, where the raw ReLU output of a
+    trained model reaches tens) or within twice torch's own float32 error, whichever is larger.
+    A fixed limit on onnxruntime against torch alone failed a sound export: at 2.34 M passes the
+    campaign2 baseline's torch float32 output is 1.1e-5 from float64 and onnxruntime's 6.4e-6,
+    so the two are 1.3e-5 apart. Returns the max abs difference onnxruntime - torch of H and of
+    P, each side's worst relative error against float64, and the worst ratio to the limit.
     """
+    import copy
+
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    model64 = copy.deepcopy(model).double().eval()
     rng = np.random.default_rng(seed)
-    worst = worst_p = ratio = 0.0
+    worst = worst_p = ort_rel = torch_rel = ort_p = torch_p = 0.0
     for h, w in shapes:
         inputs = [rng.random((1, 1, h, w), dtype=np.float32),
                   np.zeros((1, 1, h, w), np.float32), np.ones((1, 1, h, w), np.float32)]
@@ -118,17 +125,27 @@ def parity(model: torch.nn.Module, onnx_path: Path, shapes: list[tuple[int, int]
         for x in inputs:
             with torch.no_grad():
                 ref = model(torch.from_numpy(x)).numpy()
+                exact = model64(torch.from_numpy(x).double()).numpy()
             got = sess.run(["heatmap"], {"frame": x})[0]
             if got.shape != ref.shape:
                 raise ParityError(f"shape mismatch {got.shape} vs {ref.shape}")
-            diff = np.abs(got - ref)
-            worst = max(worst, float(diff.max()))
+            scale = np.maximum(1.0, np.abs(exact))
+            worst = max(worst, float(np.abs(got - ref).max()))
             worst_p = max(worst_p, float(np.abs(np.minimum(got, 1) - np.minimum(ref, 1)).max()))
-            ratio = max(ratio, float((diff / (PARITY_TOL * np.maximum(1.0, np.abs(ref)))).max()))
-    if ratio > 1.0 or worst_p > PARITY_TOL:
-        raise ParityError(f"onnxruntime differs from torch: max |dH| {worst:.3g}, max |dP| "
-                          f"{worst_p:.3g} (limit {PARITY_TOL:g} absolute up to 1, relative above)")
-    return {"max_abs_H": worst, "max_abs_P": worst_p, "tolerance_ratio": ratio}
+            ort_rel = max(ort_rel, float((np.abs(got - exact) / scale).max()))
+            torch_rel = max(torch_rel, float((np.abs(ref - exact) / scale).max()))
+            ort_p = max(ort_p, float(np.abs(np.minimum(got, 1) - np.minimum(exact, 1)).max()))
+            torch_p = max(torch_p, float(np.abs(np.minimum(ref, 1) - np.minimum(exact, 1)).max()))
+    limit = max(PARITY_TOL, 2.0 * torch_rel)
+    limit_p = max(PARITY_TOL, 2.0 * torch_p)
+    ratio = max(ort_rel / limit, ort_p / limit_p)
+    if ratio > 1.0:
+        raise ParityError(f"onnxruntime differs from a float64 evaluation by {ort_rel:.3g} (P: {ort_p:.3g}), "
+                          f"torch float32 by {torch_rel:.3g} (P: {torch_p:.3g}); limit {PARITY_TOL:g} or "
+                          f"twice torch's, absolute up to 1, relative above (onnxruntime - torch: max |dH| "
+                          f"{worst:.3g}, max |dP| {worst_p:.3g})")
+    return {"max_abs_H": worst, "max_abs_P": worst_p, "ort_vs_float64": ort_rel,
+            "torch_vs_float64": torch_rel, "tolerance_ratio": ratio}
 
 
 def gain_lines(gain: dict | None, greenscreen_gain: dict | None) -> list[str]:
@@ -228,8 +245,10 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         f"- operating threshold h_m = {THRESHOLD}: target pixels are those with P >= {THRESHOLD}",
         *gain_lines(gain, greenscreen_gain),
         f"- onnxruntime vs torch: max abs difference of P = min(H, 1) {parity_err['max_abs_P']:.2e}, "
-        f"of raw H {parity_err['max_abs_H']:.2e} (limit {PARITY_TOL:g} absolute for values up to 1, "
-        "relative above 1)",
+        f"of raw H {parity_err['max_abs_H']:.2e}"
+        + (f"; against a float64 evaluation onnxruntime {parity_err['ort_vs_float64']:.2e}, torch "
+           f"{parity_err['torch_vs_float64']:.2e}" if "ort_vs_float64" in parity_err else "")
+        + f" (limit {PARITY_TOL:g} or twice torch's error, absolute for values up to 1, relative above 1)",
         "",
         "## Training",
         f"- losses: eqs. 1-5, w = {meta.get('w')} (ramped linearly from "

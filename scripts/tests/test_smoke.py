@@ -11,7 +11,7 @@ import onnx
 import pytest
 import torch
 
-from followerml import cli, export, train
+from followerml import cli, export, paths, train
 from followerml.model import FollowerNet
 
 # The w ramp is longer than these runs, so only the all-zero check of the dead-output detector
@@ -62,6 +62,23 @@ def test_dynamic_export(tmp_path: Path) -> None:
     export.export_onnx(model, p, dynamic=True)
     err = export.parity(model, p, [(72, 96), (144, 192), (48, 64)])
     assert err["max_abs_P"] <= 1e-5
+    assert err["ort_vs_float64"] <= 1e-5 and err["tolerance_ratio"] <= 1.0
+
+
+def test_trained_checkpoint_passes_parity(tmp_path: Path) -> None:
+    """A trained network's raw output reaches tens, where torch's own float32 error passes
+    1e-5: the campaign2 baseline at 2.34 M passes (torch 1.1e-5 from float64, onnxruntime
+    6.4e-6) failed the earlier fixed onnxruntime-vs-torch limit. Judged against float64, the
+    committed campaign checkpoints export."""
+    ck = paths.MODELS_DIR / "campaign2" / "baseline" / "checkpoint.pt"
+    if not ck.is_file():
+        pytest.skip(f"{ck} is not in this checkout")
+    model, _ = train.load_final(ck)
+    p = tmp_path / "b.onnx"
+    export.export_onnx(model, p, height=72, width=96)
+    err = export.parity(model, p, [(72, 96)])
+    assert err["tolerance_ratio"] <= 1.0
+    assert err["ort_vs_float64"] <= max(1e-5, 2 * err["torch_vs_float64"])
 
 
 def test_parity_detects_a_wrong_model(tmp_path: Path) -> None:
