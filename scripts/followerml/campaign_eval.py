@@ -1,8 +1,10 @@
 """The campaign's record of its checkpoints on the labelled webcam frames
 (``models/CAMPAIGN/webcam_eval.json``), which ``scripts/campaign eval`` appends to: one entry per
 scoring, with the passes each run had done, the date, a note, what ``followerml label eval`` and
-``followerml label flight`` wrote, and the greenscreen pixel figures of ``followerml evaluate``. Those are the figures issue 12 tunes the campaign
-on, so the file keeps every entry and never rewrites an earlier one."""
+``followerml label flight`` wrote, the greenscreen pixel figures of ``followerml evaluate``, and
+the closed-loop simulator figures of ``scripts/bench_sim`` (each checkpoint exported with its
+blob area gain). Those are the figures issue 12 tunes the campaign on, so the file keeps every
+entry and never rewrites an earlier one."""
 
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 RUNS = ("siamese", "baseline")
+#: The paper's bars (track 30 cm, localisation 18 cm) and issue 13's range-ratio band.
+TRACK_BAR_M, LOC_BAR_M, RATIO_BAND = 0.30, 0.18, (0.9, 1.1)
 #: campaign2 starts from the shipped weights, trained for this many passes before it.
 PAST_THE_SHIPPED = {"campaign2": 550016}
 
@@ -56,11 +60,40 @@ def greenscreen_figures(evaluated: dict) -> dict[str, Any]:
     return out
 
 
+def closed_loop_figures(bench: dict) -> dict[str, Any]:
+    """Per model, what ``scripts/bench_sim --json`` wrote, by scenario (track and localisation
+    means, the raw fixes' median range ratio and blob / silhouette), and how many scenarios are
+    under the paper's 30 cm track and 18 cm localisation, and within the 0.9-1.1 range ratio."""
+    rows = bench.get("rows") or []
+    if not rows:
+        raise ValueError("the simulator bench holds no row")
+    out: dict[str, Any] = {"what": "scripts/bench_sim, range from area with the exported blob area gain",
+                           "models": {}}
+    for r in rows:
+        m = out["models"].setdefault(r["model"], {"scenarios": {}})
+        m["scenarios"][r["scenario"]] = {k: r.get(k) for k in (
+            "track_error_mean_m", "localization_error_mean_m", "range_ratio_median", "blob_silhouette_median",
+            "detection_rate", "false_lock_frac")}
+    for m in out["models"].values():
+        sc = m["scenarios"].values()
+
+        def count(key: str, ok: Any) -> int:
+            return sum(1 for s in sc if s.get(key) is not None and ok(s[key]))
+
+        m["scenarios_n"] = len(sc)
+        m["track_under_30cm"] = count("track_error_mean_m", lambda v: v < TRACK_BAR_M)
+        m["loc_under_18cm"] = count("localization_error_mean_m", lambda v: v < LOC_BAR_M)
+        m["range_ratio_in_band"] = count("range_ratio_median", lambda v: RATIO_BAND[0] <= v <= RATIO_BAND[1])
+        m["track_sum_m"] = sum(s["track_error_mean_m"] for s in sc if s.get("track_error_mean_m") is not None)
+        m["loc_sum_m"] = sum(s["localization_error_mean_m"] for s in sc if s.get("localization_error_mean_m") is not None)
+    return out
+
+
 def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight: Sequence[dict], note: str,
-          date: str | None = None, greenscreen: dict | None = None) -> dict[str, Any]:
+          date: str | None = None, greenscreen: dict | None = None, sim: dict | None = None) -> dict[str, Any]:
     """One scoring: ``label_eval`` is what ``label eval --json`` wrote (both models),
     ``label_flight`` what each ``label flight --json`` wrote, ``greenscreen`` (optional) what
-    ``followerml evaluate --json`` wrote. Raises ValueError when a run's passes are missing or a
+    ``followerml evaluate --json`` wrote, ``sim`` (optional) what ``scripts/bench_sim`` wrote. Raises ValueError when a run's passes are missing or a
     file holds no model."""
     missing = [n for n in RUNS if not isinstance(passes.get(n), int)]
     if missing:
@@ -77,6 +110,8 @@ def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight:
         out["past_the_shipped"] = PAST_THE_SHIPPED[campaign]
     if greenscreen is not None:
         out["greenscreen_test_banks"] = greenscreen_figures(greenscreen)
+    if sim is not None:
+        out["closed_loop"] = closed_loop_figures(sim)
     return out
 
 
@@ -96,13 +131,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--note", default="")
     ap.add_argument("--greenscreen", type=Path, default=None,
                     help="what followerml evaluate --json wrote for the same checkpoints (optional)")
+    ap.add_argument("--sim", type=Path, default=None,
+                    help="the bench.json scripts/bench_sim wrote for the same checkpoints (optional)")
     a = ap.parse_args(argv)
     models = Path("models") / a.campaign
     try:
         passes = {n: json.loads((models / n / "progress.json").read_text())["passes_done"] for n in RUNS}
         new = entry(a.campaign, passes, json.loads((a.eval_dir / "label_eval.json").read_text()),
                     [json.loads((a.eval_dir / f"label_flight_{n}.json").read_text()) for n in RUNS], a.note,
-                    greenscreen=json.loads(a.greenscreen.read_text()) if a.greenscreen else None)
+                    greenscreen=json.loads(a.greenscreen.read_text()) if a.greenscreen else None,
+                    sim=json.loads(a.sim.read_text()) if a.sim else None)
     except (OSError, KeyError, ValueError) as e:
         print(f"campaign eval: {e}", file=sys.stderr)
         return 1

@@ -78,3 +78,25 @@ def test_greenscreen_figures_take_each_run_and_its_groups_best_f1() -> None:
     assert e["greenscreen_test_banks"] == g
     with pytest.raises(ValueError, match="no run"):
         campaign_eval.greenscreen_figures({"runs": {}})
+
+
+def _bench_row(model: str, scenario: str, track: float, loc: float, ratio: float | None) -> dict:
+    return {"scenario": scenario, "model": model, "track_error_mean_m": track, "localization_error_mean_m": loc,
+            "range_ratio_median": ratio, "blob_silhouette_median": 1.0, "detection_rate": 1.0,
+            "false_lock_frac": 0.0, "wall_s": 3.0}
+
+
+def test_closed_loop_figures_count_each_models_scenarios_against_the_bars() -> None:
+    rows = [_bench_row("s", "a", 0.29, 0.17, 0.95), _bench_row("s", "b", 0.31, 0.19, 1.12),
+            _bench_row("s", "c", 0.10, 0.20, None), _bench_row("b", "a", 0.50, 0.50, 0.89)]
+    c = campaign_eval.closed_loop_figures({"rows": rows})
+    s, b = c["models"]["s"], c["models"]["b"]
+    assert (s["scenarios_n"], s["track_under_30cm"], s["loc_under_18cm"], s["range_ratio_in_band"]) == (3, 2, 1, 1)
+    assert s["track_sum_m"] == pytest.approx(0.70) and s["loc_sum_m"] == pytest.approx(0.56)
+    assert (b["track_under_30cm"], b["loc_under_18cm"], b["range_ratio_in_band"]) == (0, 0, 0)
+    assert "wall_s" not in s["scenarios"]["a"], "timings are machine noise, not a figure of the checkpoint"
+    e = campaign_eval.entry("campaign2", {"siamese": 1, "baseline": 2}, _eval("s", "b"), [_flight("s"), _flight("b")],
+                            "", sim={"rows": rows})
+    assert e["closed_loop"] == c
+    with pytest.raises(ValueError, match="no row"):
+        campaign_eval.closed_loop_figures({"rows": []})
