@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -297,6 +298,10 @@ def webcam_metrics(model: torch.nn.Module | str | Path, h_m: float = evaluate.H_
             "per_frame": {str(i): r for i, r in zip(idx, records)}}
 
 
+class FlightError(RuntimeError):
+    """The flight binary refused the run (a config it rejects, a model it cannot load) or failed."""
+
+
 def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | None = None,
                    fps: float = 30.0, overrides: dict | None = None) -> dict:
     """The flight chain on the real clip: all 665 frames in order (64x48, the binary's own resize
@@ -325,7 +330,7 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
         res = subprocess.run([str(exe), "replay", str(d / "clip.y4m"), "--config", str(d / "follower.toml"),
                               "--telemetry", str(d / "t.jsonl"), "--no-progress"], capture_output=True, text=True)
         if res.returncode != 0:
-            raise RuntimeError(f"follower replay failed ({res.returncode}): {res.stderr[-2000:]}")
+            raise FlightError(f"follower replay failed ({res.returncode}): {res.stderr.strip()[-2000:]}")
         rows = {int(r["frame"]): r for r in map(json.loads, (d / "t.jsonl").read_text().splitlines()) if r}
     labels = load_labels(labels_path)
     sx, sy = w / SRC_W, h / SRC_H
@@ -470,9 +475,17 @@ def run(args: argparse.Namespace) -> int:
         flights = []
         from .flightbin import parse_set
 
-        overrides = parse_set(args.set)
+        try:
+            overrides = parse_set(args.set)
+        except ValueError as e:
+            print(f"label flight: {e}", file=sys.stderr)
+            return 2
         for m in args.models:
-            r = flight_metrics(m, overrides=overrides)
+            try:
+                r = flight_metrics(m, overrides=overrides)
+            except FlightError as e:
+                print(f"label flight: {m}: {e}", file=sys.stderr)
+                return 1
             print(f"{Path(m).name}: flight pick on {r['present']} labelled frames: hit {100 * r['hit_rate']:.1f}% "
                   f"({r['hit']}), wrong {r['wrong']} ({r['far']} far), no fix {r['miss']} "
                   f"[{r['frames_replayed']} frames replayed, blob mode {r['config']['measure.blob']}]")

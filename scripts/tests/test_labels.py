@@ -194,7 +194,7 @@ def test_the_flight_binary_keeps_the_shipped_models_track_on_the_real_clip() -> 
 
 
 @needs_clip
-def test_label_flight_sets_config_values_over_the_projects() -> None:
+def test_label_flight_sets_config_values_over_the_projects(capsys: pytest.CaptureFixture[str]) -> None:
     """``label flight --set``: the values reach the binary (one it refuses fails the replay, naming
     the key) and are recorded beside the figures."""
     from followerml import flightbin
@@ -203,7 +203,15 @@ def test_label_flight_sets_config_values_over_the_projects() -> None:
     if exe is None or not model.is_file():
         pytest.skip("needs the follower binary and the shipped model (scripts/setup.sh)")
     bad = flightbin.parse_set(["measure.reacquire_area_ratio=0.5"])
-    with pytest.raises(RuntimeError, match="measure.reacquire_area_ratio"):
+    with pytest.raises(labels.FlightError, match="measure.reacquire_area_ratio"):
         labels.flight_metrics(model, binary=exe, overrides=bad)
     r = labels.flight_metrics(model, binary=exe, overrides=flightbin.parse_set(["measure.reacquire_after_s=0.0"]))
     assert r["config"]["measure.reacquire_after_s"] == 0.0 and r["present"] >= 150
+    # From the command line, a value the binary refuses or a malformed --set is one clear line.
+    from followerml import cli
+
+    assert cli.main(["label", "flight", str(model), "--set", "measure.reacquire_area_ratio=0.5"]) == 1
+    err = capsys.readouterr().err
+    assert "measure.reacquire_area_ratio" in err and "Traceback" not in err
+    assert cli.main(["label", "flight", str(model), "--set", "measure.reacquire_after_s"]) == 2
+    assert "SECTION.KEY=VALUE" in capsys.readouterr().err
