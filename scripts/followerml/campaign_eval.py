@@ -115,6 +115,84 @@ def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight:
     return out
 
 
+def shipped_figures(models_dir: Path, sim_bench: Path) -> dict[str, dict[str, Any]]:
+    """The shipped models' figures that a checkpoint must beat, per run name: the labelled webcam
+    frames (``webcam_eval_shipped.json``), the flight pick (``webcam_flight.json``) and the
+    simulator bench (the ``siamese`` / ``baseline`` rows of ``benches/sim/bench.json``)."""
+    out: dict[str, dict[str, Any]] = {}
+    webcam = {Path(m["model"]).name: m for m in json.loads((models_dir / "webcam_eval_shipped.json").read_text())["models"]}
+    flight = {Path(m["model"]).name: m for m in json.loads((models_dir / "webcam_flight.json").read_text())["models"]}
+    sim = closed_loop_figures(json.loads(sim_bench.read_text()))["models"] if sim_bench.is_file() else {}
+    for run in RUNS:
+        name = f"follower_{run}_96x72.onnx"
+        if name in webcam and name in flight:
+            out[run] = {"label_eval": webcam[name], "label_flight": flight[name], "closed_loop": sim.get(run)}
+    return out
+
+
+def figures_of(entry: dict[str, Any], run: str) -> dict[str, Any] | None:
+    """One run's figures in a record entry (its label eval, flight pick and, when scored, its
+    simulator bench), or None when the entry does not hold that run."""
+    pick = lambda models: next((m for m in models if f"_{run}" in Path(m["model"]).stem), None)  # noqa: E731
+    ev, fl = pick(entry.get("label_eval") or []), pick(entry.get("label_flight") or [])
+    if ev is None or fl is None:
+        return None
+    sim = (entry.get("closed_loop") or {}).get("models") or {}
+    return {"label_eval": ev, "label_flight": fl,
+            "closed_loop": next((v for k, v in sim.items() if k.endswith(f"_{run}")), None)}
+
+
+def verdict(cand: dict[str, Any], shipped: dict[str, Any]) -> tuple[bool, list[str]]:
+    """Whether ``cand`` beats ``shipped`` (issue 12's second done-when, with the flight pick and,
+    when both have one, the simulator bench beside it): no figure worse and at least one better.
+    Returns the verdict and the figures where the candidate is worse."""
+    ce, se, cf, sf = cand["label_eval"], shipped["label_eval"], cand["label_flight"], shipped["label_flight"]
+    checks = [  # (name, candidate better-or-equal, strictly better), higher hit / lower far is better
+        ("hit rate", ce["hit_rate"] >= se["hit_rate"], ce["hit_rate"] > se["hit_rate"]),
+        ("far false positives", ce["far_fp_frames"]["all"] <= se["far_fp_frames"]["all"],
+         ce["far_fp_frames"]["all"] < se["far_fp_frames"]["all"]),
+        ("static share", ce["static"]["share"] <= se["static"]["share"], ce["static"]["share"] < se["static"]["share"]),
+        ("flight hits", cf["hit"] >= sf["hit"], cf["hit"] > sf["hit"]),
+        ("flight far", cf["far"] <= sf["far"], cf["far"] < sf["far"]),
+    ]
+    cs, ss = cand.get("closed_loop"), shipped.get("closed_loop")
+    if cs and ss:
+        checks += [("sim track under 30 cm", cs["track_under_30cm"] >= ss["track_under_30cm"],
+                    cs["track_under_30cm"] > ss["track_under_30cm"]),
+                   ("sim summed track", cs["track_sum_m"] <= ss["track_sum_m"], cs["track_sum_m"] < ss["track_sum_m"])]
+    worse = [name for name, ok, _ in checks if not ok]
+    return not worse and any(better for _, _, better in checks), worse
+
+
+def summary_lines(record: dict[str, Any], shipped: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per entry and run of a campaign record: the figures and whether they beat the
+    shipped model's."""
+    def one(f: dict[str, Any]) -> str:
+        e, fl, c = f["label_eval"], f["label_flight"], f.get("closed_loop")
+        text = (f"hit {100 * e['hit_rate']:.1f} %, far {e['far_fp_frames']['all']}, static {e['static']['share']:.3f}; "
+                f"flight {fl['hit']} ({fl['far']} far)")
+        if c:
+            text += (f"; sim track < 30 cm {c['track_under_30cm']}/{c['scenarios_n']}, loc < 18 cm "
+                     f"{c['loc_under_18cm']}, ratio in band {c['range_ratio_in_band']}, summed track "
+                     f"{100 * c['track_sum_m']:.1f} cm")
+        return text
+
+    lines = []
+    for run, s in shipped.items():
+        lines.append(f"shipped {run}: {one(s)}")
+    for h in record.get("history") or []:
+        for run in RUNS:
+            f = figures_of(h, run)
+            if f is None:
+                continue
+            line = f"{h.get('date')} {run} {h['campaign_passes'][run] / 1e6:.2f} M: {one(f)}"
+            if run in shipped:
+                beats, worse = verdict(f, shipped[run])
+                line += " -> beats the shipped model" if beats else f" -> not better ({', '.join(worse) or 'equal'})"
+            lines.append(line)
+    return lines
+
+
 def append(record_path: Path, campaign: str, new: dict[str, Any]) -> dict[str, Any]:
     """Appends ``new`` to the record at ``record_path`` (made when absent) and returns it."""
     doc = json.loads(record_path.read_text()) if record_path.exists() else new_record(campaign)
@@ -126,8 +204,10 @@ def append(record_path: Path, campaign: str, new: dict[str, Any]) -> dict[str, A
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m followerml.campaign_eval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--campaign", required=True)
-    ap.add_argument("--eval-dir", required=True, type=Path,
+    ap.add_argument("--eval-dir", type=Path,
                     help="where label_eval.json and label_flight_NAME.json were written")
+    ap.add_argument("--summary", action="store_true",
+                    help="append nothing: print each entry of the record with whether it beats the shipped models")
     ap.add_argument("--note", default="")
     ap.add_argument("--greenscreen", type=Path, default=None,
                     help="what followerml evaluate --json wrote for the same checkpoints (optional)")
@@ -135,6 +215,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="the bench.json scripts/bench_sim wrote for the same checkpoints (optional)")
     a = ap.parse_args(argv)
     models = Path("models") / a.campaign
+    if a.summary:
+        try:
+            record = json.loads((models / "webcam_eval.json").read_text())
+            shipped = shipped_figures(Path("models"), Path("benches") / "sim" / "bench.json")
+        except (OSError, KeyError, ValueError) as e:
+            print(f"campaign summary: {e}", file=sys.stderr)
+            return 1
+        print("\n".join(summary_lines(record, shipped)))
+        return 0
+    if a.eval_dir is None:
+        ap.error("--eval-dir is required (or --summary)")
     try:
         passes = {n: json.loads((models / n / "progress.json").read_text())["passes_done"] for n in RUNS}
         new = entry(a.campaign, passes, json.loads((a.eval_dir / "label_eval.json").read_text()),

@@ -100,3 +100,46 @@ def test_closed_loop_figures_count_each_models_scenarios_against_the_bars() -> N
     assert e["closed_loop"] == c
     with pytest.raises(ValueError, match="no row"):
         campaign_eval.closed_loop_figures({"rows": []})
+
+
+def _figures(hit: float, far: int, flight: int, flight_far: int, sim: tuple[int, float] | None = None) -> dict:
+    f = {"label_eval": {"model": "x", "hit_rate": hit, "far_fp_frames": {"all": far}, "static": {"share": 0.0}},
+         "label_flight": {"model": "x", "hit": flight, "far": flight_far}, "closed_loop": None}
+    if sim is not None:
+        f["closed_loop"] = {"track_under_30cm": sim[0], "track_sum_m": sim[1], "scenarios_n": 10,
+                            "loc_under_18cm": 0, "range_ratio_in_band": 1}
+    return f
+
+
+def test_a_checkpoint_beats_the_shipped_model_only_when_no_figure_is_worse() -> None:
+    shipped = _figures(0.994, 3, 167, 0, (3, 4.67))
+    assert campaign_eval.verdict(_figures(0.994, 3, 167, 0, (3, 4.67)), shipped) == (False, []), "equal is not better"
+    assert campaign_eval.verdict(_figures(1.0, 2, 167, 0, (6, 3.36)), shipped) == (True, [])
+    # The 2.85 M Siamese checkpoint: better in the simulator, worse on the webcam frames.
+    beats, worse = campaign_eval.verdict(_figures(0.958, 1, 117, 29, (6, 3.36)), shipped)
+    assert not beats and worse == ["hit rate", "flight hits", "flight far"]
+    # Without the candidate's simulator figures only the webcam ones count.
+    assert campaign_eval.verdict(_figures(1.0, 3, 167, 0), shipped) == (True, [])
+
+
+def test_the_summary_reads_each_entry_and_the_shipped_figures(tmp_path: Path) -> None:
+    rows = [_bench_row("campaign2_siamese", "a", 0.2, 0.3, 1.0), _bench_row("campaign2_baseline", "a", 0.4, 0.3, 1.0)]
+    ev = {"models": [{"model": f"out/campaign2_{n}.onnx", "hit_rate": 1.0, "far_fp_frames": {"all": 0},
+                      "static": {"share": 0.0}} for n in ("siamese", "baseline")]}
+    fl = [{"models": [{"model": f"out/campaign2_{n}.onnx", "hit": 167, "far": 0}]} for n in ("siamese", "baseline")]
+    e = campaign_eval.entry("campaign2", {"siamese": 2_950_000, "baseline": 2_440_000}, ev, fl, "", date="2026-12-22",
+                            sim={"rows": rows})
+    (tmp_path / "webcam_eval_shipped.json").write_text(json.dumps({"models": [
+        {"model": f"models/follower_{n}_96x72.onnx", "hit_rate": 0.994, "far_fp_frames": {"all": 3},
+         "static": {"share": 0.0}} for n in ("siamese", "baseline")]}))
+    (tmp_path / "webcam_flight.json").write_text(json.dumps({"models": [
+        {"model": f"models/follower_{n}_96x72.onnx", "hit": 167, "far": 0} for n in ("siamese", "baseline")]}))
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"rows": [_bench_row("siamese", "a", 0.35, 0.4, 1.2),
+                                          _bench_row("baseline", "a", 0.3, 0.4, 1.2)]}))
+    shipped = campaign_eval.shipped_figures(tmp_path, bench)
+    lines = campaign_eval.summary_lines({"history": [e]}, shipped)
+    assert lines[0].startswith("shipped siamese: hit 99.4 %, far 3") and "sim track < 30 cm 0/1" in lines[0]
+    assert lines[2].startswith("2026-12-22 siamese 2.95 M: hit 100.0 %") and lines[2].endswith("beats the shipped model")
+    # The baseline checkpoint's summed track (40 cm) is worse than the shipped baseline's (30 cm).
+    assert lines[3].startswith("2026-12-22 baseline 2.44 M") and lines[3].endswith("not better (sim summed track)")
