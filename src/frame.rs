@@ -11,10 +11,17 @@
 //! replay feeds the core the same attitude the flight did.
 //!
 //! [`AreaResizer`] maps the whole frame (full field of view, no crop) onto the model's input
-//! grid by area averaging: each output pixel is the mean of the source area it covers, with
-//! fractional weights at the edges, so it works for any ratio, up or down. The weight tables are
-//! built when the source size changes and reused for every frame after that (no allocation per
-//! frame). Same size is an exact copy (`v / 255`), which keeps the Rust/Python parity exact.
+//! grid. Down (a camera's 640x480 or 320x240 to 96x72) it averages areas: each output pixel is
+//! the mean of the source area it covers, with fractional weights at the edges, so it works for
+//! any ratio, as the training pipeline's `cv2.INTER_AREA`. Up, along an axis where the source
+//! has fewer pixels than the model input (the authors' 64x48 webcam clip), it interpolates
+//! linearly, as `cv2.INTER_LINEAR` brings the training pipeline's small captures back up and
+//! `followerml label eval` resizes that clip: area averaging there made blocks with hard edges
+//! that the Python evaluation never showed the models (on the clip's 167 labelled frames the
+//! campaign2 checkpoints at 2.95 M passes steered by the quadcopter on 122 and 106 frames with
+//! those blocks, 146 and 148 without). The weight tables are built when the source size changes
+//! and reused for every frame after that (no allocation per frame). Same size is an exact copy
+//! (`v / 255`), which keeps the Rust/Python parity exact.
 
 /// A borrowed frame of 8-bit luma. Pixel (x, y) is `data[y * row_stride + x * pixel_step]`:
 /// packed luma (`FrameRef::new`: step 1, rows of `width` bytes), or a view of a camera's buffer
@@ -204,6 +211,9 @@ struct AxisMap {
 
 impl AxisMap {
     fn new(src: usize, dst: usize) -> Self {
+        if dst > src {
+            return Self::bilinear(src, dst);
+        }
         let scale = src as f64 / dst as f64;
         let mut spans = Vec::with_capacity(dst);
         let mut taps = Vec::new();
@@ -218,6 +228,31 @@ impl AxisMap {
                 taps.push(w as f32);
             }
             spans.push((start, first, last - first));
+        }
+        Self { spans, taps, scale }
+    }
+
+    /// The upscaling map: linear interpolation between the two source pixels nearest output
+    /// `o`'s centre, at source position `(o + 0.5) * scale - 0.5` clamped to the first and last
+    /// pixel (the convention of OpenCV's `INTER_LINEAR`, which the training pipeline's camera
+    /// looks use to bring a small capture back to the model input). Area averaging an upscale
+    /// instead copies each source pixel into blocks with hard steps between them, and on the
+    /// authors' 64x48 webcam clip the campaign checkpoints fired on those edges (issue 12; see
+    /// `AreaResizer`). The taps sum to `scale`, like the area map's, so the passes are the same.
+    fn bilinear(src: usize, dst: usize) -> Self {
+        let scale = src as f64 / dst as f64;
+        let mut spans = Vec::with_capacity(dst);
+        let mut taps = Vec::with_capacity(2 * dst);
+        for o in 0..dst {
+            let x = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+            let first = (x.floor() as usize).min(src - 1);
+            let frac = if first + 1 < src { x - first as f64 } else { 0.0 };
+            let start = taps.len();
+            taps.push(((1.0 - frac) * scale) as f32);
+            if frac > 0.0 {
+                taps.push((frac * scale) as f32);
+            }
+            spans.push((start, first, taps.len() - start));
         }
         Self { spans, taps, scale }
     }
@@ -289,7 +324,8 @@ impl WholeMap {
     }
 }
 
-/// Area-averaging resize from any luma size to a fixed output size, output in [0, 1].
+/// Resize from any luma size to a fixed output size, output in [0, 1]: area averaging along an
+/// axis that shrinks or keeps its size, linear interpolation along one that grows.
 #[derive(Debug, Clone)]
 pub struct AreaResizer {
     out_w: usize,
@@ -767,6 +803,50 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn an_upscale_interpolates_linearly_between_pixel_centres() {
+        // The f64 reference of OpenCV's INTER_LINEAR: source position (o + 0.5) * scale - 0.5,
+        // clamped to the first and last pixel, on each axis.
+        fn axis(src: usize, dst: usize, o: usize) -> (usize, usize, f64) {
+            let x = ((o as f64 + 0.5) * src as f64 / dst as f64 - 0.5).clamp(0.0, (src - 1) as f64);
+            let i = x.floor() as usize;
+            (i, (i + 1).min(src - 1), x - i as f64)
+        }
+        // 64x48 (the authors' webcam clip, weights in ninths: the whole-number passes) and 50x30
+        // (the f32 passes) up to 96x72.
+        for (w, h) in [(64, 48), (50, 30)] {
+            let luma: Vec<u8> = (0..w * h).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
+            let out = resize(w, h, &luma, 96, 72);
+            let mut worst = 0.0f64;
+            for oy in 0..72 {
+                let (y0, y1, fy) = axis(h, 72, oy);
+                for ox in 0..96 {
+                    let (x0, x1, fx) = axis(w, 96, ox);
+                    let p = |x: usize, y: usize| luma[y * w + x] as f64;
+                    let top = p(x0, y0) * (1.0 - fx) + p(x1, y0) * fx;
+                    let bottom = p(x0, y1) * (1.0 - fx) + p(x1, y1) * fx;
+                    let want = (top * (1.0 - fy) + bottom * fy) / 255.0;
+                    worst = worst.max((out[oy * 96 + ox] as f64 - want).abs());
+                }
+            }
+            assert!(worst < 1e-5, "{w}x{h}: off the bilinear reference by {worst}");
+        }
+        // A step between two source pixels becomes a ramp, not a block edge: no output copies
+        // a source pixel's value across the whole of its footprint.
+        let step: Vec<u8> = (0..64 * 48).map(|i| if i % 64 < 32 { 0 } else { 255 }).collect();
+        let row: Vec<f32> = resize(64, 48, &step, 96, 72)[..96].to_vec();
+        assert_eq!((row[46], row[49]), (0.0, 1.0));
+        assert!(
+            row[47] > 0.0 && row[47] < row[48] && row[48] < 1.0,
+            "the step's two outputs between: {:?}",
+            &row[46..50]
+        );
+        // A uniform frame stays uniform; a downscale is still an area average.
+        assert!(resize(64, 48, &[77; 64 * 48], 96, 72).iter().all(|&v| (v - 77.0 / 255.0).abs() < 1e-6));
+        let quad: Vec<u8> = (0..192 * 144).map(|i| if (i / 192) % 2 == 0 { 0 } else { 200 }).collect();
+        assert!(resize(192, 144, &quad, 96, 72).iter().all(|&v| (v - 100.0 / 255.0).abs() < 1e-6));
     }
 
     #[test]

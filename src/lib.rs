@@ -8,7 +8,7 @@
 //!
 //! ```text
 //! FrameRef (8-bit luma, any size, t in s)
-//!   -> frame::AreaResizer      area-averaged to the model input, full field of view, /255
+//!   -> frame::AreaResizer      to the model input (area-averaged down, linear up), full field of view, /255
 //!   -> segment::Segmenter      heatmap (ONNX Runtime through `ort`, or a test double)
 //!   -> measure                 eqs. 6-9: threshold, mass-normalised centroid, area fraction
 //!   -> localise::CameraModel   pinhole + leader size -> camera frame -> body frame (FRD)
