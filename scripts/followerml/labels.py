@@ -356,8 +356,12 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
         counts["partial_hits"] += outcome == "hit" and lab.partial
         per_frame[str(i)] = {"outcome": outcome, "track": r.get("track")}
     n = max(counts["present"], 1)
+    from .provenance import sha256_file
+
+    # Which binary picked: its resize, tracker and gates are part of the figure, so figures of
+    # two binaries are not comparable (followerml.campaign_eval --summary checks it).
     return {"model": str(model), "input_size": [w, h], "frames_replayed": len(rows), "labelled": len(labels),
-            **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
+            "binary_sha256": sha256_file(Path(exe)), **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
             "miss_rate": counts["miss"] / n, "far_rate": counts["far"] / n,
             "config": {"measure.blob": cfg.get("measure", {}).get("blob"), "fps": fps,
                        **{f"{k}.{kk}": vv for k, v in (overrides or {}).items() for kk, vv in v.items()}},

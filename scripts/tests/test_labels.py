@@ -207,6 +207,9 @@ def test_label_flight_sets_config_values_over_the_projects(capsys: pytest.Captur
         labels.flight_metrics(model, binary=exe, overrides=bad)
     r = labels.flight_metrics(model, binary=exe, overrides=flightbin.parse_set(["measure.reacquire_after_s=0.0"]))
     assert r["config"]["measure.reacquire_after_s"] == 0.0 and r["present"] >= 150
+    from followerml.provenance import sha256_file
+
+    assert r["binary_sha256"] == sha256_file(exe), "the figure names the binary that picked"
     # From the command line, a value the binary refuses or a malformed --set is one clear line.
     from followerml import cli
 
