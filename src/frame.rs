@@ -19,7 +19,7 @@
 //! `followerml label eval` resizes that clip: area averaging there made blocks with hard edges
 //! that the Python evaluation never showed the models (on the clip's 167 labelled frames the
 //! campaign2 checkpoints at 2.95 M passes steered by the quadcopter on 122 and 106 frames with
-//! those blocks, 146 and 148 without). The weight tables are built when the source size changes
+//! those blocks, 146 and 146 without). The weight tables are built when the source size changes
 //! and reused for every frame after that (no allocation per frame). Same size is an exact copy
 //! (`v / 255`), which keeps the Rust/Python parity exact.
 

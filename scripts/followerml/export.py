@@ -3,7 +3,8 @@
 The file has input ``frame`` float32 [1, 1, 72, 96] (luma/255) and output ``heatmap`` float32
 [1, 1, 72, 96]; with ``--dynamic`` H and W are dynamic (multiples of 8). The export is checked
 against onnxruntime on random and structured inputs (both judged against a float64 evaluation:
-onnxruntime within 1e-5 or twice torch's own float32 error, else it fails and removes the file). Weights are kept inside the .onnx (no external .onnx.data).
+onnxruntime within 1e-5 or twice torch's own float32 error, else it fails and removes the
+file). Weights are kept inside the .onnx (no external .onnx.data).
 """
 
 from __future__ import annotations
