@@ -1,6 +1,7 @@
 """Training throughput: image passes per second (both Siamese branches counted) of the
-reference trainer (the plain modules, as every run before the fast layout) against the current
-one (``--engine fast``), alternated round by round in one run on the same cached bank.
+reference trainer (the plain modules and the C allocator's own settings, as every run before the
+fast layout) against the current one (``--engine fast``, ``--heap keep``), with the fast layout
+on the allocator's defaults between them (what each change gives), alternated round by round in one run on the same cached bank.
 
 Each measurement is a real ``followerml train`` process; its rate is read from its own log
 (``log.jsonl`` every step) over the steps after the first few, so start-up, bank loading and
@@ -23,8 +24,10 @@ from pathlib import Path
 from . import inject, paths
 
 ENGINES = {  # name -> the trainer's arguments besides the common ones
-    "before": ["--engine", "reference"],
-    "after": ["--engine", "fast"],
+    "before": ["--engine", "reference", "--heap", "default"],
+    # the fast layout alone, to show what each of the two changes gives
+    "fast_default_heap": ["--engine", "fast", "--heap", "default"],
+    "after": ["--engine", "fast", "--heap", "keep"],
 }
 
 
@@ -73,10 +76,12 @@ def main(argv: list[str] | None = None) -> int:
         for name, engine in ENGINES.items():
             rates[name].append(measure(engine, passes, common, skip))
             print(f"round {r + 1}: {name} {rates[name][-1]:.1f} passes/s", flush=True)
-    before = statistics.median(rates["before"])
-    after = statistics.median(rates["after"])
+    medians = {name: statistics.median(r) for name, r in rates.items()}
+    before, after = medians["before"], medians["after"]
     result = {"before_passes_per_s": rates["before"], "after_passes_per_s": rates["after"],
               "median_before": before, "median_after": after, "ratio": after / before,
+              "passes_per_s": rates, "medians": medians,
+              "engines": {name: " ".join(a) for name, a in ENGINES.items()},
               "batch_pairs": args.batch, "threads": args.threads, "steps": args.steps,
               "rounds": args.rounds, "cpu": _cpu_model(), "commit": _commit(),
               "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

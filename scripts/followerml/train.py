@@ -20,6 +20,13 @@ through the same network (the two Siamese branches share weights), so one step c
   (:func:`model.train_forward`: the same function and gradients from the same parameters, so
   checkpoints and export are unchanged); ``reference`` runs the plain modules, as every run before
   it did. ``scripts/bench_train`` times the two.
+- ``--heap keep`` (default) keeps freed memory in the process instead of handing it back to the
+  kernel (glibc: no mmap for large blocks, no trimming): a step allocates several activations of
+  tens of MB (conv1's 16-position GEMM output alone is 56 MB at batch 32 pairs), and as fresh
+  mmap pages each was zero-filled by the kernel on first touch, every step. Measured on this
+  2-core machine, batch 32 pairs: 1.30x more passes per second (``scripts/bench_train``, 2
+  threads, 310.8 -> 402.8), and each campaign run (one thread, both running) 150-180 -> 208-227.
+  ``default`` leaves the allocator alone (the trainer as it was before).
 - ``--warmup P``: the first P image passes use the logistic warm-up loss of ``losses.py`` instead
   of eq. 3 (eq. 4 throughout), with the final w as its background weight; the w ramp of eq. 3
   starts where the warm-up ends. The meta and the model card record it.
@@ -122,6 +129,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--engine", choices=("fast", "reference"), default="fast",
                    help="fast: the CPU-friendly layout of the same network (model.train_forward); "
                         "reference: the plain modules")
+    p.add_argument("--heap", choices=("keep", "default"), default="keep",
+                   help="keep: freed memory stays in the process (no page faults per step); "
+                        "default: the C allocator's own settings")
     p.add_argument("--warmup", type=int, default=0,
                    help="image passes of the logistic warm-up loss before eqs. 1-5 (0: none)")
     p.add_argument("--bank-every", type=int, default=0,
@@ -322,8 +332,36 @@ def check_alive(model: torch.nn.Module, frames: np.ndarray, masks: np.ndarray,
     return stats
 
 
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_MAX = -4
+
+
+def keep_heap() -> bool:
+    """Make glibc keep freed memory for reuse: no mmap for large blocks (each would be returned on
+    free and page-faulted in again, zero-filled, on the next step) and no trimming of the heap top.
+    Returns whether the allocator took both settings (False off glibc: nothing changes)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
 def run(args: argparse.Namespace) -> int:
     world, rank, local = _dist_env()
+    if args.heap == "keep" and not keep_heap():
+        print("note: --heap keep: this C library has no mallopt; the allocator is left as it is",
+              file=sys.stderr, flush=True)
     if args.device:
         device = torch.device(args.device)
     else:

@@ -191,11 +191,52 @@ def test_reference_engine_still_trains(tmp_path: Path) -> None:
     which needs the pre-ReLU output only the fast layout gives (gradient parity of the two
     layouts: tests/test_model.py)."""
     out = tmp_path / "ref"
-    assert cli.main(["train", "--passes", "32", "--out", str(out), "--engine", "reference", *TINY]) == 0
+    assert cli.main(["train", "--passes", "32", "--out", str(out), "--engine", "reference",
+                     "--heap", "default", *TINY]) == 0
     assert torch.load(out / "final.pt", weights_only=False)["meta"]["engine"] == "reference"
     with pytest.raises(SystemExit, match="warmup"):
         cli.main(["train", "--passes", "32", "--out", str(tmp_path / "x"), "--engine", "reference",
                   "--warmup", "16", *TINY])
+
+
+_HEAP_PROBE = """
+import ctypes, json, sys
+import numpy as np
+sys.path.insert(0, {scripts!r})
+from followerml import train
+if {keep}:
+    assert train.keep_heap()
+class Info(ctypes.Structure):  # glibc >= 2.33
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = Info
+start = libc.mallinfo2()
+a = np.ones(16 * 2**20, dtype=np.float32)  # 64 MB: one of a step's activations
+alive = libc.mallinfo2()
+del a
+freed = libc.mallinfo2()
+print(json.dumps({{"mmapped_alive": alive.hblkhd - start.hblkhd,
+                  "heap_kept_after_free": freed.arena - start.arena}}))
+"""
+
+
+def test_keep_heap_keeps_a_freed_activation_for_the_next_step() -> None:
+    """--heap keep: a large block comes from the heap and stays there once freed, so the next
+    step reuses its pages; with the allocator's defaults it is mmapped and handed back on free,
+    and every step's new one is zero-filled by the kernel again (1.5x slower steps, measured)."""
+    import subprocess
+    import sys
+
+    def probe(keep: bool) -> dict:
+        code = _HEAP_PROBE.format(scripts=str(paths.REPO_ROOT / "scripts"), keep=keep)
+        return json.loads(subprocess.run([sys.executable, "-c", code], check=True,
+                                         capture_output=True, text=True).stdout.splitlines()[-1])
+
+    block = 64 * 2**20
+    kept, default = probe(True), probe(False)
+    assert default["mmapped_alive"] >= block and default["heap_kept_after_free"] < block // 2, default
+    assert kept["mmapped_alive"] < block and kept["heap_kept_after_free"] >= block // 2, kept
 
 
 def test_scheduled_lr_drops_once_the_passes_are_done() -> None:
@@ -268,3 +309,21 @@ def test_a_stop_signal_writes_the_checkpoint_and_resume_continues(tmp_path: Path
     assert step >= 3 and "stopped" in log.read_text().splitlines()[-1]
     assert cli.main(["train", "--passes", str(16 * (step + 2)), "--out", str(run), "--resume", *TINY]) == 0
     assert torch.load(run / "final.pt", weights_only=False)["meta"]["steps"] == step + 2
+
+
+def test_bench_train_times_every_engine_and_prints_the_ratio(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """scripts/bench_train end to end on a tiny procedural bank: each engine is a real trainer
+    process, the JSON holds every round's rate and the last line is the ratio of the medians."""
+    from followerml import bench_train
+
+    out = tmp_path / "bench.json"
+    assert bench_train.main(["--rounds", "1", "--steps", "4", "--batch", "2", "--bank-pairs", "8",
+                             "--threads", "1", "--procedural-only", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert set(result["passes_per_s"]) == set(bench_train.ENGINES)
+    assert all(len(r) == 1 and r[0] > 0 for r in result["passes_per_s"].values())
+    assert result["ratio"] == pytest.approx(result["median_after"] / result["median_before"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last == (f"train_passes_per_s={result['median_after']:.1f} "
+                    f"before={result['median_before']:.1f} ratio={result['ratio']:.2f}")
