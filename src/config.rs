@@ -306,7 +306,7 @@ pub struct RawTrack {
     pub acquire_max_range_m: f64,
     /// White-noise acceleration of the relative motion, m/s^2 standard deviation (default 1.5).
     pub accel_std_mps2: f64,
-    /// Bearing noise of the centroid, pixels standard deviation (default 1.5).
+    /// Bearing noise of the centroid, pixels standard deviation (default 2.5).
     pub centroid_std_px: f64,
     /// Range-from-area noise, as a fraction of range (1 sigma; default 0.15); a fix ranged by a
     /// fitted range model takes the fit's spread instead.
@@ -338,7 +338,7 @@ impl Default for RawTrack {
             max_range_m: 12.0,
             acquire_max_range_m: 5.0,
             accel_std_mps2: 1.5,
-            centroid_std_px: 1.5,
+            centroid_std_px: 2.5,
             range_std_frac: 0.15,
             min_std_m: 0.02,
             init_velocity_std_mps: 1.0,

@@ -142,17 +142,17 @@ def figures_of(entry: dict[str, Any], run: str) -> dict[str, Any] | None:
             "closed_loop": next((v for k, v in sim.items() if k.endswith(f"_{run}")), None)}
 
 
-def same_binary(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Whether two ``label flight`` results come from the same flight binary (its SHA-256; results
-    written before ``label flight`` recorded it count as another binary)."""
-    return a.get("binary_sha256") is not None and a.get("binary_sha256") == b.get("binary_sha256")
+def same_chain(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two ``label flight`` results come from the same flight binary and config (their
+    SHA-256s; results written before ``label flight`` recorded one count as another chain)."""
+    return all(a.get(k) is not None and a.get(k) == b.get(k) for k in ("binary_sha256", "config_sha256"))
 
 
 def verdict(cand: dict[str, Any], shipped: dict[str, Any]) -> tuple[bool, list[str]]:
     """Whether ``cand`` beats ``shipped`` (issue 12's second done-when, with the flight pick and,
     when both have one, the simulator bench beside it): no figure worse and at least one better.
-    Flight picks by two binaries are not compared (the resize, tracker and gates are in them):
-    the candidate then cannot beat the shipped model until both are picked by one binary.
+    Flight picks by two binaries or two configs are not compared (the resize, tracker and gates
+    are in them): the candidate then cannot beat the shipped model until both are picked by one.
     Returns the verdict and the figures where the candidate is worse."""
     ce, se, cf, sf = cand["label_eval"], shipped["label_eval"], cand["label_flight"], shipped["label_flight"]
     checks = [  # (name, candidate better-or-equal, strictly better), higher hit / lower far is better
@@ -161,11 +161,11 @@ def verdict(cand: dict[str, Any], shipped: dict[str, Any]) -> tuple[bool, list[s
          ce["far_fp_frames"]["all"] < se["far_fp_frames"]["all"]),
         ("static share", ce["static"]["share"] <= se["static"]["share"], ce["static"]["share"] < se["static"]["share"]),
     ]
-    if same_binary(cf, sf):
+    if same_chain(cf, sf):
         checks += [("flight hits", cf["hit"] >= sf["hit"], cf["hit"] > sf["hit"]),
                    ("flight far", cf["far"] <= sf["far"], cf["far"] < sf["far"])]
     else:
-        checks.append(("flight pick by the same binary", False, False))
+        checks.append(("flight pick by the same binary and config", False, False))
     cs, ss = cand.get("closed_loop"), shipped.get("closed_loop")
     if cs and ss:
         checks += [("sim track under 30 cm", cs["track_under_30cm"] >= ss["track_under_30cm"],

@@ -24,6 +24,7 @@ the box rectangle.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from dataclasses import dataclass
@@ -358,10 +359,14 @@ def flight_metrics(model: Path, labels_path: Path = LABELS_PATH, binary: Path | 
     n = max(counts["present"], 1)
     from .provenance import sha256_file
 
-    # Which binary picked: its resize, tracker and gates are part of the figure, so figures of
-    # two binaries are not comparable (followerml.campaign_eval --summary checks it).
+    # Which binary picked and with which config: its resize, tracker and gates are part of the
+    # figure, so figures of two binaries or two configs are not comparable (followerml.campaign_eval
+    # --summary checks both). The config's hash leaves out the model's own path.
+    chain = {k: dict(v) if isinstance(v, dict) else v for k, v in cfg.items()}
+    chain.get("inference", {}).pop("model", None)
+    config_sha256 = hashlib.sha256(flightbin.dump_toml(chain).encode()).hexdigest()
     return {"model": str(model), "input_size": [w, h], "frames_replayed": len(rows), "labelled": len(labels),
-            "binary_sha256": sha256_file(Path(exe)), **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
+            "binary_sha256": sha256_file(Path(exe)), "config_sha256": config_sha256, **counts, "hit_rate": counts["hit"] / n, "wrong_rate": counts["wrong"] / n,
             "miss_rate": counts["miss"] / n, "far_rate": counts["far"] / n,
             "config": {"measure.blob": cfg.get("measure", {}).get("blob"), "fps": fps,
                        **{f"{k}.{kk}": vv for k, v in (overrides or {}).items() for kk, vv in v.items()}},

@@ -104,7 +104,8 @@ def test_closed_loop_figures_count_each_models_scenarios_against_the_bars() -> N
 
 def _figures(hit: float, far: int, flight: int, flight_far: int, sim: tuple[int, float] | None = None) -> dict:
     f = {"label_eval": {"model": "x", "hit_rate": hit, "far_fp_frames": {"all": far}, "static": {"share": 0.0}},
-         "label_flight": {"model": "x", "hit": flight, "far": flight_far, "binary_sha256": "b1"}, "closed_loop": None}
+         "label_flight": {"model": "x", "hit": flight, "far": flight_far, "binary_sha256": "b1",
+                          "config_sha256": "c1"}, "closed_loop": None}
     if sim is not None:
         f["closed_loop"] = {"track_under_30cm": sim[0], "track_sum_m": sim[1], "scenarios_n": 10,
                             "loc_under_18cm": 0, "range_ratio_in_band": 1}
@@ -123,25 +124,30 @@ def test_a_checkpoint_beats_the_shipped_model_only_when_no_figure_is_worse() -> 
     # A flight pick by another binary (another resize, tracker or gates) is not comparable.
     other = _figures(1.0, 2, 167, 0, (6, 3.36))
     other["label_flight"]["binary_sha256"] = "b2"
-    assert campaign_eval.verdict(other, shipped) == (False, ["flight pick by the same binary"])
+    assert campaign_eval.verdict(other, shipped) == (False, ["flight pick by the same binary and config"])
     del other["label_flight"]["binary_sha256"]
     assert campaign_eval.verdict(other, shipped)[0] is False, "a result without the binary's hash"
+    # ... nor one by the same binary with another config (track.centroid_std_px, say).
+    other["label_flight"].update(binary_sha256="b1", config_sha256="c2")
+    assert campaign_eval.verdict(other, shipped) == (False, ["flight pick by the same binary and config"])
+    del other["label_flight"]["config_sha256"]
+    assert campaign_eval.verdict(other, shipped)[0] is False, "a result without the config's hash"
 
 
 def test_the_summary_reads_each_entry_and_the_shipped_figures(tmp_path: Path) -> None:
     rows = [_bench_row("campaign2_siamese", "a", 0.2, 0.3, 1.0), _bench_row("campaign2_baseline", "a", 0.4, 0.3, 1.0)]
     ev = {"models": [{"model": f"out/campaign2_{n}.onnx", "hit_rate": 1.0, "far_fp_frames": {"all": 0},
                       "static": {"share": 0.0}} for n in ("siamese", "baseline")]}
-    fl = [{"models": [{"model": f"out/campaign2_{n}.onnx", "hit": 167, "far": 0, "binary_sha256": "b1"}]}
-          for n in ("siamese", "baseline")]
+    fl = [{"models": [{"model": f"out/campaign2_{n}.onnx", "hit": 167, "far": 0, "binary_sha256": "b1",
+                       "config_sha256": "c1"}]} for n in ("siamese", "baseline")]
     e = campaign_eval.entry("campaign2", {"siamese": 2_950_000, "baseline": 2_440_000}, ev, fl, "", date="2026-12-22",
                             sim={"rows": rows})
     (tmp_path / "webcam_eval_shipped.json").write_text(json.dumps({"models": [
         {"model": f"models/follower_{n}_96x72.onnx", "hit_rate": 0.994, "far_fp_frames": {"all": 3},
          "static": {"share": 0.0}} for n in ("siamese", "baseline")]}))
     (tmp_path / "webcam_flight.json").write_text(json.dumps({"models": [
-        {"model": f"models/follower_{n}_96x72.onnx", "hit": 167, "far": 0, "binary_sha256": "b1"}
-        for n in ("siamese", "baseline")]}))
+        {"model": f"models/follower_{n}_96x72.onnx", "hit": 167, "far": 0, "binary_sha256": "b1",
+         "config_sha256": "c1"} for n in ("siamese", "baseline")]}))
     bench = tmp_path / "bench.json"
     bench.write_text(json.dumps({"rows": [_bench_row("siamese", "a", 0.35, 0.4, 1.2),
                                           _bench_row("baseline", "a", 0.3, 0.4, 1.2)]}))

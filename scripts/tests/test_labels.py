@@ -210,6 +210,11 @@ def test_label_flight_sets_config_values_over_the_projects(capsys: pytest.Captur
     from followerml.provenance import sha256_file
 
     assert r["binary_sha256"] == sha256_file(exe), "the figure names the binary that picked"
+    # ... and the config it picked with, whichever model it ran.
+    baseline = paths.MODELS_DIR / "follower_baseline_96x72.onnx"
+    same = labels.flight_metrics(baseline, binary=exe, overrides=flightbin.parse_set(["measure.reacquire_after_s=0.0"]))
+    default = labels.flight_metrics(baseline, binary=exe)
+    assert same["config_sha256"] == r["config_sha256"] != default["config_sha256"]
     # From the command line, a value the binary refuses or a malformed --set is one clear line.
     from followerml import cli
 
