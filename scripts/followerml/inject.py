@@ -68,11 +68,16 @@ class BankSpec:
     out_w: int = OUT_W  # output size, pixels: the model input (96x72, or 192x144 for the finer one)
     out_h: int = OUT_H
     portrait_frac: float = 0.0  # scenes with a near person's head and shoulders (clutter.Portrait)
+    # Pairs without camera looks that go through the webcam's capture size (2/3 of the input:
+    # 64x48 for 96x72) and back up linearly, as the flight binary brings the authors' clip up.
+    frac_capture: float = 0.0
 
     def key(self) -> str:
         d = asdict(self)
         if self.portrait_frac == 0.0:
             del d["portrait_frac"]  # joined the spec after banks were cached: leave their key alone
+        if self.frac_capture == 0.0:
+            del d["frac_capture"]  # likewise
         if (self.out_w, self.out_h) == (OUT_W, OUT_H):
             # The size joined the spec after the 96x72 banks were cached: leave their key alone.
             del d["out_w"], d["out_h"]
@@ -163,12 +168,18 @@ def random_similarity(rng: np.random.Generator, centre: tuple[float, float]) -> 
 
 
 def _finish(img: np.ndarray, rng_noise: np.random.Generator, sigma: float,
-            gcontrast: float, gbright: float, size: tuple[int, int] = (OUT_W, OUT_H)) -> np.ndarray:
+            gcontrast: float, gbright: float, size: tuple[int, int] = (OUT_W, OUT_H),
+            capture: tuple[int, int] | None = None) -> np.ndarray:
+    """A float gray scene -> uint8 model input ``size``: contrast and brightness, area resize (to
+    ``capture`` when given: sensor noise and quantisation there, then a linear resize to ``size``)."""
     img = (img - 0.5) * gcontrast + 0.5 + gbright
-    small = cv2.resize(img.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+    small = cv2.resize(img.astype(np.float32), capture or size, interpolation=cv2.INTER_AREA)
     if sigma > 0:
         small = small + rng_noise.normal(0, sigma / 255.0, small.shape).astype(np.float32)
-    return np.clip(np.round(small * 255), 0, 255).astype(np.uint8)
+    q = np.clip(np.round(small * 255), 0, 255).astype(np.uint8)
+    if capture is not None and capture != size:
+        q = cv2.resize(q, size, interpolation=cv2.INTER_LINEAR)
+    return q
 
 
 def _mask_small(cov: np.ndarray, size: tuple[int, int] = (OUT_W, OUT_H)) -> np.ndarray:
@@ -279,7 +290,10 @@ class PairMaker:
             f = np.stack([augment.apply(x, look, noise, size) for x in frames])
         else:
             gc, gb = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-0.08, 0.08))
-            f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size) for x in frames])
+            # Drawn only when asked for, so that the banks cached before the field keep their pairs.
+            capture = (size[0] * 2 // 3, size[1] * 2 // 3) if (
+                self.spec.frac_capture > 0 and rng.random() < self.spec.frac_capture) else None
+            f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size, capture) for x in frames])
         m = np.stack([_mask_small(x, size) for x in masks])
         return f, m, t, d
 

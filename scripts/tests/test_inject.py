@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -183,3 +185,26 @@ def test_bank_set_overrides_spec_fields_and_refuses_unknown_ones() -> None:
     for bad in ("seed=3", "no_such_field=1", "camera_looks=maybe", "frac_indoor=lots", "camera_looks"):
         with pytest.raises(SystemExit):
             parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", bad])
+
+
+def test_capture_round_trip_softens_plain_pairs_and_leaves_old_banks_alone() -> None:
+    """frac_capture sends plain pairs through the webcam's 64x48 and back up linearly: the
+    quadcopter's edges soften as in the authors' clip; at 0 the key and the pairs are unchanged."""
+    plain = inject.BankSpec(n_pairs=8, seed=11, frac_procedural=1.0, camera_looks=False, hard_negatives=False,
+                            frac_indoor=0.0, frac_hand=0.0, noise_sigma=0.0)
+    assert inject.BankSpec(camera_looks=False).key() == inject.BankSpec(camera_looks=False, frac_capture=0.0).key()
+    assert inject.BankSpec(frac_capture=0.5).key() != inject.BankSpec().key()
+    captured = dataclasses.replace(plain, frac_capture=1.0)
+    a = inject.PairMaker(plain, need_greenscreen=False)
+    b = inject.PairMaker(captured, need_greenscreen=False)
+    steep_plain, steep_captured = [], []
+    for i in range(8):
+        fa, ma, _, _ = a.make(i)
+        fb, mb, _, _ = b.make(i)
+        assert fb.shape == fa.shape == (2, 72, 96) and fb.dtype == np.uint8
+        assert np.array_equal(ma, mb), "the labels are the same silhouette"
+        assert np.abs(fa.astype(int) - fb.astype(int)).max() > 0, "the round trip changes the pixels"
+        steep_plain.append(np.abs(np.diff(fa.astype(int), axis=2)).max())
+        steep_captured.append(np.abs(np.diff(fb.astype(int), axis=2)).max())
+    # A 2/3 capture and a linear upscale cannot keep the steepest steps of the sharp render.
+    assert np.median(steep_captured) < np.median(steep_plain)
