@@ -223,6 +223,24 @@ def card_section_eval(eval_json: dict | None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def bank_recipe(spec: dict) -> str:
+    """What a version-3 bank spec (inject.BankSpec as a dict) puts in the pairs, in words."""
+    parts = ["camera looks (resolution round trip, JPEG, blur, noise, tone curve, exposure, white "
+             "clipping, vignetting)" if spec.get("camera_looks", True) else
+             f"no camera looks (contrast, brightness and {spec.get('noise_sigma')} gray levels of sensor noise)"]
+    if spec.get("frac_capture"):
+        parts.append(f"{spec['frac_capture']} of those pairs through the webcam's capture size (2/3) and back up")
+    if spec.get("frac_indoor"):
+        parts.append(f"{spec['frac_indoor']} of the backgrounds procedural indoor scenes")
+    if spec.get("frac_hand"):
+        parts.append(f"the holding hand kept as labelled background in {spec['frac_hand']} of the injections")
+    if spec.get("hard_negatives", True):
+        parts.append("people and dark static objects")
+    if spec.get("exact_masks", True):
+        parts.append("exact procedural masks")
+    return ", ".join(parts)
+
+
 def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic: bool,
                eval_json: dict | None, size: tuple[int, int] = (96, 72),
                gain: dict | None = None, greenscreen_gain: dict | None = None) -> str:
@@ -273,11 +291,8 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         "(green key + skin removal) over the laboratory video and pan/zoom paths over "
         f"scikit-image photographs, {bank.get('n_procedural')} from the procedural renderer; "
         "moving clutter (ground robots, passing hands, one-frame bright/dark blobs)"
-        + (f"; bank version {spec.get('version')}: camera looks (resolution round trip, JPEG, blur, "
-           f"noise, tone curve, exposure, white clipping, vignetting), {spec.get('frac_indoor')} of the "
-           f"backgrounds procedural indoor scenes, the holding hand kept as labelled background in "
-           f"{spec.get('frac_hand')} of the injections, people and dark static objects, exact "
-           "procedural masks" if int(spec.get("version", 2)) >= 3 else "")
+        + (f"; bank version {spec.get('version')}: {bank_recipe(spec)}" if int(spec.get("version", 2)) >= 3 else "")
+        + "".join(f"; from bank {k} on, {field} = {value}" for k, field, value in meta.get("bank_change", []))
         + (f"; a fresh bank every {meta['bank_every']} passes (seeds {spec.get('seed')}, "
            f"{int(spec.get('seed', 0)) + 1}, ...)" if meta.get("bank_every") else "")
         + (f"; near people (head and shoulders, clutter.Portrait) as hard negatives in "

@@ -117,6 +117,9 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bank-set-from-bank", type=int, default=0, metavar="K",
                    help="--bank-set applies to banks K, K+1, ... only (default 0: every bank): a recipe "
                         "change mid-run that leaves the banks already trained on as they were")
+    p.add_argument("--bank-change", action="append", default=[], metavar="K:FIELD=VALUE", type=parse_bank_change,
+                   help="from bank K on, FIELD=VALUE on top of --bank-set (repeatable; a later change of "
+                        "a field wins): a recipe change mid-run that leaves the banks before K as they were")
     p.add_argument("--procedural-only", action="store_true",
                    help="bank from the procedural renderer only (no authors' data needed)")
     p.add_argument("--checkpoint-every", type=float, default=60.0, help="seconds")
@@ -186,9 +189,22 @@ def bank_spec(args: argparse.Namespace, index: int = 0) -> inject.BankSpec:
         return inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, frac_procedural=1.0, out_w=w, out_h=h)
     portraits = getattr(args, "portrait_frac", 0.0) if index >= getattr(args, "portraits_from_bank", 0) else 0.0
     spec = inject.BankSpec(n_pairs=args.bank_pairs, seed=seed, out_w=w, out_h=h, portrait_frac=portraits)
-    if index < getattr(args, "bank_set_from_bank", 0):
-        return spec
-    return dataclasses.replace(spec, **dict(getattr(args, "bank_set", [])))
+    if index >= getattr(args, "bank_set_from_bank", 0):
+        spec = dataclasses.replace(spec, **dict(getattr(args, "bank_set", [])))
+    changes = dict(change for k, change in getattr(args, "bank_change", []) if index >= k)
+    return dataclasses.replace(spec, **changes) if changes else spec
+
+
+def parse_bank_change(text: str) -> tuple[int, tuple[str, bool | int | float]]:
+    """'K:FIELD=VALUE' for --bank-change: a bank index K >= 0 and a --bank-set override."""
+    k, sep, rest = text.partition(":")
+    try:
+        index = int(k)
+    except ValueError:
+        index = -1
+    if not sep or index < 0:
+        raise argparse.ArgumentTypeError(f"--bank-change {text!r}: K:FIELD=VALUE with K a bank index >= 0")
+    return index, parse_bank_set(rest)
 
 
 def _lock_is_stale(lock: Path) -> bool:
@@ -504,6 +520,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
         "bank_every": args.bank_every,
         "portrait_frac": args.portrait_frac, "portraits_from_bank": args.portraits_from_bank,
         "bank_set": dict(args.bank_set), "bank_set_from_bank": args.bank_set_from_bank,
+        "bank_change": [[k, f, v] for k, (f, v) in args.bank_change],
         "device": str(device), "torch": torch.__version__,
         "input_size": [int(bank.frames.shape[-1]), int(bank.frames.shape[-2])],
     }

@@ -169,3 +169,23 @@ def test_evaluate_refuses_a_missing_run_or_card_before_evaluating(tmp_path, caps
     args = ap.parse_args([str(run), "--json", str(tmp_path / "e.json"), "--card", str(tmp_path / "missing.md")])
     assert evaluate.run(args) == 2
     assert "no model card" in capsys.readouterr().err and not (tmp_path / "e.json").exists()
+
+
+def test_model_card_says_what_the_banks_held_and_when_the_recipe_changed(tmp_path) -> None:
+    """The card's data line follows the bank spec actually trained on, not the spec's defaults."""
+    import dataclasses
+
+    from followerml import export, inject
+
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"x")
+    plain = dataclasses.asdict(inject.BankSpec(camera_looks=False, hard_negatives=False, frac_indoor=0.0, frac_hand=0.0))
+    meta = {"bank": {"spec": plain, "n_pairs": 20000, "n_greenscreen": 14000, "n_procedural": 6000},
+            "bank_every": 500000, "bank_change": [[9, "frac_capture", 0.5], [9, "hard_negatives", True]]}
+    card = export.model_card("m", onnx, meta, {"max_abs_P": 0.0, "max_abs_H": 0.0}, False, None)
+    assert "no camera looks (contrast, brightness and 3.0 gray levels of sensor noise), exact procedural masks" in card
+    assert "people and dark static objects" not in card and "indoor" not in card
+    assert "; from bank 9 on, frac_capture = 0.5; from bank 9 on, hard_negatives = True" in card
+    full = export.bank_recipe(dataclasses.asdict(inject.BankSpec(frac_capture=0.5)))
+    assert full.startswith("camera looks (") and "0.25 of the backgrounds procedural indoor scenes" in full
+    assert "0.5 of those pairs through the webcam's capture size" in full and "people and dark static objects" in full

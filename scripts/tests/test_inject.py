@@ -185,6 +185,18 @@ def test_bank_set_overrides_spec_fields_and_refuses_unknown_ones() -> None:
     for bad in ("seed=3", "no_such_field=1", "camera_looks=maybe", "frac_indoor=lots", "camera_looks"):
         with pytest.raises(SystemExit):
             parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", bad])
+    # A recipe change mid-run: plain banks throughout, capture round trips and hard negatives from bank 9.
+    changed = parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", "camera_looks=false",
+                                 "--bank-set", "hard_negatives=false", "--bank-change", "9:frac_capture=0.5",
+                                 "--bank-change", "9:hard_negatives=true", "--bank-change", "11:frac_capture=0.25"])
+    plain = parser.parse_args(["--out", "x", "--passes", "1", "--bank-set", "camera_looks=false",
+                               "--bank-set", "hard_negatives=false"])
+    assert train.bank_spec(changed, 8).key() == train.bank_spec(plain, 8).key(), "banks before K keep their bits"
+    assert [(s.camera_looks, s.hard_negatives, s.frac_capture) for s in (train.bank_spec(changed, k) for k in (8, 9, 10, 11))] \
+        == [(False, False, 0.0), (False, True, 0.5), (False, True, 0.5), (False, True, 0.25)]
+    for bad in ("frac_capture=0.5", "x:frac_capture=0.5", "-1:frac_capture=0.5", "9:seed=3", "9:frac_capture=much"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--out", "x", "--passes", "1", "--bank-change", bad])
 
 
 def test_capture_round_trip_softens_plain_pairs_and_leaves_old_banks_alone() -> None:
