@@ -90,11 +90,14 @@ def closed_loop_figures(bench: dict) -> dict[str, Any]:
 
 
 def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight: Sequence[dict], note: str,
-          date: str | None = None, greenscreen: dict | None = None, sim: dict | None = None) -> dict[str, Any]:
+          date: str | None = None, greenscreen: dict | None = None, sim: dict | None = None,
+          shipped_flight: Sequence[dict] | None = None) -> dict[str, Any]:
     """One scoring: ``label_eval`` is what ``label eval --json`` wrote (both models),
     ``label_flight`` what each ``label flight --json`` wrote, ``greenscreen`` (optional) what
-    ``followerml evaluate --json`` wrote, ``sim`` (optional) what ``scripts/bench_sim`` wrote. Raises ValueError when a run's passes are missing or a
-    file holds no model."""
+    ``followerml evaluate --json`` wrote, ``sim`` (optional) what ``scripts/bench_sim`` wrote,
+    ``shipped_flight`` (optional) what ``label flight --json`` wrote for the shipped models in the
+    same scoring (the binary stamps its build time, so a flight pick is compared with one flown
+    by the same build). Raises ValueError when a run's passes are missing or a file holds no model."""
     missing = [n for n in RUNS if not isinstance(passes.get(n), int)]
     if missing:
         raise ValueError(f"no passes for {', '.join(missing)}")
@@ -112,6 +115,11 @@ def entry(campaign: str, passes: dict[str, int], label_eval: dict, label_flight:
         out["greenscreen_test_banks"] = greenscreen_figures(greenscreen)
     if sim is not None:
         out["closed_loop"] = closed_loop_figures(sim)
+    if shipped_flight is not None:
+        shipped = [m for doc in shipped_flight for m in (doc.get("models") or [])]
+        if len(shipped) != len(RUNS):
+            raise ValueError(f"expected {len(RUNS)} shipped models in label flight, got {len(shipped)}")
+        out["shipped_label_flight"] = shipped
     return out
 
 
@@ -139,7 +147,8 @@ def figures_of(entry: dict[str, Any], run: str) -> dict[str, Any] | None:
         return None
     sim = (entry.get("closed_loop") or {}).get("models") or {}
     return {"label_eval": ev, "label_flight": fl,
-            "closed_loop": next((v for k, v in sim.items() if k.endswith(f"_{run}")), None)}
+            "closed_loop": next((v for k, v in sim.items() if k.endswith(f"_{run}")), None),
+            "shipped_label_flight": pick(entry.get("shipped_label_flight") or [])}
 
 
 def same_chain(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -197,8 +206,13 @@ def summary_lines(record: dict[str, Any], shipped: dict[str, dict[str, Any]]) ->
             if f is None:
                 continue
             line = f"{h.get('date')} {run} {h['campaign_passes'][run] / 1e6:.2f} M: {one(f)}"
+            if f.get("shipped_label_flight"):
+                line += f" [shipped flight {f['shipped_label_flight']['hit']} in the same scoring]"
             if run in shipped:
-                beats, worse = verdict(f, shipped[run])
+                # The shipped model's flight pick from the same scoring, when it has one: the same build.
+                ship = dict(shipped[run], **({"label_flight": f["shipped_label_flight"]}
+                                             if f.get("shipped_label_flight") else {}))
+                beats, worse = verdict(f, ship)
                 line += " -> beats the shipped model" if beats else f" -> not better ({', '.join(worse) or 'equal'})"
             lines.append(line)
     return lines
@@ -242,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
         new = entry(a.campaign, passes, json.loads((a.eval_dir / "label_eval.json").read_text()),
                     [json.loads((a.eval_dir / f"label_flight_{n}.json").read_text()) for n in RUNS], a.note,
                     greenscreen=json.loads(a.greenscreen.read_text()) if a.greenscreen else None,
-                    sim=json.loads(a.sim.read_text()) if a.sim else None)
+                    sim=json.loads(a.sim.read_text()) if a.sim else None,
+                    shipped_flight=[json.loads((a.eval_dir / f"label_flight_shipped_{n}.json").read_text()) for n in RUNS]
+                    if all((a.eval_dir / f"label_flight_shipped_{n}.json").is_file() for n in RUNS) else None)
     except (OSError, KeyError, ValueError) as e:
         print(f"campaign eval: {e}", file=sys.stderr)
         return 1

@@ -157,3 +157,42 @@ def test_the_summary_reads_each_entry_and_the_shipped_figures(tmp_path: Path) ->
     assert lines[2].startswith("2026-12-22 siamese 2.95 M: hit 100.0 %") and lines[2].endswith("beats the shipped model")
     # The baseline checkpoint's summed track (40 cm) is worse than the shipped baseline's (30 cm).
     assert lines[3].startswith("2026-12-22 baseline 2.44 M") and lines[3].endswith("not better (sim summed track)")
+
+
+def test_a_flight_pick_is_compared_with_the_shipped_models_flown_in_the_same_scoring(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The binary stamps its build time: a scoring flies the shipped models with its own build,
+    and the verdict takes that pick instead of the committed one of another build."""
+    ev = {"models": [{"model": f"out/campaign2_{n}.onnx", "hit_rate": 1.0, "far_fp_frames": {"all": 0},
+                      "static": {"share": 0.0}} for n in ("siamese", "baseline")]}
+    fl = lambda stem, hit: [{"models": [{"model": f"{stem}_{n}.onnx", "hit": hit, "far": 0,  # noqa: E731
+                                         "binary_sha256": "new", "config_sha256": "c1"}]} for n in ("siamese", "baseline")]
+    e = campaign_eval.entry("campaign2", {"siamese": 5, "baseline": 6}, ev, fl("out/campaign2", 166), "",
+                            shipped_flight=fl("models/follower", 165))
+    assert [m["model"] for m in e["shipped_label_flight"]] == ["models/follower_siamese.onnx", "models/follower_baseline.onnx"]
+    shipped = {n: {"label_eval": {"hit_rate": 0.994, "far_fp_frames": {"all": 3}, "static": {"share": 0.0}},
+                   "label_flight": {"hit": 166, "far": 0, "binary_sha256": "old", "config_sha256": "c1"},
+                   "closed_loop": None} for n in ("siamese", "baseline")}
+    lines = campaign_eval.summary_lines({"history": [e]}, shipped)
+    assert lines[2].endswith("[shipped flight 165 in the same scoring] -> beats the shipped model"), lines[2]
+    del e["shipped_label_flight"]  # an entry from before: the committed pick is of another build
+    assert campaign_eval.summary_lines({"history": [e]}, shipped)[2].endswith(
+        "not better (flight pick by the same binary and config)")
+    with pytest.raises(ValueError, match="shipped models"):
+        campaign_eval.entry("campaign2", {"siamese": 5, "baseline": 6}, ev, fl("out/campaign2", 166), "",
+                            shipped_flight=fl("models/follower", 165)[:1])
+    # The CLI picks the shipped flights up from the eval folder when both are there.
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "models" / "campaign2"
+    for n, p in (("siamese", 5), ("baseline", 6)):
+        (runs / n).mkdir(parents=True)
+        (runs / n / "progress.json").write_text(json.dumps({"passes_done": p}))
+    d = tmp_path / "ev"
+    d.mkdir()
+    (d / "label_eval.json").write_text(json.dumps(ev))
+    for n, cand, ship in zip(("siamese", "baseline"), fl("out/campaign2", 166), fl("models/follower", 165)):
+        (d / f"label_flight_{n}.json").write_text(json.dumps(cand))
+        (d / f"label_flight_shipped_{n}.json").write_text(json.dumps(ship))
+    assert campaign_eval.main(["--campaign", "campaign2", "--eval-dir", str(d)]) == 0
+    doc = json.loads((runs / "webcam_eval.json").read_text())
+    assert doc["history"][0]["shipped_label_flight"][0]["hit"] == 165
