@@ -15,6 +15,7 @@ Commands:
   forward-golden  rewrite tests/fixtures/forward_model_golden.json (forward.py; --check compares)
   label     hand labels of the webcam clip: contact sheets, check sheets, metrics (labels.py)
   rangefit  fit a model's range model (blob features -> silhouette pixels, with a spread; rangefit.py)
+  interpolate  weights (1 - alpha) A + alpha B of two trained models, for export (interpolate.py)
 """
 
 from __future__ import annotations
@@ -77,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
 
     rangefit.add_args(sub.add_parser("rangefit", help="fit the model's range model from blob features"))
 
+    from . import interpolate
+
+    interpolate.add_args(sub.add_parser("interpolate", help="weights (1 - alpha) A + alpha B of two models"))
+
     args = p.parse_args(argv)
     if args.cmd == "train":
         return train.run(args)
@@ -108,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         return labels.run(args)
     if args.cmd == "rangefit":
         return rangefit.run(args)
+    if args.cmd == "interpolate":
+        return interpolate.run(args)
     if args.cmd == "forward-golden":
         from . import forward
 

@@ -285,6 +285,11 @@ def model_card(name: str, onnx_path: Path, meta: dict, parity_err: dict, dynamic
         + (f", fine-tuned from `{meta['init']['path']}` ({meta['init']['passes']} passes at "
            f"w = {meta['init']['w']}, w_s = {meta['init']['ws']}): {meta.get('total_passes')} "
            "passes in all" if meta.get("init") else ""),
+        *([f"- weights: {1 - meta['interpolated']['alpha']:g} x `{meta['interpolated']['a']}` "
+           f"({meta['interpolated']['a_passes']} passes) + {meta['interpolated']['alpha']:g} x "
+           f"`{meta['interpolated']['b']}` ({meta['interpolated']['b_passes']} passes), parameter by "
+           "parameter (followerml interpolate; no training after it); the lines above and below are B's"]
+          if meta.get("interpolated") else []),
         f"- seed: {meta.get('seed')}; held-out fold block: {meta.get('fold')}",
         f"- data: {bank.get('n_pairs')} consecutive pairs (seed {spec.get('seed')}): "
         f"{bank.get('n_greenscreen')} greenscreen injections of the authors' real quadcopter "
