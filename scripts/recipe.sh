@@ -46,12 +46,20 @@ recipe_args() { # passes
 # every 500 000 passes, w = 0.5 from the first step (the models were trained at it: no warm-up,
 # no ramp), Adam at 2e-4 (the rate of the A/B fine-tunes in models/campaign/recipe_ab.json)
 # decaying as a cosine to 2e-5, batch 32 pairs, one thread.
+# From bank CAPTURE_FROM_BANK (default 9, 4.5 M passes) on, half the pairs go through the webcam's
+# 64x48 and back up, and the hard negatives of the issue come back: people and dark static
+# objects, near heads (portraits 0.3), indoor scenes (0.25) and the holding hand (0.5). Chosen on
+# 2026-12-22 from a 200 k-pass A/B from the Siamese run's 4.05 M checkpoint on the labelled
+# webcam frames (models/campaign2/capture_ab.json): plain banks had drifted to a flight pick of
+# 146 of 167 (the shipped model 166), with misses where the quadcopter did not reach h_m at all.
 recipe_continue_args() { # passes
-  local passes=$1 every=500000
+  local passes=$1 every=500000 k=${CAPTURE_FROM_BANK:-9}
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 200 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
           --engine fast --lr 2e-4 --lr-final 2e-5 --w 0.5 --w-start 0.5 --ramp 0 --warmup 0
           --bank-set camera_looks=false --bank-set hard_negatives=false --bank-set frac_indoor=0
           --bank-set frac_hand=0 --bank-set portrait_frac=0
+          --bank-change "$k:frac_capture=0.5" --bank-change "$k:hard_negatives=true"
+          --bank-change "$k:portrait_frac=0.3" --bank-change "$k:frac_indoor=0.25" --bank-change "$k:frac_hand=0.5"
           --no-progress)
 }
