@@ -57,7 +57,8 @@ def test_realtime_soak_writes_sane_json(tmp_path: Path, capsys: pytest.CaptureFi
     d = json.loads(out.read_text())
     _check_provenance(d, "realtime")
     assert rc == (0 if d["passed"] else 1)
-    assert d["fps"] == 24 and d["pace"] == "lockstep" and d["follower_nice"] == 0
+    # The binary runs at the soak's own priority (0 in CI; a suite run under nice shifts both).
+    assert d["fps"] == 24 and d["pace"] == "lockstep" and d["follower_nice"] == d["soak_nice"]
     assert d["frames_planned"] == 480 and d["frames_written"] == 480
     assert 19 < d["duration_s"] < 22
     # Setpoints ~ frames: every frame's own setpoint (a few lost at most on a loaded machine).
