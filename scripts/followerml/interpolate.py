@@ -22,7 +22,7 @@ import torch
 def interpolate(a: Path, b: Path, alpha: float) -> dict[str, Any]:
     """The checkpoint ``(1 - alpha) * a + alpha * b`` (each an ONNX export, final.pt or
     checkpoint.pt of the Table I network); its metadata is ``b``'s with ``interpolated`` added."""
-    from .train import load_final
+    from .train import load_final, passes_behind
 
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha {alpha}: must be in [0, 1]")
@@ -40,19 +40,6 @@ def interpolate(a: Path, b: Path, alpha: float) -> dict[str, Any]:
     meta["interpolated"] = {"a": str(a), "b": str(b), "alpha": alpha,
                             "a_passes": passes_behind(a, meta_a), "b_passes": passes_behind(b, meta_b)}
     return {"model": state, "meta": meta}
-
-
-def passes_behind(path: Path, meta: dict[str, Any]) -> int:
-    """Image passes behind a model: its card's count for an ONNX file; for a checkpoint, the
-    steps it has done (a run stopped mid-way has not done its target) plus those of its --init."""
-    if str(path).endswith(".onnx"):
-        return int(meta.get("total_passes", 0))
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    if "step" in ck:
-        done = int(ck["step"]) * 2 * int(meta.get("batch", 0)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
-    else:  # a final.pt: the run did its passes
-        done = int(meta.get("passes", meta.get("passes_target", 0)))
-    return done + int((meta.get("init") or {}).get("passes", 0))
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

@@ -527,7 +527,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     if args.init is not None:
         # A fine-tune's budget is the sum of both runs: the model card reports it that way.
         meta["init"] = {"path": str(args.init),
-                        "passes": int(init_meta.get("total_passes", init_meta.get("passes", 0))),
+                        "passes": passes_behind(args.init, init_meta),
                         "ws": init_meta.get("ws"), "w": init_meta.get("w")}
 
     def gather_pos() -> list[int]:
@@ -711,6 +711,22 @@ def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:
     """Learning rate at ``step`` of a cosine decay from ``lr`` (step 0) to ``lr_final`` (the end)."""
     a = min(1.0, step / max(1, total_steps))
     return lr_final + 0.5 * (lr - lr_final) * (1.0 + math.cos(math.pi * a))
+
+
+def passes_behind(path: Path | str, meta: dict) -> int:
+    """Image passes behind a model ``load_final`` read (``meta`` is what it returned): an ONNX
+    file's card count; a final.pt's total; a checkpoint's steps done so far (a run stopped
+    mid-way has not done its target) plus those of its own --init."""
+    if str(path).endswith(".onnx"):
+        return int(meta.get("total_passes", 0))
+    if "total_passes" in meta:
+        return int(meta["total_passes"])
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if "step" in ck:
+        done = int(ck["step"]) * 2 * int(meta.get("batch", 0)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
+    else:
+        done = int(meta.get("passes", meta.get("passes_target", 0)))
+    return done + int((meta.get("init") or {}).get("passes", 0))
 
 
 def load_final(path: Path | str) -> tuple[FollowerNet, dict]:

@@ -53,3 +53,16 @@ def test_a_bad_alpha_or_a_missing_model_is_refused(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="no such file"):
         cli.main(["interpolate", str(tmp_path / "none.pt"), str(b_ck), "--alpha", "0.5", "--out", str(tmp_path / "x.pt")])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_fine_tune_of_a_checkpoint_counts_the_passes_behind_it(tmp_path: Path) -> None:
+    """--init of a checkpoint.pt (a run stopped mid-way) counts its steps done: before, a
+    checkpoint's metadata had no pass count and the fine-tune's card said 0 passes before it."""
+    tiny = ["--bank-pairs", "48", "--procedural-only", "--batch", "8", "--threads", "1", "--ramp", "50",
+            "--no-progress", "--seed", "7"]
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert cli.main(["train", "--ws", "0.1", "--passes", "96", "--out", str(first), *tiny]) == 0
+    assert cli.main(["train", "--ws", "0.1", "--passes", "32", "--out", str(second), *tiny,
+                     "--init", str(first / "checkpoint.pt")]) == 0
+    meta = torch.load(second / "final.pt", weights_only=False)["meta"]
+    assert meta["init"]["passes"] == 96 and meta["total_passes"] == 128
