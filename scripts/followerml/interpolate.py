@@ -5,7 +5,8 @@ Why: campaign2 trains the shipped model on for millions of passes and it gains o
 procedural simulator and the greenscreen banks while it drifts on the real webcam frames
 (``models/campaign2/capture_ab.json``: flight pick 146 of 167 at 4.05 M against the shipped 166).
 Both start from the same weights, so the straight line between them stays in one basin; a point
-on it keeps much of each end (alpha 0.25: 164 of 167, sim track sum between the two). The
+on it keeps much of each end (alpha 0.25: flight pick 164 of 167; alpha 0.5: 161, and a summed
+simulator track of 433.6 cm, between the checkpoint's 352.0 and the shipped model's 463.6). The
 output is a checkpoint that ``followerml export`` takes like any ``final.pt``, with the mix in
 its metadata and model card.
 """
