@@ -36,12 +36,18 @@ class CameraLook:
     vignette: float  # brightness lost in the corners, fraction
 
 
+def webcam_capture(out_size: tuple[int, int]) -> tuple[int, int]:
+    """The authors' webcam's capture size for a model input of ``out_size``: 2/3 of it (64x48
+    for 96x72)."""
+    return out_size[0] * 2 // 3, out_size[1] * 2 // 3
+
+
 def random_look(rng: np.random.Generator, out_size: tuple[int, int]) -> CameraLook:
     """A random look for a model input of ``out_size``."""
     ow, oh = out_size
     r = rng.random()
-    if r < 0.4:  # the authors' webcam: 64x48 for a 96x72 model
-        capture: tuple[int, int] | None = (ow * 2 // 3, oh * 2 // 3)
+    if r < 0.4:
+        capture: tuple[int, int] | None = webcam_capture(out_size)
     elif r < 0.55:
         capture = (ow * 5 // 6, oh * 5 // 6)
     else:

@@ -253,12 +253,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--eval-dir is required (or --summary)")
     try:
         passes = {n: json.loads((models / n / "progress.json").read_text())["passes_done"] for n in RUNS}
+        shipped = [a.eval_dir / f"label_flight_shipped_{n}.json" for n in RUNS]  # flown by the same build
         new = entry(a.campaign, passes, json.loads((a.eval_dir / "label_eval.json").read_text()),
                     [json.loads((a.eval_dir / f"label_flight_{n}.json").read_text()) for n in RUNS], a.note,
                     greenscreen=json.loads(a.greenscreen.read_text()) if a.greenscreen else None,
                     sim=json.loads(a.sim.read_text()) if a.sim else None,
-                    shipped_flight=[json.loads((a.eval_dir / f"label_flight_shipped_{n}.json").read_text()) for n in RUNS]
-                    if all((a.eval_dir / f"label_flight_shipped_{n}.json").is_file() for n in RUNS) else None)
+                    shipped_flight=[json.loads(f.read_text()) for f in shipped] if all(f.is_file() for f in shipped) else None)
     except (OSError, KeyError, ValueError) as e:
         print(f"campaign eval: {e}", file=sys.stderr)
         return 1

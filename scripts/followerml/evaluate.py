@@ -200,10 +200,7 @@ def evaluate_runs(runs: list[Path], out_json: Path, plot: Path | None = None,
             h = add_hist(h, pixel_histograms(heatmaps(model, frames), masks))
         key = f"ws={meta.get('ws')}"
         groups[key] = add_hist(groups[key], h)
-        passes = meta.get("passes")
-        if weights.name == "checkpoint.pt":
-            passes = int(torch.load(weights, map_location="cpu", weights_only=False)["step"]) * 2 * int(
-                meta.get("batch", 1)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
+        passes = meta.get("passes")  # a checkpoint's: the passes done so far (load_final)
         per_run[str(run)] = {"ws": meta.get("ws"), "fold": fold, "held_out": fold >= 0,
                              "passes": passes, "seed": meta.get("seed"), "weights": weights.name,
                              **{k: v for k, v in summarise(h).items() if k != "curve"}}

@@ -291,7 +291,7 @@ class PairMaker:
         else:
             gc, gb = float(rng.uniform(0.8, 1.2)), float(rng.uniform(-0.08, 0.08))
             # Drawn only when asked for, so that the banks cached before the field keep their pairs.
-            capture = (size[0] * 2 // 3, size[1] * 2 // 3) if (
+            capture = augment.webcam_capture(size) if (
                 self.spec.frac_capture > 0 and rng.random() < self.spec.frac_capture) else None
             f = np.stack([_finish(x, noise, self.spec.noise_sigma, gc, gb, size, capture) for x in frames])
         m = np.stack([_mask_small(x, size) for x in masks])

@@ -23,7 +23,7 @@ import torch
 def interpolate(a: Path, b: Path, alpha: float) -> dict[str, Any]:
     """The checkpoint ``(1 - alpha) * a + alpha * b`` (each an ONNX export, final.pt or
     checkpoint.pt of the Table I network); its metadata is ``b``'s with ``interpolated`` added."""
-    from .train import load_final, passes_behind
+    from .train import load_final, passes_in_all
 
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha {alpha}: must be in [0, 1]")
@@ -31,15 +31,8 @@ def interpolate(a: Path, b: Path, alpha: float) -> dict[str, Any]:
     mb, meta_b = load_final(b)
     sa, sb = ma.state_dict(), mb.state_dict()
     state = {k: (1.0 - alpha) * sa[k] + alpha * sb[k] for k in sb}
-    meta = dict(meta_b)
-    if not str(b).endswith(".onnx"):
-        ck = torch.load(b, map_location="cpu", weights_only=False)
-        if "step" in ck and "passes" not in meta:  # a checkpoint mid-run: what it has done so far
-            meta["steps"] = int(ck["step"])
-            meta["passes"] = passes_behind(b, meta_b) - int((meta_b.get("init") or {}).get("passes", 0))
-            meta["total_passes"] = passes_behind(b, meta_b)
-    meta["interpolated"] = {"a": str(a), "b": str(b), "alpha": alpha,
-                            "a_passes": passes_behind(a, meta_a), "b_passes": passes_behind(b, meta_b)}
+    meta = dict(meta_b, interpolated={"a": str(a), "b": str(b), "alpha": alpha,
+                                      "a_passes": passes_in_all(meta_a), "b_passes": passes_in_all(meta_b)})
     return {"model": state, "meta": meta}
 
 

@@ -527,7 +527,7 @@ def _train(args: argparse.Namespace, device: torch.device, world: int, rank: int
     if args.init is not None:
         # A fine-tune's budget is the sum of both runs: the model card reports it that way.
         meta["init"] = {"path": str(args.init),
-                        "passes": passes_behind(args.init, init_meta),
+                        "passes": passes_in_all(init_meta),
                         "ws": init_meta.get("ws"), "w": init_meta.get("w")}
 
     def gather_pos() -> list[int]:
@@ -713,26 +713,17 @@ def cosine_lr(step: int, total_steps: int, lr: float, lr_final: float) -> float:
     return lr_final + 0.5 * (lr - lr_final) * (1.0 + math.cos(math.pi * a))
 
 
-def passes_behind(path: Path | str, meta: dict) -> int:
-    """Image passes behind a model ``load_final`` read (``meta`` is what it returned): an ONNX
-    file's card count; a final.pt's total; a checkpoint's steps done so far (a run stopped
-    mid-way has not done its target) plus those of its own --init."""
-    if str(path).endswith(".onnx"):
-        return int(meta.get("total_passes", 0))
-    if "total_passes" in meta:
-        return int(meta["total_passes"])
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    if "step" in ck:
-        done = int(ck["step"]) * 2 * int(meta.get("batch", 0)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
-    else:
-        done = int(meta.get("passes", meta.get("passes_target", 0)))
-    return done + int((meta.get("init") or {}).get("passes", 0))
+def passes_in_all(meta: dict) -> int:
+    """The image passes behind a model, from the metadata ``load_final`` returned."""
+    return int(meta.get("total_passes", meta.get("passes", 0)))
 
 
 def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
-    """A trained model and its metadata from a final.pt (or a checkpoint.pt), or the weights of
-    an exported model (.onnx: its initializers carry the state dict's names; metadata only the
-    passes its model card states), so that a shipped model can be fine-tuned."""
+    """A trained model and its metadata from a final.pt (or a checkpoint.pt: its metadata gets the
+    steps and passes done so far, and with its --init's, ``total_passes``; a run stopped mid-way
+    has not done its target), or the weights of an exported model (.onnx: its initializers carry
+    the state dict's names; metadata only the passes its model card states), so that a shipped
+    model can be fine-tuned."""
     if str(path).endswith(".onnx"):
         import onnx
         from onnx import numpy_helper
@@ -755,6 +746,11 @@ def load_final(path: Path | str) -> tuple[FollowerNet, dict]:
     model = FollowerNet()
     model.load_state_dict(ck["state_dict"] if "state_dict" in ck else ck["model"])
     model.eval()
-    return model, ck.get("meta", {})
+    meta = dict(ck.get("meta", {}))
+    if "step" in ck and "passes" not in meta:
+        meta["steps"] = int(ck["step"])
+        meta["passes"] = meta["steps"] * 2 * int(meta.get("batch", 1)) * int(meta.get("accum", 1)) * int(meta.get("world", 1))
+        meta["total_passes"] = meta["passes"] + int((meta.get("init") or {}).get("passes", 0))
+    return model, meta
 
 
