@@ -72,9 +72,9 @@ def layer_list(model: FollowerNet) -> list[tuple[str, int, int, int, int]]:
 # conv2: conv1 with one input channel runs at ~3 GMAC/s (its weight gradient alone 127 ms), and the
 # two transposed convolutions' backward passes were slower than conv2's. Three rewrites:
 # - conv1 + ReLU + 4x4 max-pool: every 4x4 pooling cell reads one 8x8 input window, so the 16
-#   conv outputs of a cell are one GEMM row (64 window pixels x 512 = 16 positions x 32 channels)
-#   against a fixed expansion of the 5x5 kernel; the pool is a max over the 16 positions, and the
-#   bias and ReLU come after it (both commute with the max);
+#   conv outputs of a cell are GEMM rows against a fixed expansion of the 5x5 kernel (one GEMM per
+#   pool row: 40 window pixels x 128 = 4 positions x 32 channels); the pool is a max over the 16
+#   positions, and the bias and ReLU come after it (both commute with the max);
 # - each transposed convolution (stride s, kernel k, padding p, output padding s - 1) is a 2x2
 #   convolution to s*s*C_out channels followed by a pixel shuffle: output phase r of a stride-s
 #   transposed conv takes input q with tap r + p and input q + 1 with tap r + p - s;
@@ -83,16 +83,53 @@ def layer_list(model: FollowerNet) -> list[tuple[str, int, int, int, int]]:
 
 
 @functools.lru_cache(maxsize=None)
-def _conv1_pool_taps() -> torch.Tensor:
-    """[16, 64] index into the 5x5 kernel (25 = an appended zero) for each (pool position, window pixel)."""
-    idx = torch.full((16, 64), 25, dtype=torch.long)
+def _conv1_row_taps() -> torch.Tensor:
+    """[4, 4, 40] index into the 5x5 kernel (25 = an appended zero) for each (pool row a, pool
+    column b, pixel of window rows a..a+4): the 5 window rows a pool row's outputs read."""
+    idx = torch.full((4, 4, 5, 8), 25, dtype=torch.long)
     for a in range(4):
         for b in range(4):
-            for r in range(8):
+            for r in range(5):
                 for s in range(8):
-                    if 0 <= r - a < 5 and 0 <= s - b < 5:
-                        idx[a * 4 + b, r * 8 + s] = (r - a) * 5 + (s - b)
-    return idx
+                    if 0 <= s - b < 5:
+                        idx[a, b, r, s] = r * 5 + (s - b)
+    return idx.view(4, 4, 40)
+
+
+class _Conv1Pool(torch.autograd.Function):
+    """max over a 4x4 pool cell of conv1 (no bias), from the cell's 8x8 input windows [M, 64] and
+    the per-pool-row kernel expansion [4, 40, 128]: out [M, 32].
+
+    One GEMM per pool row, on the 5 window rows that row's 4x32 outputs read (40 of the 64 pixels:
+    0.625 of one 64x512 GEMM's work). The backward routes the gradient to the maximal positions
+    from a float equality mask, split evenly among ties (as ``torch.amax`` does); ``Tensor.max``
+    with indices and its scatter backward took twice as long. A tie between positions means equal
+    outputs, which in practice means equal 5x5 patches (flat image regions), whose weight gradients
+    are the same whichever position takes it, so this matches max pooling's first-index choice."""
+
+    @staticmethod
+    def forward(ctx, windows: torch.Tensor, w_rows: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ys = [torch.mm(windows[:, 8 * a:8 * a + 40], w_rows[a]).view(-1, 4, 32) for a in range(4)]
+        out = ys[0].amax(1)
+        for y in ys[1:]:
+            torch.maximum(out, y.amax(1), out=out)
+        ctx.save_for_backward(windows, out, *ys)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[None, torch.Tensor]:  # type: ignore[override]
+        windows, out, *ys = ctx.saved_tensors
+        top = out.unsqueeze(1)
+        # The saved outputs become the masks in place (one backward per forward: no retain_graph)
+        # so that this block touches no new memory: it is memory-bound.
+        masks = [y.eq_(top) for y in ys]
+        ties = masks[0].sum(1)
+        for m in masks[1:]:
+            ties += m.sum(1)
+        share = (grad / ties).unsqueeze(1)
+        d_rows = [torch.mm(windows[:, 8 * a:8 * a + 40].t(), masks[a].mul_(share).view(-1, 128))
+                  for a in range(4)]
+        return None, torch.stack(d_rows)
 
 
 @functools.lru_cache(maxsize=None)
@@ -129,9 +166,9 @@ def train_forward(model: FollowerNet, x: torch.Tensor, pre_relu: bool = False) -
     cells = (h // 4) * (w // 4)
     windows = F.unfold(x, 8, padding=2, stride=4).transpose(1, 2).reshape(n * cells, 64)
     w1 = model.conv1.weight.view(32, 25)
-    w1 = torch.cat([w1, w1.new_zeros(32, 1)], 1)[:, _conv1_pool_taps()]  # [32, 16, 64]
-    y = torch.mm(windows, w1.permute(1, 0, 2).reshape(512, 64).t()).view(n, cells, 16, 32)
-    l1 = torch.relu(y.max(2).values + model.conv1.bias)
+    w1 = torch.cat([w1, w1.new_zeros(32, 1)], 1)[:, _conv1_row_taps()]  # [32, 4a, 4b, 40]
+    cell_max = _Conv1Pool.apply(windows, w1.permute(1, 3, 2, 0).reshape(4, 40, 128))
+    l1 = torch.relu(cell_max.view(n, cells, 32) + model.conv1.bias)
     l1 = l1.view(n, h // 4, w // 4, 32).permute(0, 3, 1, 2).contiguous(memory_format=torch.channels_last)
     l2 = model.pool2(torch.relu(F.conv2d(l1, model.conv2.weight, model.conv2.bias, padding=2)))
     l3 = torch.relu(_transposed_as_subpixel(l2, model.deconv1))

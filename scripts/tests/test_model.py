@@ -58,6 +58,27 @@ def test_train_forward_is_the_same_function(hw: tuple[int, int]) -> None:
         assert (a - b).abs().max() <= 1e-4 * max(1.0, float(a.detach().abs().max())), name
 
 
+def test_train_forward_gradients_hold_on_flat_images() -> None:
+    """Flat regions make the 16 conv1 outputs of a pool cell tie: the fast layout splits the
+    gradient among them where max pooling gives it to one, and the parameter gradients agree."""
+    from followerml.model import train_forward
+
+    torch.manual_seed(4)
+    net = FollowerNet()
+    with torch.no_grad():
+        net.deconv2.bias.fill_(0.05)
+    x = torch.zeros(3, 1, 72, 96)
+    x[0] = 0.5  # one grey image
+    x[1, :, 20:50, 30:70] = 1.0  # a white block on black
+    x[2] = torch.rand(1, 72, 96).mul(4).round().div(4)  # four grey levels
+    ref = net(x)
+    g = torch.randn_like(ref)
+    ref_grads = torch.autograd.grad((ref * g).sum(), list(net.parameters()))
+    got_grads = torch.autograd.grad((train_forward(net, x) * g).sum(), list(net.parameters()))
+    for (name, _), a, b in zip(net.named_parameters(), ref_grads, got_grads):
+        assert (a - b).abs().max() <= 1e-4 * max(1.0, float(a.detach().abs().max())), name
+
+
 def test_train_forward_differs_from_a_different_net() -> None:
     """The parity above can fail: another network's weights give another output."""
     from followerml.model import train_forward
