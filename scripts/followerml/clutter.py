@@ -147,6 +147,11 @@ class Portrait:
     hair_frac: float  # share of the head's height the hair covers, from the top
     torso_gray: float
     tilt: float  # head tilt, radians
+    # Style 2 (BankSpec.portrait_style): a beard over the lower face and glasses. The holder in the
+    # authors' webcam clip has both, and the capture-recipe models fired on his head in most frames.
+    beard_frac: float = 0.0  # share of the head's height the beard covers, from the chin; 0: none
+    beard_gray: float = 0.0
+    glasses: bool = False
 
     def draw(self, img: np.ndarray, k: int) -> None:
         x, y, r = self.x + self.vx * k, self.y + self.vy * k, self.head_r
@@ -164,6 +169,12 @@ class Portrait:
         face = np.zeros(img.shape, np.float32)
         cv2.ellipse(face, (int(x), int(y)), (max(1, int(r)), max(1, int(ry))), deg, 0, 360, 1.0, -1)
         _blend(img, face, self.face_gray, 1.0)
+        if self.beard_frac > 0:
+            beard = np.zeros(img.shape, np.float32)
+            cv2.ellipse(beard, (int(x), int(y)), (max(1, int(r * 1.04)), max(1, int(ry * 1.04))), deg, 0, 360,
+                        1.0, -1)
+            beard[:max(0, int(y + ry * 1.04 - 2 * ry * 1.04 * self.beard_frac))] = 0.0
+            _blend(img, beard, self.beard_gray, 1.0)
         # Hair: the head's ellipse above a line hair_frac of the way down, slightly larger.
         hair = np.zeros(img.shape, np.float32)
         cv2.ellipse(hair, (int(x), int(y)), (max(1, int(r * 1.08)), max(1, int(ry * 1.08))), deg, 0, 360, 1.0, -1)
@@ -176,6 +187,11 @@ class Portrait:
             cv2.circle(marks, (int(x + side * r * 0.4), int(y)), max(1, int(r * 0.12)), 1.0, -1)
         cv2.line(marks, (int(x - r * 0.3), int(y + ry * 0.5)), (int(x + r * 0.3), int(y + ry * 0.5)), 1.0,
                  max(1, int(r * 0.08)))
+        if self.glasses:
+            for side in (-1, 1):
+                cv2.circle(marks, (int(x + side * r * 0.4), int(y)), max(1, int(r * 0.3)), 1.0,
+                           max(1, int(r * 0.1)))
+            cv2.line(marks, (int(x - r * 0.12), int(y)), (int(x + r * 0.12), int(y)), 1.0, max(1, int(r * 0.08)))
         _blend(img, marks, self.hair_gray, 1.0)
 
 
@@ -228,22 +244,30 @@ def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
     return items
 
 
-def random_portrait(rng: np.random.Generator) -> Portrait:
-    """A near person anywhere across the image, head 25-110 px tall at 320x240 (10-33 px at 96x72)."""
+def random_portrait(rng: np.random.Generator, style: int = 1) -> Portrait:
+    """A near person anywhere across the image, head 25-110 px tall at 320x240 (10-33 px at 96x72).
+    Style 2 adds a beard to half of them and glasses to 40 %, drawn after style 1's values so
+    that those stay as they were."""
     r = float(rng.uniform(10, 42))
-    return Portrait(float(rng.uniform(-r, W + r)), float(rng.uniform(r, H * 0.75)),
-                    float(rng.normal(0, 2)), float(rng.normal(0, 1)), r,
-                    float(rng.uniform(0.25, 0.8)), float(rng.uniform(0.0, 0.25)), float(rng.uniform(0.25, 0.6)),
-                    float(rng.uniform(0.1, 0.8)), float(rng.normal(0, 0.15)))
+    p = Portrait(float(rng.uniform(-r, W + r)), float(rng.uniform(r, H * 0.75)),
+                 float(rng.normal(0, 2)), float(rng.normal(0, 1)), r,
+                 float(rng.uniform(0.25, 0.8)), float(rng.uniform(0.0, 0.25)), float(rng.uniform(0.25, 0.6)),
+                 float(rng.uniform(0.1, 0.8)), float(rng.normal(0, 0.15)))
+    if style >= 2:
+        beard, beard_frac, beard_gray = rng.random() < 0.5, float(rng.uniform(0.25, 0.55)), float(rng.uniform(0.0, 0.3))
+        p.beard_frac, p.beard_gray = (beard_frac, beard_gray) if beard else (0.0, 0.0)
+        p.glasses = bool(rng.random() < 0.4)
+    return p
 
 
-def hard_negatives(rng: np.random.Generator, portrait_frac: float = 0.0) -> list[Item]:
+def hard_negatives(rng: np.random.Generator, portrait_frac: float = 0.0, portrait_style: int = 1) -> list[Item]:
     """People and dark static objects: what the first models fired on in real rooms. With
-    ``portrait_frac`` > 0, that share of scenes also has a near person (:class:`Portrait`); at 0
-    the generator draws exactly what it drew before portraits existed (banks keep their bits)."""
+    ``portrait_frac`` > 0, that share of scenes also has a near person (:class:`Portrait`, in
+    ``portrait_style``); at 0 the generator draws exactly what it drew before portraits existed
+    (banks keep their bits)."""
     items: list[Item] = []
     if portrait_frac > 0 and rng.random() < portrait_frac:
-        items.append(random_portrait(rng))
+        items.append(random_portrait(rng, portrait_style))
     if rng.random() < 0.25:
         items.append(Person(float(rng.uniform(0, W)), float(rng.uniform(H * 0.6, H * 1.3)),
                             float(rng.normal(0, 2)), float(rng.uniform(80, 400)),

@@ -71,6 +71,7 @@ class BankSpec:
     # Pairs without camera looks that go through the webcam's capture size (2/3 of the input:
     # 64x48 for 96x72) and back up linearly, as the flight binary brings the authors' clip up.
     frac_capture: float = 0.0
+    portrait_style: int = 1  # clutter.random_portrait's style: 2 adds beards and glasses
 
     def key(self) -> str:
         d = asdict(self)
@@ -78,6 +79,8 @@ class BankSpec:
             del d["portrait_frac"]  # joined the spec after banks were cached: leave their key alone
         if self.frac_capture == 0.0:
             del d["frac_capture"]  # likewise
+        if self.portrait_style == 1:
+            del d["portrait_style"]  # likewise
         if (self.out_w, self.out_h) == (OUT_W, OUT_H):
             # The size joined the spec after the 96x72 banks were cached: leave their key alone.
             del d["out_w"], d["out_h"]
@@ -221,7 +224,7 @@ class PairMaker:
 
     def _scene(self, rng: np.random.Generator, d: int) -> list[np.ndarray]:
         bg = self._background(rng)
-        items = clutter.hard_negatives(rng, self.spec.portrait_frac) if self.spec.hard_negatives else []
+        items = clutter.hard_negatives(rng, self.spec.portrait_frac, self.spec.portrait_style) if self.spec.hard_negatives else []
         items += clutter.random_clutter(rng, d)
         out = []
         for k in (0, d):

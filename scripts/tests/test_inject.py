@@ -152,6 +152,29 @@ def test_a_portrait_has_dark_hair_over_a_lighter_face_and_moves() -> None:
     assert np.abs(img1 - img0).max() > 0.3, "it drifts between the two frames"
 
 
+def test_portrait_style_2_adds_beards_and_glasses_and_leaves_style_1_alone() -> None:
+    """Style 2 joined mid-campaign: at style 1 the key and the random stream are what they were;
+    at style 2 the style-1 values come first and unchanged, then a beard or glasses on some."""
+    spec = inject.BankSpec(portrait_frac=0.3, frac_capture=0.5)
+    assert dataclasses.replace(spec, portrait_style=1).key() == spec.key()
+    assert dataclasses.replace(spec, portrait_style=2).key() != spec.key()
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    p1, p2 = clutter.random_portrait(a), clutter.random_portrait(b, 2)
+    assert (p1.x, p1.head_r, p1.face_gray, p1.hair_frac) == (p2.x, p2.head_r, p2.face_gray, p2.hair_frac)
+    assert (p1.beard_frac, p1.glasses) == (0.0, False)
+    styled = [clutter.random_portrait(np.random.default_rng(s), 2) for s in range(60)]
+    assert 15 < sum(p.beard_frac > 0 for p in styled) < 45 and 10 < sum(p.glasses for p in styled) < 40
+    bearded = clutter.Portrait(x=160, y=90, vx=0, vy=0, head_r=25, face_gray=0.6, hair_gray=0.05, hair_frac=0.3,
+                               torso_gray=0.3, tilt=0.0, beard_frac=0.4, beard_gray=0.1, glasses=True)
+    plain = dataclasses.replace(bearded, beard_frac=0.0, glasses=False)
+    img_b, img_p = (np.full((clutter.H, clutter.W), 0.9, np.float32) for _ in range(2))
+    bearded.draw(img_b, 0)
+    plain.draw(img_p, 0)
+    ry = 25 * 1.3
+    assert img_b[int(90 + ry * 0.8), 160 - 8] < 0.15 < 0.5 < img_p[int(90 + ry * 0.8), 160 - 8], "a dark chin"
+    assert img_b[90, 160 + 10 - 7] < 0.3 < img_p[90, 160 + 10 - 7], "a glasses rim beside the eye"
+
+
 def test_portraits_start_at_the_bank_the_recipe_names() -> None:
     from followerml import train
 
