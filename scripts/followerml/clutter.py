@@ -151,7 +151,7 @@ class Portrait:
     # authors' webcam clip has both, and the capture-recipe models fired on his head in most frames.
     beard_frac: float = 0.0  # share of the head's height the beard covers, from the chin; 0: none
     beard_gray: float = 0.0
-    glasses: bool = False
+    glasses: int = 0  # 0: none, 1: rims, 2: dark lenses
 
     def draw(self, img: np.ndarray, k: int) -> None:
         x, y, r = self.x + self.vx * k, self.y + self.vy * k, self.head_r
@@ -190,7 +190,7 @@ class Portrait:
         if self.glasses:
             for side in (-1, 1):
                 cv2.circle(marks, (int(x + side * r * 0.4), int(y)), max(1, int(r * 0.3)), 1.0,
-                           max(1, int(r * 0.1)))
+                           -1 if self.glasses == 2 else max(1, int(r * 0.1)))
             cv2.line(marks, (int(x - r * 0.12), int(y)), (int(x + r * 0.12), int(y)), 1.0, max(1, int(r * 0.08)))
         _blend(img, marks, self.hair_gray, 1.0)
 
@@ -246,8 +246,8 @@ def random_clutter(rng: np.random.Generator, d: int) -> list[Item]:
 
 def random_portrait(rng: np.random.Generator, style: int = 1) -> Portrait:
     """A near person anywhere across the image, head 25-110 px tall at 320x240 (10-33 px at 96x72).
-    Style 2 adds a beard to half of them and glasses to 40 %, drawn after style 1's values so
-    that those stay as they were."""
+    Style 2 adds a beard to half of them and glasses to 40 % (rims or dark lenses, one in two),
+    drawn after style 1's values so that those stay as they were."""
     r = float(rng.uniform(10, 42))
     p = Portrait(float(rng.uniform(-r, W + r)), float(rng.uniform(r, H * 0.75)),
                  float(rng.normal(0, 2)), float(rng.normal(0, 1)), r,
@@ -256,7 +256,7 @@ def random_portrait(rng: np.random.Generator, style: int = 1) -> Portrait:
     if style >= 2:
         beard, beard_frac, beard_gray = rng.random() < 0.5, float(rng.uniform(0.25, 0.55)), float(rng.uniform(0.0, 0.3))
         p.beard_frac, p.beard_gray = (beard_frac, beard_gray) if beard else (0.0, 0.0)
-        p.glasses = bool(rng.random() < 0.4)
+        p.glasses = int(rng.random() < 0.4) * (1 + int(rng.random() < 0.5))
     return p
 
 

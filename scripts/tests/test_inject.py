@@ -161,18 +161,24 @@ def test_portrait_style_2_adds_beards_and_glasses_and_leaves_style_1_alone() -> 
     a, b = np.random.default_rng(7), np.random.default_rng(7)
     p1, p2 = clutter.random_portrait(a), clutter.random_portrait(b, 2)
     assert (p1.x, p1.head_r, p1.face_gray, p1.hair_frac) == (p2.x, p2.head_r, p2.face_gray, p2.hair_frac)
-    assert (p1.beard_frac, p1.glasses) == (0.0, False)
+    assert (p1.beard_frac, p1.glasses) == (0.0, 0)
     styled = [clutter.random_portrait(np.random.default_rng(s), 2) for s in range(60)]
-    assert 15 < sum(p.beard_frac > 0 for p in styled) < 45 and 10 < sum(p.glasses for p in styled) < 40
+    assert 15 < sum(p.beard_frac > 0 for p in styled) < 45 and 10 < sum(p.glasses > 0 for p in styled) < 40
     bearded = clutter.Portrait(x=160, y=90, vx=0, vy=0, head_r=25, face_gray=0.6, hair_gray=0.05, hair_frac=0.3,
-                               torso_gray=0.3, tilt=0.0, beard_frac=0.4, beard_gray=0.1, glasses=True)
-    plain = dataclasses.replace(bearded, beard_frac=0.0, glasses=False)
+                               torso_gray=0.3, tilt=0.0, beard_frac=0.4, beard_gray=0.1, glasses=1)
+    plain = dataclasses.replace(bearded, beard_frac=0.0, glasses=0)
     img_b, img_p = (np.full((clutter.H, clutter.W), 0.9, np.float32) for _ in range(2))
     bearded.draw(img_b, 0)
     plain.draw(img_p, 0)
     ry = 25 * 1.3
     assert img_b[int(90 + ry * 0.8), 160 - 8] < 0.15 < 0.5 < img_p[int(90 + ry * 0.8), 160 - 8], "a dark chin"
     assert img_b[90, 160 + 10 - 7] < 0.3 < img_p[90, 160 + 10 - 7], "a glasses rim beside the eye"
+    assert img_b[90, 160 + 10 - 4] > 0.4, "inside the rim, the face"
+    lenses = dataclasses.replace(bearded, glasses=2)
+    img_l = np.full((clutter.H, clutter.W), 0.9, np.float32)
+    lenses.draw(img_l, 0)
+    assert img_l[90, 160 + 10 - 4] < 0.15, "dark lenses fill the rim"
+    assert {p.glasses for p in styled} == {0, 1, 2}
 
 
 def test_portraits_start_at_the_bank_the_recipe_names() -> None:
