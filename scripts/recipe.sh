@@ -52,8 +52,12 @@ recipe_args() { # passes
 # 2026-12-22 from a 200 k-pass A/B from the Siamese run's 4.05 M checkpoint on the labelled
 # webcam frames (models/campaign2/capture_ab.json): plain banks had drifted to a flight pick of
 # 146 of 167 (the shipped model 166), with misses where the quadcopter did not reach h_m at all.
+# From bank HEADS_FROM_BANK (default 12, 6 M passes) on, half the scenes have a near head, half of
+# those bearded and 40 % with glasses (portrait_style 2): the capture recipe's checkpoints fired on
+# the holder's head in most labelled frames; a 200 k-pass A/B from the 5.33 M Siamese checkpoint
+# took those frames from 114 to 90 (models/campaign2/head_ab.json, 2026-12-22).
 recipe_continue_args() { # passes
-  local passes=$1 every=500000 k=${CAPTURE_FROM_BANK:-9}
+  local passes=$1 every=500000 k=${CAPTURE_FROM_BANK:-9} heads=${HEADS_FROM_BANK:-12}
   [ "$passes" -lt 2000000 ] && every=$(( passes / 4 ))
   RECIPE=(--seed 0 --bank-seed 200 --bank-pairs 20000 --bank-every "$every" --batch 32 --threads 1
           --engine fast --lr 2e-4 --lr-final 2e-5 --w 0.5 --w-start 0.5 --ramp 0 --warmup 0
@@ -61,5 +65,6 @@ recipe_continue_args() { # passes
           --bank-set frac_hand=0 --bank-set portrait_frac=0
           --bank-change "$k:frac_capture=0.5" --bank-change "$k:hard_negatives=true"
           --bank-change "$k:portrait_frac=0.3" --bank-change "$k:frac_indoor=0.25" --bank-change "$k:frac_hand=0.5"
+          --bank-change "$heads:portrait_frac=0.5" --bank-change "$heads:portrait_style=2"
           --no-progress)
 }

@@ -249,3 +249,27 @@ def test_capture_round_trip_softens_plain_pairs_and_leaves_old_banks_alone() -> 
         steep_captured.append(np.abs(np.diff(fb.astype(int), axis=2)).max())
     # A 2/3 capture and a linear upscale cannot keep the steepest steps of the sharp render.
     assert np.median(steep_captured) < np.median(steep_plain)
+
+
+def test_campaign2_recipe_gives_each_bank_its_stage() -> None:
+    """scripts/recipe.sh's campaign2 recipe, parsed by the trainer: plain banks, the capture round
+    trip and hard negatives from bank 9, the styled near heads from bank 12; the plain banks keep
+    the keys they were cached under."""
+    import argparse
+    import subprocess
+
+    from followerml import paths, train
+
+    out = subprocess.run(["bash", "-c", 'source scripts/recipe.sh && recipe_continue_args 9450000 && '
+                          'printf "%s\\0" "${RECIPE[@]}"'], cwd=paths.REPO_ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    parser = argparse.ArgumentParser()
+    train.add_args(parser)
+    args = parser.parse_args(out.split("\0")[:-1] + ["--out", "x", "--passes", "9450000"])
+    specs = {k: train.bank_spec(args, k) for k in (0, 8, 9, 11, 12, 18)}
+    assert [s.seed for s in specs.values()] == [200, 208, 209, 211, 212, 218]
+    assert [(s.frac_capture, s.hard_negatives, s.portrait_frac, s.portrait_style) for s in specs.values()] == [
+        (0.0, False, 0.0, 1), (0.0, False, 0.0, 1), (0.5, True, 0.3, 1), (0.5, True, 0.3, 1),
+        (0.5, True, 0.5, 2), (0.5, True, 0.5, 2)]
+    # The cache keys the campaign's banks 8 and 11 were built under (out/cache/bank_KEY_...).
+    assert (specs[8].key(), specs[11].key()) == ("38eff10b7f4e", "bc93fa1590ab")
